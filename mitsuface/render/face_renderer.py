@@ -1,0 +1,304 @@
+"""A persistent, differentiable Mitsuba 3 scene holding one morphable face.
+
+One scene is built once and updated in place every iteration (no rebuilding, one primal
+render per call): the mesh's ``vertex_positions`` and ``vertex_color`` are computed in
+Dr.Jit from the coefficients and the pose, the camera's field of view from the focal
+length, and the lights from the illumination, so that ``dr.backward`` on an image error
+reaches every latent variable of :mod:`mitsuface.render.variables`.
+
+Two renderers share the scene layout and the parameters:
+
+* ``"pbr"`` — a principled BSDF (diffuse albedo from the model, GGX specular layer)
+  lit by ``mf_directional`` plus a ``constant`` ambient environment, rendered with
+  Mitsuba's ``direct`` (fitting), ``prb`` or ``path`` integrator.
+* ``"phong"`` — the paper's illumination model, integrator ``mf_phong``.
+
+The camera sits at the origin looking down -z; the scene is in metres.  The background
+is black and the film's alpha channel is the face's coverage mask.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from ..model.morphable import MorphableModel
+from ..params import LUMINANCE_WEIGHTS, Camera, RenderParameters
+from .drmodel import DrMorphableModel, rotation_dr
+from .variables import from_variables, to_variables
+
+__all__ = ["RenderSettings", "FaceRenderer", "RenderedImage", "RENDERERS", "PBR_INTEGRATORS"]
+
+RENDERERS = ("pbr", "phong")
+PBR_INTEGRATORS = ("direct", "prb", "path", "direct_projective")
+MM = 1.0e-3  # metres per millimetre
+
+
+@dataclass(frozen=True)
+class RenderSettings:
+    """How to render.
+
+    Attributes:
+        renderer: ``"pbr"`` or ``"phong"`` (the paper's baseline).
+        integrator: for ``pbr``: ``direct`` (fitting), ``prb``/``path`` (final renders),
+            ``direct_projective`` (primary silhouettes, ``sppi = 0``).
+        spp: samples per pixel.
+        max_depth: path length for ``prb``/``path``.
+        shadows: cast shadows of the directed light.
+        pixel_filter: ``box`` (fitting) or ``gaussian``.
+        n_shape, n_color, n_expression: components carried in Dr.Jit (None = all).
+        segmented: per-segment shape and colour coefficients.
+    """
+
+    renderer: str = "pbr"
+    integrator: str = "direct"
+    spp: int = 4
+    max_depth: int = 4
+    shadows: bool = True
+    pixel_filter: str = "box"
+    n_shape: int | None = None
+    n_color: int | None = None
+    n_expression: int | None = None
+    segmented: bool = False
+
+    def __post_init__(self) -> None:
+        if self.renderer not in RENDERERS:
+            raise ValueError(f"renderer must be one of {RENDERERS}, got {self.renderer!r}")
+        if self.renderer == "pbr" and self.integrator not in PBR_INTEGRATORS:
+            raise ValueError(f"integrator must be one of {PBR_INTEGRATORS}, got {self.integrator!r}")
+        if self.spp < 1:
+            raise ValueError(f"spp must be >= 1, got {self.spp}")
+        if self.pixel_filter not in ("box", "gaussian"):
+            raise ValueError(f"pixel_filter must be box or gaussian, got {self.pixel_filter!r}")
+
+
+@dataclass
+class RenderedImage:
+    """A differentiable render: ``rgb`` after the colour transform, per pixel.
+
+    Attributes:
+        rgb: mi.Array3f of H*W pixels (row-major, top row first), linear RGB.
+        alpha: mi.Float of H*W, coverage of the face (not differentiable).
+        width, height: image size.
+    """
+
+    rgb: mi.Array3f
+    alpha: mi.Float
+    width: int
+    height: int
+
+    def numpy_rgb(self) -> np.ndarray:
+        """(H, W, 3) float32."""
+        return np.stack([c.numpy() for c in self.rgb], axis=-1).reshape(self.height, self.width, 3)
+
+    def numpy_alpha(self) -> np.ndarray:
+        """(H, W) float32."""
+        return self.alpha.numpy().reshape(self.height, self.width)
+
+
+def _integrator_dict(s: RenderSettings) -> dict:
+    if s.renderer == "phong":
+        return {"type": "mf_phong", "shadows": s.shadows}
+    if s.integrator == "direct":
+        return {"type": "direct", "hide_emitters": True}
+    if s.integrator == "direct_projective":
+        return {"type": "direct_projective", "sppi": 0, "hide_emitters": True}
+    return {"type": s.integrator, "max_depth": s.max_depth, "hide_emitters": True}
+
+
+class FaceRenderer:
+    """The persistent differentiable face scene.
+
+    Args:
+        model: the morphable model.
+        camera: image size and intrinsics of the renders (focal is a variable).
+        settings: renderer choice, integrator, samples.
+    Example::
+
+        choose_variant()
+        r = FaceRenderer(model, Camera(256, 256, 700.0), RenderSettings())
+        v = r.variables(params)                     # dict of mi.Float
+        dr.enable_grad(v["shape"])
+        img = r.render(v, seed=0)
+        loss = dr.mean(dr.square(img.rgb - target))  # ...
+        dr.backward(loss)
+    """
+
+    def __init__(self, model: MorphableModel, camera: Camera, settings: RenderSettings = RenderSettings()):
+        self.model = model
+        self.camera = camera
+        self.settings = settings
+        self.dm = DrMorphableModel(model, n_shape=settings.n_shape, n_color=settings.n_color,
+                                   n_expression=settings.n_expression, segmented=settings.segmented)
+        self.n_segments = self.dm.n_segments if settings.segmented else 0
+        self.scene = mi.load_dict(self._scene_dict())
+        self.params = mi.traverse(self.scene)
+        self._keys = self._parameter_keys()
+        self._pix = dr.arange(mi.UInt32, camera.width_px * camera.height_px)
+
+    # ------------------------------------------------------------------ build
+    def _mesh(self) -> mi.Mesh:
+        m, s = self.model, self.settings
+        props = mi.Properties()
+        if s.renderer == "pbr":
+            bsdf = {"type": "principled",
+                    "base_color": {"type": "mesh_attribute", "name": "vertex_color"},
+                    "roughness": 0.45, "specular": 0.35}
+        else:
+            bsdf = {"type": "diffuse", "reflectance": {"type": "mesh_attribute", "name": "vertex_color"}}
+        props["bsdf"] = mi.load_dict(bsdf)
+        mesh = mi.Mesh("face", m.n_vertices, m.triangles.shape[0], props, has_vertex_normals=True)
+        mesh.add_attribute("vertex_color", 3, mi.Float(np.clip(m.color.mean, 0, 1)))
+        p = mi.traverse(mesh)
+        V = (m.shape.mean.reshape(-1, 3) * MM + np.array([0, 0, -1.0], np.float32)).reshape(-1)
+        p["vertex_positions"] = mi.Float(V.astype(np.float32))
+        p["faces"] = mi.UInt32(m.triangles.reshape(-1).astype(np.uint32))
+        p.update()
+        return mesh
+
+    def _scene_dict(self) -> dict:
+        cam, s = self.camera, self.settings
+        d = {
+            "type": "scene",
+            "integrator": _integrator_dict(s),
+            "sensor": {
+                "type": "perspective",
+                "fov_axis": "x",
+                "fov": cam.x_fov_deg,
+                "near_clip": 0.01,
+                "far_clip": 100.0,
+                "to_world": mi.ScalarTransform4f().look_at(origin=[0, 0, 0], target=[0, 0, -1], up=[0, 1, 0]),
+                "film": {"type": "hdrfilm", "width": cam.width_px, "height": cam.height_px,
+                         "pixel_format": "rgba", "sample_border": s.integrator == "direct_projective",
+                         "rfilter": {"type": s.pixel_filter}},
+                "sampler": {"type": "independent", "sample_count": s.spp},
+            },
+            "face": self._mesh(),
+        }
+        if s.renderer == "pbr":
+            d["light"] = {"type": "mf_directional", "direction": [0.0, 0.0, 1.0], "irradiance": [1.0, 1.0, 1.0]}
+            d["ambient"] = {"type": "constant", "radiance": {"type": "rgb", "value": [0.5, 0.5, 0.5]}}
+        return d
+
+    def _parameter_keys(self) -> dict[str, str]:
+        if self.settings.renderer == "pbr":
+            keys = {"ambient": "ambient.radiance.value", "light_direction": "light.direction",
+                    "directed": "light.irradiance"}
+        else:
+            keys = {"ambient": "integrator.ambient", "light_direction": "integrator.light_direction",
+                    "directed": "integrator.light_irradiance"}
+        keys.update({"positions": "face.vertex_positions", "colors": "face.vertex_color",
+                     "fov": "sensor.x_fov", "ppx": "sensor.principal_point_offset_x",
+                     "ppy": "sensor.principal_point_offset_y"})
+        missing = [k for k in keys.values() if k not in self.params]
+        if missing:
+            raise RuntimeError(f"scene lacks parameters {missing}; this Mitsuba version is not supported "
+                               "(mitsuface is tested with Mitsuba 3.9.1)")
+        return keys
+
+    # ------------------------------------------------------------- variables
+    def variables(self, p: RenderParameters) -> dict[str, mi.Float]:
+        """The latent Dr.Jit variables for parameters ``p`` (see :mod:`.variables`)."""
+        return to_variables(p, self.dm.sizes, self.n_segments, self.camera)
+
+    def parameters(self, v: dict[str, mi.Float], base: RenderParameters) -> RenderParameters:
+        """Parameters back from variables (``base`` supplies what ``v`` lacks)."""
+        return from_variables(v, base, self.n_segments, self.camera)
+
+    def set_material(self, p: RenderParameters) -> None:
+        """Material constants (not optimised)."""
+        mat = p.material
+        if self.settings.renderer == "pbr":
+            self.params["face.bsdf.roughness.value"] = mat.roughness
+            self.params["face.bsdf.specular"] = mat.specular
+        else:
+            self.params["integrator.ks"] = mat.phong_ks
+            self.params["integrator.shininess"] = mat.phong_shininess
+        self.params.update()
+
+    # --------------------------------------------------------------- geometry
+    def camera_points_mm(self, v: dict[str, mi.Float]) -> mi.Point3f:
+        """Vertex positions in the camera frame (mm), differentiable."""
+        seg = self.n_segments > 0
+        P = self.dm.points_mm(v["shape"], v["expression"], seg)
+        r, t = v["rotation"], v["translation"]
+        R = rotation_dr(dr.gather(mi.Float, r, 0), dr.gather(mi.Float, r, 1), dr.gather(mi.Float, r, 2))
+        T = mi.Vector3f(dr.gather(mi.Float, t, 0), dr.gather(mi.Float, t, 1), dr.gather(mi.Float, t, 2))
+        return R @ P + T
+
+    def light_direction(self, v: dict[str, mi.Float]) -> mi.Vector3f:
+        az, el = dr.gather(mi.Float, v["light"], 0), dr.gather(mi.Float, v["light"], 1)
+        return mi.Vector3f(dr.sin(az) * dr.cos(el), dr.sin(el), dr.cos(az) * dr.cos(el))
+
+    def _rgb3(self, key: str, v) -> mi.Color3f:
+        a = v[key]
+        return mi.Color3f(dr.gather(mi.Float, a, 0), dr.gather(mi.Float, a, 1), dr.gather(mi.Float, a, 2))
+
+    def update(self, v: dict[str, mi.Float]) -> None:
+        """Write the variables into the scene (keeps the AD graph)."""
+        k, cam = self._keys, self.camera
+        P = self.camera_points_mm(v) * MM
+        self.params[k["positions"]] = dr.ravel(P)
+        self.params[k["colors"]] = self.dm.albedo(v["color"], self.n_segments > 0)
+        f = dr.gather(mi.Float, v["focal"], 0)
+        self.params[k["fov"]] = 2.0 * dr.atan(cam.width_px / (2.0 * f)) * (180.0 / math.pi)
+        cx, cy = cam.principal_point
+        self.params[k["ppx"]] = mi.Float((cam.width_px / 2 - cx) / cam.width_px)
+        self.params[k["ppy"]] = mi.Float((cam.height_px / 2 - cy) / cam.height_px)
+        self.params[k["light_direction"]] = self.light_direction(v)
+        self.params[k["directed"]] = self._rgb3("directed", v)
+        self.params[k["ambient"]] = self._rgb3("ambient", v)
+        self.params.update()
+
+    # ----------------------------------------------------------------- render
+    def render(self, v: dict[str, mi.Float], *, seed: int = 0, spp: int | None = None,
+               seed_grad: int | None = None) -> RenderedImage:
+        """Render the face for variables ``v``; differentiable w.r.t. every entry of ``v``.
+
+        The colour transform (gains, offsets, contrast) is applied to the linear render.
+        """
+        self.update(v)
+        spp = self.settings.spp if spp is None else int(spp)
+        kwargs = {} if seed_grad is None else {"seed_grad": seed_grad}
+        img = mi.render(self.scene, self.params, seed=seed, spp=spp, **kwargs)
+        flat = img.array
+        i = self._pix * 4
+        r = dr.gather(mi.Float, flat, i)
+        g = dr.gather(mi.Float, flat, i + 1)
+        b = dr.gather(mi.Float, flat, i + 2)
+        alpha = dr.detach(dr.gather(mi.Float, flat, i + 3))
+        rgb = color_transform_dr(mi.Array3f(r, g, b), v["gains"], v["offsets"], v["contrast"])
+        return RenderedImage(rgb, alpha, self.camera.width_px, self.camera.height_px)
+
+    def render_numpy(self, p: RenderParameters, *, seed: int = 0, spp: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Plain (non-differentiable) render: (H, W, 3) linear RGB and (H, W) coverage."""
+        with dr.suspend_grad():
+            self.set_material(p)
+            out = self.render(self.variables(p), seed=seed, spp=spp)
+            return out.numpy_rgb(), out.numpy_alpha()
+
+    def aovs_numpy(self, p: RenderParameters, *, spp: int = 4) -> dict[str, np.ndarray]:
+        """Albedo, shading normal (camera frame), depth (mm) and mask, (H, W[, 3]) float32."""
+        with dr.suspend_grad():
+            self.update(self.variables(p))
+            integ = mi.load_dict({"type": "aov", "aovs": "alb:albedo,nn:sh_normal,dd:depth"})
+            img = mi.render(self.scene, self.params, integrator=integ, spp=spp).numpy()
+        # channels (the aov integrator writes only its AOVs): alb.RGB nn.XYZ dd
+        img = np.asarray(img, np.float32)
+        depth = img[..., 6]
+        return {"albedo": img[..., 0:3], "normals": img[..., 3:6], "depth": depth / MM,
+                "mask": (depth > 0).astype(np.float32)}
+
+
+def color_transform_dr(rgb: mi.Array3f, gains: mi.Float, offsets: mi.Float, contrast: mi.Float) -> mi.Array3f:
+    """The paper's colour transform, differentiable (see :class:`mitsuface.params.ColorTransform`)."""
+    c = dr.gather(mi.Float, contrast, 0)
+    lum = LUMINANCE_WEIGHTS[0] * rgb[0] + LUMINANCE_WEIGHTS[1] * rgb[1] + LUMINANCE_WEIGHTS[2] * rgb[2]
+    out = []
+    for ch in range(3):
+        mixed = c * rgb[ch] + (1.0 - c) * lum
+        out.append(dr.gather(mi.Float, gains, ch) * mixed + dr.gather(mi.Float, offsets, ch))
+    return mi.Array3f(*out)
