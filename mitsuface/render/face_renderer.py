@@ -82,11 +82,15 @@ class RenderedImage:
     Attributes:
         rgb: mi.Array3f of H*W pixels (row-major, top row first), linear RGB.
         alpha: mi.Float of H*W, coverage of the face (not differentiable).
+        interior: mi.Float of H*W, 1 where the pixel and its 4 neighbours are fully
+            covered by the face: there the image is a smooth function of every variable,
+            so interior-only AD (``direct``, ``mf_phong``) gives its exact gradient.
         width, height: image size.
     """
 
     rgb: mi.Array3f
     alpha: mi.Float
+    interior: mi.Float
     width: int
     height: int
 
@@ -240,8 +244,9 @@ class FaceRenderer:
     def update(self, v: dict[str, mi.Float]) -> None:
         """Write the variables into the scene (keeps the AD graph)."""
         k, cam = self._keys, self.camera
-        P = self.camera_points_mm(v) * MM
-        self.params[k["positions"]] = dr.ravel(P)
+        P = self.camera_points_mm(v)
+        self.last_points_mm = P
+        self.params[k["positions"]] = dr.ravel(P * MM)
         self.params[k["colors"]] = self.dm.albedo(v["color"], self.n_segments > 0)
         f = dr.gather(mi.Float, v["focal"], 0)
         self.params[k["fov"]] = 2.0 * dr.atan(cam.width_px / (2.0 * f)) * (180.0 / math.pi)
@@ -271,7 +276,18 @@ class FaceRenderer:
         b = dr.gather(mi.Float, flat, i + 2)
         alpha = dr.detach(dr.gather(mi.Float, flat, i + 3))
         rgb = color_transform_dr(mi.Array3f(r, g, b), v["gains"], v["offsets"], v["contrast"])
-        return RenderedImage(rgb, alpha, self.camera.width_px, self.camera.height_px)
+        return RenderedImage(rgb, alpha, self._interior(alpha), self.camera.width_px, self.camera.height_px)
+
+    def _interior(self, alpha: mi.Float) -> mi.Float:
+        """Erode the coverage by one pixel (4-neighbourhood), see :class:`RenderedImage`."""
+        W, H = self.camera.width_px, self.camera.height_px
+        x, y = self._pix % W, self._pix // W
+        full = alpha > 0.999
+        for dx, dy in ((-1, 0), (1, 0), (0, -1), (0, 1)):
+            xx = dr.clip(mi.Int32(x) + dx, 0, W - 1)
+            yy = dr.clip(mi.Int32(y) + dy, 0, H - 1)
+            full &= dr.gather(mi.Float, alpha, mi.UInt32(yy * W + xx)) > 0.999
+        return dr.select(full, mi.Float(1.0), mi.Float(0.0))
 
     def render_numpy(self, p: RenderParameters, *, seed: int = 0, spp: int | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Plain (non-differentiable) render: (H, W, 3) linear RGB and (H, W) coverage."""
@@ -291,6 +307,37 @@ class FaceRenderer:
         depth = img[..., 6]
         return {"albedo": img[..., 0:3], "normals": img[..., 3:6], "depth": depth / MM,
                 "mask": (depth > 0).astype(np.float32)}
+
+
+    # ------------------------------------------------ numpy <-> Dr.Jit crossing
+    def image_to_pixels(self, image: np.ndarray) -> mi.Array3f:
+        """(H, W, 3) linear image at this renderer's size -> Array3f of pixels."""
+        img = np.asarray(image, np.float32)
+        if img.shape != (self.camera.height_px, self.camera.width_px, 3):
+            raise ValueError(f"image of shape {img.shape} for a {self.camera.width_px}x{self.camera.height_px} renderer")
+        flat = img.reshape(-1, 3)
+        return mi.Array3f(mi.Float(flat[:, 0].copy()), mi.Float(flat[:, 1].copy()), mi.Float(flat[:, 2].copy()))
+
+    def mask_to_pixels(self, mask: np.ndarray) -> mi.Float:
+        m = np.asarray(mask, np.float32)
+        if m.shape != (self.camera.height_px, self.camera.width_px):
+            raise ValueError(f"mask of shape {m.shape} for a {self.camera.width_px}x{self.camera.height_px} renderer")
+        return mi.Float(m.reshape(-1))
+
+    def projected_vertices(self, v: dict[str, mi.Float], vertex_ids: np.ndarray):
+        """Image coordinates (u, v) of model vertices at this renderer's resolution.
+
+        Uses the points of the last :meth:`render` call when available (same iteration).
+        """
+        P = getattr(self, "last_points_mm", None)
+        if P is None:
+            P = self.camera_points_mm(v)
+        ids = mi.UInt32(np.asarray(vertex_ids, np.uint32))
+        pts = mi.Point3f(dr.gather(mi.Float, P.x, ids), dr.gather(mi.Float, P.y, ids), dr.gather(mi.Float, P.z, ids))
+        f = dr.gather(mi.Float, v["focal"], 0)
+        cx, cy = self.camera.principal_point
+        z = dr.maximum(-pts.z, 1e-3)
+        return cx + f * pts.x / z, cy - f * pts.y / z
 
 
 def color_transform_dr(rgb: mi.Array3f, gains: mi.Float, offsets: mi.Float, contrast: mi.Float) -> mi.Array3f:

@@ -1,0 +1,1 @@
+"""Fitting the model to photographs: energy terms, schedule, the optimisation loop."""

@@ -1,0 +1,43 @@
+"""Energy terms of the fit as plain Dr.Jit functions (paper section 4, eqs. 5-6).
+
+    E = w_I * E_I + Σ α_j² + Σ β_j² + Σ γ_j²/σ_γ² + Σ_k (ρ_k − ρ̄_k)²/σ_ρ,k² + E_F/σ_F²
+
+Each function takes Dr.Jit arrays and returns a Dr.Jit Float of width 1.
+"""
+from __future__ import annotations
+
+import drjit as dr
+
+__all__ = ["image_error", "landmark_error", "sum_of_squares", "rho_prior"]
+
+
+def image_error(rgb, target, weight):
+    """Mean squared RGB error over the weighted pixels (E_I per pixel).
+
+    Args:
+        rgb: Array3f (N pixels), the rendered and colour-transformed image, linear.
+        target: Array3f (N), the input photograph at the same resolution, linear.
+        weight: Float (N), >= 0: the face's coverage times the valid-image mask (detached).
+    Returns:
+        Float: Σ_p w_p |I_p − T_p|² / Σ_p w_p.
+    """
+    d = rgb - target
+    sq = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+    return dr.sum(weight * sq) / dr.maximum(dr.sum(weight), 1.0)
+
+
+def landmark_error(u, v, target_u, target_v, weights):
+    """Σ_j w_j |proj_j − l_j|² in pixels² (E_F)."""
+    du, dv = u - target_u, v - target_v
+    return dr.sum(weights * (du * du + dv * dv))
+
+
+def sum_of_squares(x):
+    """Σ x² (the prior of coefficients in standard-deviation units)."""
+    return dr.sum(x * x)
+
+
+def rho_prior(x, mean, sigma: float):
+    """Σ (x − ρ̄)² / σ² for a rendering variable."""
+    d = x - mean
+    return dr.sum(d * d) / (sigma * sigma)

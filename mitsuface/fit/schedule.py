@@ -1,0 +1,219 @@
+"""The coarse-to-fine fitting schedule, as data (paper section 4).
+
+A :class:`Schedule` is a tuple of :class:`Stage` values.  Each stage says which latent
+variables are free, how many principal components are active, the image resolution and
+samples per pixel, the iteration count, the learning rates and the energy weights.  The
+optimisation loop (:mod:`mitsuface.fit.optimize`) reads them; it has no constants of its own.
+
+The default follows the paper: first low resolution and the first components with all
+rendering parameters free; then more components at a higher resolution; finally the
+rendering parameters rho fixed and the coefficients of each segment fitted on their own.
+
+Schedules can be written as TOML (``--schedule FILE.toml``)::
+
+    [[stage]]
+    name = "coarse"
+    iterations = 60
+    resolution = 64
+    free = ["shape", "expression", "rotation", "translation", "ambient", "directed"]
+    n_shape = 10
+    [stage.learning_rates]
+    shape = 0.05
+"""
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import MappingProxyType
+from typing import Any, Mapping
+
+from ..io.errors import InputFileError
+
+__all__ = ["EnergyWeights", "Stage", "Schedule", "default_schedule", "quick_schedule",
+           "load_schedule", "FREE_KEYS", "DEFAULT_LEARNING_RATES"]
+
+FREE_KEYS = ("shape", "color", "expression", "rotation", "translation", "focal", "ambient",
+             "directed", "light", "gains", "offsets", "contrast")
+
+DEFAULT_LEARNING_RATES: Mapping[str, float] = MappingProxyType({
+    "shape": 0.05, "color": 0.05, "expression": 0.03, "rotation": 0.01, "translation": 3.0,
+    "focal": 5.0, "ambient": 0.02, "directed": 0.05, "light": 0.03, "gains": 0.01,
+    "offsets": 0.005, "contrast": 0.01,
+})
+"""Adam step sizes per variable (units of each variable, e.g. rad, mm, px)."""
+
+
+@dataclass(frozen=True)
+class EnergyWeights:
+    """Weights of E = w_I E_I + E_prior + Σ (ρ - ρ̄)² / σ_ρ² + E_F / σ_F² (paper eq. 5-6).
+
+    Attributes:
+        sigma_image: σ_I, standard deviation of the image noise (linear RGB units).
+        image_pixels: n_eff, how many independent pixels E_I counts: E_I is the mean
+            squared error over the face's pixels times n_eff, so the balance against the
+            prior does not change with the resolution of the stage.
+        sigma_landmark_px: σ_F in pixels of the *input* image.
+        jaw_landmark_weight: relative weight of the 17 jaw-contour landmarks (their
+            vertices slide along the silhouette when the head turns).
+        shape_prior, color_prior, expression_prior: multipliers of Σ c² (1 = the paper's).
+        sigma_rho: σ_ρ per rendering variable, around the stage's starting values ρ̄.
+    """
+
+    sigma_image: float = 0.05
+    image_pixels: float = 400.0
+    sigma_landmark_px: float = 4.0
+    jaw_landmark_weight: float = 0.3
+    shape_prior: float = 1.0
+    color_prior: float = 1.0
+    expression_prior: float = 1.0
+    sigma_rho: Mapping[str, float] = field(default_factory=lambda: MappingProxyType({
+        "gains": 0.5, "offsets": 0.1, "contrast": 0.5, "ambient": 2.0, "directed": 4.0}))
+
+    def __post_init__(self) -> None:
+        for k in ("sigma_image", "image_pixels", "sigma_landmark_px"):
+            if not getattr(self, k) > 0:
+                raise ValueError(f"EnergyWeights.{k} must be > 0")
+        object.__setattr__(self, "sigma_rho", MappingProxyType(dict(self.sigma_rho)))
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One stage of the schedule.
+
+    Attributes:
+        name: shown in progress and the report.
+        iterations: Adam steps.
+        resolution: longer image side in pixels of this stage's renders.
+        spp: samples per pixel.
+        free: latent variables optimised in this stage (the others stay fixed).
+        n_shape, n_color, n_expression: active components (the rest are held at 0 or
+            their current values); ``None`` = all the renderer carries.
+        segmented: fit the coefficients of each segment on their own (paper: last stage).
+        landmarks: include the landmark term E_F.
+        learning_rates: overrides of :data:`DEFAULT_LEARNING_RATES`.
+        weights: the energy weights.
+    """
+
+    name: str
+    iterations: int
+    resolution: int
+    spp: int = 2
+    free: tuple[str, ...] = ("shape", "color", "expression", "rotation", "translation", "ambient",
+                             "directed", "light", "gains", "offsets", "contrast")
+    n_shape: int | None = None
+    n_color: int | None = None
+    n_expression: int | None = None
+    segmented: bool = False
+    landmarks: bool = True
+    learning_rates: Mapping[str, float] = field(default_factory=dict)
+    weights: EnergyWeights = field(default_factory=EnergyWeights)
+
+    def __post_init__(self) -> None:
+        if self.iterations < 0:
+            raise ValueError(f"stage {self.name!r}: iterations must be >= 0")
+        if self.resolution < 8:
+            raise ValueError(f"stage {self.name!r}: resolution must be >= 8 px")
+        if self.spp < 1:
+            raise ValueError(f"stage {self.name!r}: spp must be >= 1")
+        bad = [k for k in self.free if k not in FREE_KEYS]
+        if bad:
+            raise ValueError(f"stage {self.name!r}: unknown free variables {bad}; known: {', '.join(FREE_KEYS)}")
+        object.__setattr__(self, "free", tuple(self.free))
+        unknown = [k for k in self.learning_rates if k not in FREE_KEYS]
+        if unknown:
+            raise ValueError(f"stage {self.name!r}: learning rates for unknown variables {unknown}")
+        object.__setattr__(self, "learning_rates", MappingProxyType(dict(self.learning_rates)))
+
+    def learning_rate(self, key: str) -> float:
+        return float(self.learning_rates.get(key, DEFAULT_LEARNING_RATES[key]))
+
+
+@dataclass(frozen=True)
+class Schedule:
+    stages: tuple[Stage, ...]
+
+    def __post_init__(self) -> None:
+        if not self.stages:
+            raise ValueError("a schedule needs at least one stage")
+        object.__setattr__(self, "stages", tuple(self.stages))
+
+    @property
+    def total_iterations(self) -> int:
+        return sum(s.iterations for s in self.stages)
+
+    def scaled(self, iteration_factor: float) -> "Schedule":
+        """The same schedule with every stage's iteration count scaled."""
+        return Schedule(tuple(dataclasses.replace(s, iterations=max(1, int(round(s.iterations * iteration_factor))))
+                              for s in self.stages))
+
+    def to_dict(self) -> dict[str, Any]:
+        out = []
+        for s in self.stages:
+            d = dataclasses.asdict(s)
+            d["learning_rates"] = dict(s.learning_rates)
+            d["weights"] = {**dataclasses.asdict(s.weights), "sigma_rho": dict(s.weights.sigma_rho)}
+            d["free"] = list(s.free)
+            out.append(d)
+        return {"stage": out}
+
+
+_RHO = ("ambient", "directed", "light", "gains", "offsets", "contrast")
+
+
+def default_schedule(final_resolution: int = 256) -> Schedule:
+    """The default coarse-to-fine schedule ending at ``final_resolution`` px."""
+    r = final_resolution
+    geo = ("shape", "expression", "rotation", "translation")
+    return Schedule((
+        Stage("coarse", iterations=50, resolution=max(32, r // 4), spp=2, free=geo + ("color",) + _RHO,
+              n_shape=10, n_color=5, n_expression=12),
+        Stage("medium", iterations=50, resolution=max(48, r // 2), spp=2, free=geo + ("color", "focal") + _RHO,
+              n_shape=30, n_color=10),
+        Stage("fine", iterations=40, resolution=r, spp=2, free=geo + ("color",) + _RHO),
+        Stage("segments", iterations=30, resolution=r, spp=2, free=("shape", "color"), segmented=True,
+              learning_rates={"shape": 0.03, "color": 0.03}),
+    ))
+
+
+def quick_schedule(final_resolution: int = 64) -> Schedule:
+    """A short schedule for tests and previews."""
+    r = final_resolution
+    return Schedule((
+        Stage("coarse", iterations=25, resolution=max(24, r // 2), spp=1,
+              free=("shape", "expression", "rotation", "translation", "color") + _RHO, n_shape=6, n_color=4),
+        Stage("fine", iterations=20, resolution=r, spp=1,
+              free=("shape", "expression", "rotation", "translation", "color") + _RHO),
+    ))
+
+
+def _stage_from_dict(d: dict[str, Any], source: str) -> Stage:
+    d = dict(d)
+    try:
+        w = d.pop("weights", {}) or {}
+        weights = EnergyWeights(**w)
+        if "free" in d:
+            d["free"] = tuple(d["free"])
+        return Stage(weights=weights, **d)
+    except TypeError as e:
+        raise InputFileError(source, "stage tables with known keys (name, iterations, resolution, spp, free, "
+                                     "n_shape, n_color, n_expression, segmented, landmarks, learning_rates, weights)",
+                             str(e)) from None
+    except ValueError as e:
+        raise InputFileError(source, "a valid stage", str(e)) from None
+
+
+def load_schedule(path) -> Schedule:
+    """Read a schedule from TOML (``[[stage]]`` tables, see the module docstring)."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputFileError(path, "a schedule TOML file", "no such file")
+    try:
+        data = tomllib.loads(path.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        raise InputFileError(path, "TOML text", f"invalid TOML ({e})") from None
+    stages = data.get("stage")
+    if not isinstance(stages, list) or not stages:
+        raise InputFileError(path, "one or more [[stage]] tables", f"keys {sorted(data)}")
+    return Schedule(tuple(_stage_from_dict(s, str(path)) for s in stages))
