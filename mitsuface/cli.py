@@ -1,0 +1,407 @@
+"""The ``mitsuface`` command line.  Every command calls the library; no logic lives here.
+
+Bad input gives one line ``mitsuface: error: FILE: expected ..., found ...`` and exit
+status 2; nothing already in the output location is overwritten in that case.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["main"]
+
+
+# ----------------------------------------------------------------- helpers
+def _model(path):
+    from .data import load_default_model
+    from .io.formats import load_any_model
+
+    return load_default_model() if path in (None, "default") else load_any_model(path)
+
+
+def _variant(args):
+    from .render.variant import choose_variant
+
+    return choose_variant(getattr(args, "variant", "auto"))
+
+
+def _save_face(model, c, out: Path, name: str, fmt: str) -> Path:
+    from .io.mesh import save_mesh
+    from .params import RenderParameters
+
+    path = out / f"{name}.{fmt}"
+    save_mesh(path, model.vertices(c), model.triangles, colors=model.colors(c),
+              texcoords=model.texcoords if fmt == "obj" else None,
+              face_texcoords=model.face_texcoords if fmt == "obj" else None)
+    RenderParameters(coefficients=c, model_id=model.id).save(out / f"{name}.json")
+    return path
+
+
+def _load_coefficients(model, path):
+    from .io.errors import InputFileError
+    from .params import RenderParameters
+
+    p = RenderParameters.load(path)
+    if p.model_id and p.model_id != model.id:
+        raise InputFileError(path, f"coefficients of model {model.id}", f"coefficients of model {p.model_id}")
+    return p
+
+
+def _sheet(model, coeffs, out: Path, name="sheet.png") -> Path:
+    """A PNG contact sheet (numpy preview renderer: needs no Mitsuba)."""
+    from .io.image import write_png
+    from .model.preview import contact_sheet
+
+    return write_png(out / name, contact_sheet(model, coeffs, size=256))
+
+
+# ----------------------------------------------------------------- commands
+def cmd_info(args) -> int:
+    m = _model(args.model)
+    print(json.dumps(m.describe(), indent=1))
+    return 0
+
+
+def cmd_sample(args) -> int:
+    from .model.synthesis import at_distance, average_face, random_face
+
+    m = _model(args.model)
+    rng = np.random.default_rng(args.seed)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    faces = []
+    for i in range(args.n):
+        c = average_face(m) if args.average else random_face(m, rng, scale=args.scale,
+                                                             expression_scale=args.expression_scale)
+        if args.distance is not None and not args.average:
+            c = at_distance(c, args.distance)
+        faces.append(c)
+        path = _save_face(m, c, out, f"face_{i:03d}", args.format)
+        print(f"{path}  Mahalanobis {m.mahalanobis(c):.2f}  log-prior {m.log_prior(c):.1f}")
+    if args.sheet:
+        print(_sheet(m, faces, out))
+    return 0
+
+
+def cmd_morph(args) -> int:
+    from .model.synthesis import morph
+
+    m = _model(args.model)
+    a = _load_coefficients(m, args.a).coefficients
+    b = _load_coefficients(m, args.b).coefficients
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    faces = []
+    for i, t in enumerate(np.linspace(0.0, 1.0, args.steps)):
+        c = morph(a, b, float(t))
+        faces.append(c)
+        print(_save_face(m, c, out, f"morph_{i:03d}", args.format))
+    if args.sheet:
+        print(_sheet(m, faces, out))
+    return 0
+
+
+def cmd_caricature(args) -> int:
+    from .model.synthesis import caricature
+
+    m = _model(args.model)
+    c = _load_coefficients(m, args.face).coefficients
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    faces = []
+    for f in args.factor:
+        cc = caricature(c, f)
+        faces.append(cc)
+        print(_save_face(m, cc, out, f"caricature_{f:+.2f}", args.format))
+    if args.sheet:
+        print(_sheet(m, faces, out))
+    return 0
+
+
+def cmd_edit(args) -> int:
+    from .model.synthesis import apply_attribute
+
+    m = _model(args.model)
+    p = _load_coefficients(m, args.face)
+    c = p.coefficients
+    for spec in args.attribute:
+        name, _, s = spec.partition("=")
+        try:
+            strength = float(s) if s else 1.0
+        except ValueError:
+            raise SystemExit(f"mitsuface: error: --attribute {spec!r}: expected NAME=STRENGTH") from None
+        c = apply_attribute(m, c, name, strength, keep_others=not args.no_keep_others)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    print(_save_face(m, c, out, args.name, args.format))
+    p.replace(coefficients=c, model_id=m.id).save(out / f"{args.name}.json")
+    return 0
+
+
+def cmd_build_model(args) -> int:
+    from .io.model_file import save_model
+    from .model.build import build_model
+
+    def progress(stage, frac):
+        print(f"\r{stage:>8s} {'#' * int(frac * 30):<30s} {frac * 100:5.1f}%", end="", file=sys.stderr)
+
+    m = build_model(args.folder, n_components=args.components, variance_fraction=args.variance,
+                    progress=progress, metadata={"name": args.name, "units": args.units,
+                                                 "provenance": f"built from {args.folder}"})
+    print(file=sys.stderr)
+    print(save_model(m, args.out))
+    print(json.dumps(m.describe(), indent=1))
+    return 0
+
+
+def cmd_convert_model(args) -> int:
+    from .io.model_file import save_model
+
+    m = _model(args.input)
+    print(save_model(m, args.output, basis_dtype=np.float16 if args.float16 else np.float32))
+    return 0
+
+
+def cmd_render(args) -> int:
+    _variant(args)
+    from .render.scene_file import render_in_scene
+
+    m = _model(args.model)
+    src = Path(args.params)
+    face = _load_coefficients(m, src) if src.suffix.lower() == ".json" else src
+    images = render_in_scene(m, face, args.scene, spp=args.spp, width=args.width, height=args.height,
+                             turntable=args.turntable)
+    from .io.image import write_exr, write_png
+
+    out = Path(args.out)
+    if len(images) == 1:
+        path = write_exr(out, images[0]) if out.suffix.lower() == ".exr" else write_png(out, images[0])
+        print(path)
+        if out.suffix.lower() == ".exr":
+            print(write_png(out.with_suffix(".png"), images[0]))
+    else:
+        out.mkdir(parents=True, exist_ok=True)
+        for i, img in enumerate(images):
+            write_exr(out / f"view_{i:03d}.exr", img)
+        cols = min(len(images), 6)
+        rows = (len(images) + cols - 1) // cols
+        h, w = images[0].shape[:2]
+        sheet = np.zeros((rows * h, cols * w, 3), np.float32)
+        for i, img in enumerate(images):
+            sheet[(i // cols) * h:(i // cols + 1) * h, (i % cols) * w:(i % cols + 1) * w] = img
+        print(write_png(out / "turntable.png", sheet))
+    return 0
+
+
+def _progress_printer():
+    state = {"stage": None, "t": time.perf_counter()}
+
+    def cb(ev):
+        if ev.stage != state["stage"]:
+            if state["stage"] is not None:
+                print(file=sys.stderr)
+            state["stage"] = ev.stage
+        n = ev.iteration + 1
+        bar = "#" * int(30 * n / max(ev.iterations, 1))
+        print(f"\r{ev.stage:>9s} [{bar:<30s}] {n:4d}/{ev.iterations}  E={ev.energy:10.2f}  {ev.elapsed_s:6.1f}s",
+              end="", file=sys.stderr)
+        if n == ev.iterations:
+            print(file=sys.stderr)
+            state["stage"] = None
+
+    return cb
+
+
+def _run_fit(args, images, landmarks, out) -> int:
+    _variant(args)
+    from .fit.outputs import write_fit_outputs
+    from .fit.pipeline import fit_photos, load_photo
+    from .fit.schedule import default_schedule, load_schedule
+
+    m = _model(args.model)
+    if landmarks and len(landmarks) not in (1, len(images)):
+        raise SystemExit(f"mitsuface: error: {len(images)} images but {len(landmarks)} --landmarks")
+    lms = landmarks or ["auto"]
+    if len(lms) == 1:
+        lms = lms * len(images)
+    photos = [load_photo(img, None if lm == "auto" else lm, allow_grey=args.allow_grey)
+              for img, lm in zip(images, lms)]
+    schedule = load_schedule(args.schedule) if args.schedule else default_schedule(args.resolution)
+    if args.iterations_scale != 1.0:
+        schedule = schedule.scaled(args.iterations_scale)
+    t0 = time.perf_counter()
+    pf = fit_photos(m, photos, renderer=args.renderer, schedule=schedule, seed=args.seed,
+                    callback=None if args.quiet else _progress_printer())
+    files = write_fit_outputs(m, pf, out, renderer=args.renderer, spp=args.spp)
+    summary = _fit_summary(m, pf, time.perf_counter() - t0)
+    (Path(out) / "summary.json").write_text(json.dumps(summary, indent=1))
+    for name in sorted(files):
+        print(files[name])
+    print(json.dumps(summary, indent=1))
+    return 0
+
+
+def _fit_summary(model, pf, seconds: float) -> dict:
+    from .fit.outputs import _landmarks_px
+
+    per_image = []
+    for ph, p, lf in zip(pf.photos, pf.result.params, pf.landmark_fits):
+        lm = _landmarks_px(model, p)
+        per_image.append({
+            "image": ph.source, "grey": ph.grey,
+            "landmark_error_px_mean": float(np.linalg.norm(lm - ph.landmarks, axis=1).mean()),
+            "landmark_only_fit_rms_px": float(lf.rms_px),
+        })
+    last = pf.result.history[-1] if pf.result.history else None
+    return {"seconds": round(seconds, 2), "renderer": pf.result.renderer,
+            "stage_seconds": {k: round(v, 2) for k, v in pf.result.stage_times_s.items()},
+            "final_energy": None if last is None else last.energy,
+            "final_terms": None if last is None else last.terms, "images": per_image}
+
+
+def cmd_fit(args) -> int:
+    return _run_fit(args, args.images, args.landmarks, args.out)
+
+
+def cmd_demo(args) -> int:
+    from .data import data_path
+
+    args.allow_grey = False
+    return _run_fit(args, [data_path("astronaut.png")], [str(data_path("astronaut.pts"))], args.out)
+
+
+# ----------------------------------------------------------------- parser
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="mitsuface", description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    def model_arg(p):
+        p.add_argument("--model", default=None, help="model file (.npz, BFM .mat/.h5, eos .bin); default: shipped")
+
+    def fmt_arg(p):
+        p.add_argument("--format", choices=("ply", "obj", "glb"), default="ply", help="mesh format")
+        p.add_argument("--sheet", action="store_true", help="also write a PNG contact sheet")
+
+    p = sub.add_parser("info", help="what a model file holds")
+    p.add_argument("model", nargs="?", default=None)
+    p.set_defaults(func=cmd_info)
+
+    p = sub.add_parser("sample", help="random faces from the model's prior")
+    model_arg(p)
+    fmt_arg(p)
+    p.add_argument("-n", type=int, default=8)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--scale", type=float, default=1.0, help="std of the coefficients (1 = the prior)")
+    p.add_argument("--distance", type=float, default=None, help="put each face at this Mahalanobis distance")
+    p.add_argument("--expression-scale", type=float, default=0.0)
+    p.add_argument("--average", action="store_true", help="write the average face")
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_sample)
+
+    p = sub.add_parser("morph", help="morph between two faces (coefficient JSON files)")
+    model_arg(p)
+    fmt_arg(p)
+    p.add_argument("a")
+    p.add_argument("b")
+    p.add_argument("--steps", type=int, default=5)
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_morph)
+
+    p = sub.add_parser("caricature", help="caricatures (factor > 1) and anti-faces (factor -1)")
+    model_arg(p)
+    fmt_arg(p)
+    p.add_argument("face")
+    p.add_argument("--factor", type=float, nargs="+", default=[-1.0, 0.5, 1.5, 2.0])
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_caricature)
+
+    p = sub.add_parser("edit", help="apply attributes: --attribute fullness=2 --attribute smile=1")
+    model_arg(p)
+    p.add_argument("face")
+    p.add_argument("--attribute", action="append", required=True)
+    p.add_argument("--no-keep-others", action="store_true")
+    p.add_argument("--format", choices=("ply", "obj", "glb"), default="ply")
+    p.add_argument("--name", default="edited")
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_edit)
+
+    p = sub.add_parser("build-model", help="PCA model from a folder of meshes or cylindrical scans")
+    p.add_argument("folder")
+    p.add_argument("--out", required=True)
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--components", type=int, default=None)
+    g.add_argument("--variance", type=float, default=None, help="variance fraction to keep, e.g. 0.98")
+    p.add_argument("--name", default="custom")
+    p.add_argument("--units", default="mm")
+    p.set_defaults(func=cmd_build_model)
+
+    p = sub.add_parser("convert-model", help="convert BFM/eos/mitsuface models to the mitsuface format")
+    p.add_argument("input")
+    p.add_argument("output")
+    p.add_argument("--float16", action="store_true")
+    p.set_defaults(func=cmd_convert_model)
+
+    p = sub.add_parser("render", help="render a face into a Mitsuba scene file")
+    model_arg(p)
+    p.add_argument("params", help="render-parameter/coefficient JSON, or a mesh (.ply)")
+    p.add_argument("--scene", required=True)
+    p.add_argument("--out", required=True, help=".exr/.png, or a folder with --turntable")
+    p.add_argument("--spp", type=int, default=64)
+    p.add_argument("--width", type=int, default=None)
+    p.add_argument("--height", type=int, default=None)
+    p.add_argument("--turntable", type=int, default=0, help="render N views around the face")
+    p.add_argument("--variant", default="auto")
+    p.set_defaults(func=cmd_render)
+
+    def fit_args(p):
+        model_arg(p)
+        p.add_argument("--renderer", choices=("pbr", "phong"), default="pbr")
+        p.add_argument("--schedule", default=None, help="schedule TOML file")
+        p.add_argument("--resolution", type=int, default=256, help="final fitting resolution (px)")
+        p.add_argument("--iterations-scale", type=float, default=1.0)
+        p.add_argument("--seed", type=int, default=0)
+        p.add_argument("--spp", type=int, default=32, help="samples per pixel of the output renders")
+        p.add_argument("--variant", default="auto")
+        p.add_argument("--quiet", action="store_true")
+        p.add_argument("--out", required=True)
+
+    p = sub.add_parser("fit", help="fit the model to one or more photos of one person")
+    p.add_argument("images", nargs="+")
+    p.add_argument("--landmarks", nargs="+", default=None, help=".pts per image, or 'auto' (dlib extra)")
+    p.add_argument("--allow-grey", action="store_true", help="accept grey photos (colour contrast starts at 0)")
+    fit_args(p)
+    p.set_defaults(func=cmd_fit)
+
+    p = sub.add_parser("demo", help="fit the default model to the bundled portrait")
+    fit_args(p)
+    p.set_defaults(func=cmd_demo)
+    return ap
+
+
+def main(argv=None) -> int:
+    from .io.errors import InputFileError
+    from .fit.optimize import FitDivergedError
+    from .render.variant import RenderBackendError
+
+    args = _parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (InputFileError, RenderBackendError) as e:
+        print(f"mitsuface: error: {e}", file=sys.stderr)
+        return 2
+    except FitDivergedError as e:
+        print(f"mitsuface: error: the fit diverged: {e}", file=sys.stderr)
+        return 3
+    except (KeyError, ValueError) as e:
+        msg = e.args[0] if isinstance(e, KeyError) and e.args else e
+        print(f"mitsuface: error: {msg}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

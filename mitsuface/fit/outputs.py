@@ -1,0 +1,169 @@
+"""Writing a fit's results: parameters, meshes, renders, residuals, novel views, report.
+
+Everything is written into a fresh temporary folder beside ``out`` first and moved into
+place only when all files are complete, so a failure never leaves a half-written or
+mixed set of outputs over a good earlier one.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from ..model.morphable import MorphableModel
+from ..params import Pose, RenderParameters, project_points
+from .optimize import stage_camera
+from .pipeline import PhotoFit
+
+__all__ = ["write_fit_outputs", "novel_view", "report_image", "OUTPUT_RESOLUTION"]
+
+OUTPUT_RESOLUTION = 512
+"""Longer side of the output renders (px)."""
+
+
+def novel_view(p: RenderParameters, azimuth_rad: float) -> RenderParameters:
+    """The fitted face seen from another azimuth, frontal elevation, centred."""
+    dist = abs(p.pose.translation_mm[2])
+    return p.replace(pose=Pose(azimuth_rad, 0.0, 0.0, (0.0, 0.0, -dist)))
+
+
+def _tile(img: np.ndarray, size: int) -> np.ndarray:
+    from .optimize import resize_image
+
+    h, w = img.shape[:2]
+    s = size / max(h, w)
+    small = resize_image(img, max(1, int(round(w * s))), max(1, int(round(h * s))))
+    out = np.zeros((size, size, 3), np.float32)
+    y0, x0 = (size - small.shape[0]) // 2, (size - small.shape[1]) // 2
+    out[y0:y0 + small.shape[0], x0:x0 + small.shape[1]] = small
+    return out
+
+
+def _curves(history, width: int, height: int) -> np.ndarray:
+    """Energy per iteration (log scale), one colour per stage, as a linear image."""
+    from PIL import Image, ImageDraw
+
+    im = Image.new("RGB", (width, height), (255, 255, 255))
+    d = ImageDraw.Draw(im)
+    if history:
+        e = np.log10(np.maximum([h.energy for h in history], 1e-9))
+        lo, hi = float(e.min()), float(e.max()) + 1e-9
+        colours = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189)]
+        n = len(e)
+        pts = [(10 + (width - 20) * i / max(n - 1, 1), height - 20 - (height - 40) * (v - lo) / (hi - lo))
+               for i, v in enumerate(e)]
+        for i in range(1, n):
+            d.line([pts[i - 1], pts[i]], fill=colours[history[i].stage_index % len(colours)], width=2)
+        seen = set()
+        for i, h in enumerate(history):
+            if h.stage not in seen:
+                seen.add(h.stage)
+                d.text((pts[i][0] + 2, 4 + 12 * (len(seen) - 1)), h.stage,
+                       fill=colours[h.stage_index % len(colours)])
+        d.text((10, height - 16), f"log10 E: {lo:.2f} .. {hi:.2f}", fill=(0, 0, 0))
+    from ..io.image import srgb_decode
+
+    return srgb_decode(np.asarray(im, np.float32) / 255.0).astype(np.float32)
+
+
+def report_image(photo: np.ndarray, fit_rgb: np.ndarray, alpha: np.ndarray, views: list[np.ndarray],
+                 history, tile: int = 256) -> np.ndarray:
+    """input | fit | overlay | residual on top, novel views and energy curves below."""
+    overlay = alpha[..., None] * fit_rgb + (1 - alpha[..., None]) * photo
+    resid = np.abs(fit_rgb - photo).mean(axis=-1) * alpha
+    resid_rgb = np.stack([np.clip(resid * 4, 0, 1)] * 3, -1) * np.array([1.0, 0.35, 0.1], np.float32)
+    top = np.concatenate([_tile(photo, tile), _tile(fit_rgb * alpha[..., None], tile), _tile(overlay, tile),
+                          _tile(resid_rgb, tile)], axis=1)
+    bottom_tiles = [_tile(v, tile) for v in views[:3]]
+    while len(bottom_tiles) < 3:
+        bottom_tiles.append(np.zeros((tile, tile, 3), np.float32))
+    bottom = np.concatenate(bottom_tiles + [_curves(history, tile, tile)], axis=1)
+    return np.concatenate([top, bottom], axis=0)
+
+
+def write_fit_outputs(model: MorphableModel, pf: PhotoFit, out, *, renderer: str = "pbr",
+                      final_integrator: str = "path", spp: int = 32) -> dict[str, Path]:
+    """Render and write all outputs of a fit into folder ``out`` (see the module docstring).
+
+    Returns:
+        name -> final path of every file written.
+    """
+    from ..io.image import write_exr, write_png
+    from ..io.landmarks import write_pts
+    from ..io.mesh import save_mesh
+    from ..render.face_renderer import FaceRenderer, RenderSettings
+
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
+    written: dict[str, str] = {}
+    try:
+        integ = final_integrator if renderer == "pbr" else "direct"
+        for i, (photo, p) in enumerate(zip(pf.photos, pf.result.params)):
+            sfx = "" if i == 0 else f"_{i}"
+            h, w = photo.image.shape[:2]
+            cam = stage_camera(p.camera, min(OUTPUT_RESOLUTION, max(w, h)))
+            pr = p.replace(camera=cam)
+            r = FaceRenderer(model, cam, RenderSettings(renderer=renderer, integrator=integ, spp=spp,
+                                                        pixel_filter="gaussian", segmented=p.coefficients.segmented))
+            rgb, alpha = r.render_numpy(pr, spp=spp)
+            aov = r.aovs_numpy(pr)
+            from .optimize import resize_image
+
+            photo_small = resize_image(photo.image, cam.width_px, cam.height_px)
+            composite = alpha[..., None] * rgb + (1 - alpha[..., None]) * photo_small
+            resid = np.abs(rgb - photo_small) * alpha[..., None]
+            views = []
+            for az in (-math.pi / 4, 0.0, math.pi / 4):
+                vcam = dataclasses.replace(cam, width_px=256, height_px=256, focal_px=cam.focal_px * 256 / max(cam.width_px, cam.height_px), principal_point_px=None)
+                vr = FaceRenderer(model, vcam, RenderSettings(renderer=renderer, integrator=integ, spp=spp,
+                                                              pixel_filter="gaussian",
+                                                              segmented=p.coefficients.segmented))
+                vp = novel_view(p, az).replace(camera=vcam)
+                views.append(vr.render_numpy(vp, spp=spp)[0])
+            files = {
+                f"params{sfx}.json": lambda path, p=p: p.save(path),
+                f"landmarks{sfx}.pts": lambda path, p=p: write_pts(path, _landmarks_px(model, p)),
+                f"fit{sfx}.png": lambda path: write_png(path, composite),
+                f"fit{sfx}.exr": lambda path: write_exr(path, rgb, {"albedo": aov["albedo"], "normals": aov["normals"],
+                                                                    "depth": aov["depth"], "mask": alpha}),
+                f"render{sfx}.png": lambda path: write_png(path, rgb * alpha[..., None]),
+                f"residual{sfx}.png": lambda path: write_png(path, np.clip(resid * 4, 0, 1)),
+                f"novel_views{sfx}.png": lambda path: write_png(path, np.concatenate(views, axis=1)),
+                f"report{sfx}.png": lambda path: write_png(path, report_image(photo_small, rgb, alpha, views,
+                                                                             pf.result.history)),
+            }
+            for name, writer in files.items():
+                writer(tmp / name)
+                written[name] = name
+        p0 = pf.result.params[0]
+        V = model.vertices(p0.coefficients)
+        C = model.colors(p0.coefficients)
+        save_mesh(tmp / "face.ply", V, model.triangles, colors=C)
+        save_mesh(tmp / "face.obj", V, model.triangles, colors=C, texcoords=model.texcoords,
+                  face_texcoords=model.face_texcoords)
+        written["face.ply"] = "face.ply"
+        written["face.obj"] = "face.obj"
+        for extra in tmp.iterdir():
+            written.setdefault(extra.name, extra.name)
+        out.mkdir(parents=True, exist_ok=True)
+        final = {}
+        for name in written:
+            src = tmp / name
+            if src.exists():
+                os.replace(src, out / name)
+                final[name] = out / name
+        return final
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _landmarks_px(model: MorphableModel, p: RenderParameters) -> np.ndarray:
+    """The fitted model's 68 landmarks projected into the input image (internal coords)."""
+    V = model.vertices(p.coefficients)[model.ibug68]
+    return project_points(p.pose.transform(V), p.camera)

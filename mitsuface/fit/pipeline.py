@@ -1,0 +1,148 @@
+"""From photographs to a fitted face: inputs, initialisation, the photometric fit.
+
+1. Each photo is read as linear RGB (grey photos only with ``allow_grey``: the colour
+   contrast then starts at 0, the paper's way of fitting black-and-white images).
+2. Its 68 iBUG landmarks come from a ``.pts`` file or a detector (:mod:`.detect`).
+3. Pose and scale in closed form, then a landmark-only fit of shape and expression
+   (:mod:`.landmark_fit`), before any rendering.
+4. The illumination starts as a light at the camera, scaled so that the mean brightness
+   of the face matches the photo.
+5. Analysis by synthesis over the schedule (:func:`.optimize.fit`).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+
+from ..model.morphable import FaceCoefficients, MorphableModel
+from ..params import ColorTransform, Illumination, RenderParameters
+from .landmark_fit import LandmarkFit, default_camera_for_image, fit_landmarks
+from .optimize import FitEvent, FitResult, FitTarget, fit, resize_image, stage_camera
+from .schedule import Schedule, default_schedule
+
+__all__ = ["Photo", "load_photo", "face_region_mask", "initial_parameters", "PhotoFit", "fit_photos"]
+
+
+@dataclass(frozen=True, eq=False)
+class Photo:
+    """One input photograph: linear RGB, its landmarks, whether it was grey."""
+
+    image: np.ndarray
+    landmarks: np.ndarray
+    name: str
+    grey: bool = False
+    source: str = ""
+
+
+def load_photo(path, landmarks: str | Path | None = None, *, allow_grey: bool = False,
+               detector_name: str = "auto") -> Photo:
+    """Read a photo and its landmarks (``landmarks``: a .pts path, or None/"auto" to detect).
+
+    Raises:
+        InputFileError: bad image or landmark file, or no face found.
+    """
+    from ..io.errors import InputFileError
+    from ..io.image import read_image
+    from ..io.landmarks import read_pts
+
+    path = Path(path)
+    img = read_image(path, allow_grey=allow_grey)
+    grey = bool(np.allclose(img[..., 0], img[..., 1]) and np.allclose(img[..., 1], img[..., 2]))
+    if landmarks is None or str(landmarks) == "auto":
+        from .detect import detect_landmarks, get_detector
+
+        lm = detect_landmarks(img, get_detector(detector_name), source=path)
+    else:
+        lm = read_pts(landmarks, expected=68)
+        h, w = img.shape[:2]
+        inside = (lm[:, 0] > -w) & (lm[:, 0] < 2 * w) & (lm[:, 1] > -h) & (lm[:, 1] < 2 * h)
+        if not np.all(inside):
+            raise InputFileError(landmarks, f"landmarks inside the {w}x{h} image {path.name}",
+                                 f"{int((~inside).sum())} points far outside it")
+    return Photo(img, np.asarray(lm, np.float64), path.stem, grey, str(path))
+
+
+def face_region_mask(landmarks: np.ndarray, width: int, height: int, *, forehead: float = 0.25) -> np.ndarray:
+    """(H, W) float32 mask of the face: the jaw line closed over the brows raised by
+    ``forehead`` x the face height (keeps background and most hair out of E_I)."""
+    from PIL import Image, ImageDraw
+
+    lm = np.asarray(landmarks, np.float64)
+    jaw = lm[0:17]
+    brows = lm[17:27][::-1].copy()
+    face_h = np.linalg.norm(lm[8] - 0.5 * (lm[19] + lm[24]))
+    up = lm[27] - lm[8]
+    up /= max(np.linalg.norm(up), 1e-6)
+    brows += up * forehead * face_h
+    poly = [tuple(p) for p in np.vstack([jaw, brows])]
+    im = Image.new("L", (width, height), 0)
+    ImageDraw.Draw(im).polygon(poly, fill=255)
+    return np.asarray(im, np.float32) / 255.0
+
+
+def initial_parameters(model: MorphableModel, photo: Photo, *, n_shape: int = 30,
+                       renderer: str = "pbr") -> tuple[RenderParameters, LandmarkFit]:
+    """Landmark-only fit, then the illumination scaled to the photo's face brightness."""
+    h, w = photo.image.shape[:2]
+    camera = default_camera_for_image(w, h)
+    lf = fit_landmarks(model, photo.landmarks, camera, n_shape=n_shape)
+    coeffs = FaceCoefficients(lf.coefficients.shape, np.zeros(model.color.n_components, np.float32),
+                              lf.coefficients.expression)
+    ct = ColorTransform(contrast=0.0 if photo.grey else 1.0)
+    p = RenderParameters(coeffs, lf.pose, lf.camera, Illumination((0.6, 0.6, 0.6), (1.5, 1.5, 1.5), 0.0, 0.2),
+                         color_transform=ct, model_id=model.id)
+    return _match_brightness(model, p, photo, renderer), lf
+
+
+def _match_brightness(model, p: RenderParameters, photo: Photo, renderer: str) -> RenderParameters:
+    from ..render.face_renderer import FaceRenderer, RenderSettings
+
+    cam = stage_camera(p.camera, 64)
+    r = FaceRenderer(model, cam, RenderSettings(renderer=renderer, spp=4))
+    rgb, alpha = r.render_numpy(p.replace(camera=p.camera))
+    target = resize_image(photo.image, cam.width_px, cam.height_px)
+    region = face_region_mask(photo.landmarks * cam.width_px / p.camera.width_px, cam.width_px, cam.height_px)
+    m = (alpha > 0.99) & (region > 0.5)
+    if m.sum() < 10:
+        return p
+    ratio = target[m].mean(axis=0) / np.maximum(rgb[m].mean(axis=0), 1e-4)
+    lum = float(np.clip(ratio.mean(), 0.05, 20.0))
+    il = p.illumination
+    gains = tuple(np.clip(ratio / lum, 0.3, 3.0)) if not photo.grey else (1.0, 1.0, 1.0)
+    return p.replace(illumination=Illumination(tuple(np.array(il.ambient_rgb) * lum),
+                                               tuple(np.array(il.directed_rgb) * lum),
+                                               il.light_azimuth_rad, il.light_elevation_rad),
+                     color_transform=ColorTransform(gains, (0, 0, 0), p.color_transform.contrast))
+
+
+@dataclass(frozen=True)
+class PhotoFit:
+    """A fit to photographs with what it started from."""
+
+    result: FitResult
+    photos: tuple[Photo, ...]
+    landmark_fits: tuple[LandmarkFit, ...]
+    initial: tuple[RenderParameters, ...]
+
+
+def fit_photos(model: MorphableModel, photos: Sequence[Photo], *, renderer: str = "pbr",
+               schedule: Schedule | None = None, seed: int = 0,
+               callback: Callable[[FitEvent], None] | None = None) -> PhotoFit:
+    """Fit the model to one or more photos of the same person (shared identity)."""
+    schedule = schedule or default_schedule(256)
+    inits, lfs = [], []
+    for ph in photos:
+        p, lf = initial_parameters(model, ph, renderer=renderer)
+        inits.append(p)
+        lfs.append(lf)
+    if len(inits) > 1:  # one identity: start from the mean of the per-image landmark fits
+        shape = np.mean([p.coefficients.shape for p in inits], axis=0)
+        inits = [p.replace(coefficients=p.coefficients.replace(shape=shape)) for p in inits]
+    targets = [FitTarget(ph.image, ph.landmarks, p.camera,
+                         face_region_mask(ph.landmarks, ph.image.shape[1], ph.image.shape[0]), ph.name)
+               for ph, p in zip(photos, inits)]
+    res = fit(model, targets, inits, schedule, renderer=renderer, seed=seed, callback=callback)
+    return PhotoFit(res, tuple(photos), tuple(lfs), tuple(inits))
