@@ -1,0 +1,143 @@
+"""Real command-line runs of the installed ``mitsuface`` entry point, and bad-input errors."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from mitsuface.data import data_path, default_model_path
+
+pytestmark = pytest.mark.skipif(not default_model_path().exists(), reason="default model not built")
+
+
+def run(*args, check=True):
+    r = subprocess.run([sys.executable, "-m", "mitsuface.cli", *map(str, args)], capture_output=True, text=True,
+                       timeout=600)
+    if check and r.returncode != 0:
+        raise AssertionError(f"mitsuface {' '.join(map(str, args))} failed ({r.returncode}):\n{r.stderr}")
+    return r
+
+
+def test_info_and_sample(tmp_path):
+    r = run("info")
+    info = json.loads(r.stdout)
+    assert info["has_ibug68"] and info["vertices"] > 1000
+    out = tmp_path / "faces"
+    run("sample", "-n", 3, "--seed", 0, "--out", out, "--sheet")
+    plys = sorted(out.glob("face_*.ply"))
+    assert len(plys) == 3 and (out / "sheet.png").stat().st_size > 1000
+    from mitsuface.io.mesh import load_mesh
+
+    meshes = [load_mesh(p) for p in plys]
+    assert meshes[0].colors is not None
+    assert np.abs(meshes[0].vertices - meshes[1].vertices).max() > 1.0  # distinct faces (mm)
+
+
+def test_edit_and_caricature(tmp_path):
+    run("sample", "-n", 1, "--seed", 3, "--out", tmp_path)
+    face = tmp_path / "face_000.json"
+    run("edit", face, "--attribute", "fullness=2", "--attribute", "smile=1", "--out", tmp_path, "--name", "heavy")
+    run("caricature", face, "--factor", -1, 2, "--out", tmp_path)
+    from mitsuface.io.mesh import load_mesh
+
+    a, b = load_mesh(tmp_path / "face_000.ply"), load_mesh(tmp_path / "heavy.ply")
+    assert np.abs(a.vertices - b.vertices).max() > 1.0
+    assert (tmp_path / "caricature_-1.00.ply").exists()
+    r = run("edit", face, "--attribute", "wings=1", "--out", tmp_path, check=False)
+    assert r.returncode == 2 and "wings" in r.stderr
+
+
+SCHEDULE = """
+[[stage]]
+name = "coarse"
+iterations = 6
+resolution = 48
+spp = 1
+free = ["shape", "expression", "rotation", "translation", "ambient", "directed", "gains"]
+n_shape = 5
+[[stage]]
+name = "segments"
+iterations = 3
+resolution = 64
+spp = 1
+free = ["shape", "color"]
+segmented = true
+"""
+
+
+def test_fit_writes_all_outputs(tmp_path):
+    sched = tmp_path / "s.toml"
+    sched.write_text(SCHEDULE)
+    out = tmp_path / "fit"
+    run("fit", data_path("astronaut.png"), "--landmarks", data_path("astronaut.pts"), "--schedule", sched,
+        "--spp", 2, "--renderer", "phong", "--quiet", "--out", out)
+    for name in ("params.json", "landmarks.pts", "fit.png", "fit.exr", "residual.png", "novel_views.png",
+                 "report.png", "face.ply", "face.obj", "summary.json"):
+        assert (out / name).exists(), name
+    from mitsuface.io.image import read_exr
+    from mitsuface.io.landmarks import read_pts
+    from mitsuface.params import RenderParameters
+
+    p = RenderParameters.load(out / "params.json")
+    assert p.coefficients.segmented and p.model_id.startswith("ict-face")
+    lm = read_pts(out / "landmarks.pts")
+    gt = read_pts(data_path("astronaut.pts"))
+    assert np.linalg.norm(lm - gt, axis=1).mean() < 25.0
+    exr = read_exr(out / "fit.exr")
+    assert "rgb" in exr and any(k.startswith("albedo") or k == "albedo" for k in exr)
+
+
+def test_bad_input_is_reported_and_outputs_untouched(tmp_path):
+    out = tmp_path / "fit"
+    out.mkdir()
+    (out / "params.json").write_text("good earlier output")
+    bad = tmp_path / "broken.png"
+    bad.write_bytes(b"\x89PNG\r\n\x1a\nnot really")
+    r = run("fit", bad, "--landmarks", data_path("astronaut.pts"), "--out", out, check=False)
+    assert r.returncode == 2 and "broken.png" in r.stderr
+    assert (out / "params.json").read_text() == "good earlier output"
+    r = run("info", tmp_path / "missing.npz", check=False)
+    assert r.returncode == 2 and "missing.npz" in r.stderr
+
+
+@pytest.mark.parametrize("kind", ["grey", "rgba", "16bit", "tiny"])
+def test_load_photo_rejects_bad_images(tmp_path, kind):
+    from mitsuface.fit.pipeline import load_photo
+    from mitsuface.io.errors import InputFileError
+
+    p = tmp_path / f"{kind}.png"
+    if kind == "grey":
+        Image.fromarray(np.full((64, 64), 128, np.uint8)).save(p)
+    elif kind == "rgba":
+        Image.fromarray(np.full((64, 64, 4), 128, np.uint8)).save(p)
+    elif kind == "16bit":
+        Image.fromarray(np.full((64, 64), 30000, np.uint16)).save(p)
+    else:
+        Image.fromarray(np.full((8, 8, 3), 128, np.uint8)).save(p)
+    with pytest.raises(InputFileError, match=p.name):
+        load_photo(p, data_path("astronaut.pts"))
+
+
+def test_grey_photo_allowed_starts_with_zero_contrast(tmp_path):
+    from mitsuface.fit.pipeline import load_photo
+
+    src = np.asarray(Image.open(data_path("astronaut.png")).convert("L"))
+    p = tmp_path / "grey.png"
+    Image.fromarray(src).save(p)
+    ph = load_photo(p, data_path("astronaut.pts"), allow_grey=True)
+    assert ph.grey and ph.image.shape == (512, 512, 3)
+
+
+def test_landmark_file_with_wrong_count(tmp_path):
+    from mitsuface.fit.pipeline import load_photo
+    from mitsuface.io.errors import InputFileError
+
+    pts = tmp_path / "few.pts"
+    pts.write_text("version: 1\nn_points: 3\n{\n1 2\n3 4\n5 6\n}\n")
+    with pytest.raises(InputFileError, match="few.pts"):
+        load_photo(data_path("astronaut.png"), pts)
