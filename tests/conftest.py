@@ -1,9 +1,10 @@
 """Shared fixtures: a tiny seeded morphable model and the location of ../shared data."""
+from __future__ import annotations
+
 import os as _os
 
 for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     _os.environ.setdefault(_v, "1")  # small eigenproblems are slower threaded (measured: 1 s vs 0.01 s)
-from __future__ import annotations
 
 import os
 from pathlib import Path
