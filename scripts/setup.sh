@@ -4,7 +4,7 @@
 #   bash scripts/setup.sh test   install the test extras and run the whole test suite
 set -euo pipefail
 cd "$(dirname "$0")/.."
-if ! ls /usr/lib/*-linux-gnu/libLLVM-1[6-9].so* /usr/lib/*-linux-gnu/libLLVM-2*.so* >/dev/null 2>&1; then
+if ! ls /usr/lib/*-linux-gnu/libLLVM-1[7-9].so* /usr/lib/*-linux-gnu/libLLVM-2*.so* >/dev/null 2>&1; then
   if command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then
     apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libllvm19
   else
