@@ -26,6 +26,7 @@ from typing import Iterator
 
 import numpy as np
 
+from .atomic import atomic_output
 from .errors import InputFileError
 
 __all__ = ["read_image", "write_png", "write_exr", "read_exr", "srgb_decode", "srgb_encode",
@@ -66,26 +67,6 @@ def _to_srgb8(linear) -> np.ndarray:
     """Linear values -> sRGB 8-bit (clipped to [0, 1] first, rounded)."""
     x = np.clip(np.asarray(linear, np.float64), 0.0, 1.0)
     return np.clip(np.rint(srgb_encode(x).astype(np.float64) * 255.0), 0, 255).astype(np.uint8)
-
-
-@contextlib.contextmanager
-def atomic_output(path, suffix: str = "") -> Iterator[Path]:
-    """Yield a temporary path beside ``path``; on success move it over ``path``.
-
-    If the body raises, the temporary file is removed and ``path`` is left untouched.
-    ``suffix`` keeps the extension for libraries that choose the format from it.
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", suffix=".tmp" + suffix, dir=path.parent)
-    os.close(fd)
-    tmp_path = Path(tmp)
-    try:
-        yield tmp_path
-        os.replace(tmp_path, path)
-    finally:
-        if tmp_path.exists():
-            tmp_path.unlink()
 
 
 def _check_size(path: Path, h: int, w: int) -> None:

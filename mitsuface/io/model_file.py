@@ -25,8 +25,6 @@ converted to float32 (and re-orthonormalised) on load.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 import zipfile
 from pathlib import Path
 
@@ -37,6 +35,7 @@ from ..model.expressions import Blendshapes
 from ..model.morphable import MorphableModel
 from ..model.pca import PcaModel
 from ..model.segments import Segmentation
+from .atomic import atomic_output
 from .errors import InputFileError
 
 __all__ = ["save_model", "load_model", "FORMAT", "FORMAT_VERSION"]
@@ -96,15 +95,8 @@ def save_model(model: MorphableModel, path, *, basis_dtype=np.float32, compress:
         arrays[f"attr/{a.name}/expression"] = a.expression
         arrays[f"attr/{a.name}/description"] = np.array(a.description)
         arrays[f"attr/{a.name}/unit"] = np.array(a.unit)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp.npz", dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_output(path, ".npz") as tmp:
         (np.savez_compressed if compress else np.savez)(tmp, **arrays)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     return path
 
 
