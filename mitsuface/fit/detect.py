@@ -1,0 +1,331 @@
+"""68-point iBUG landmark detection in photographs, behind one small interface.
+
+A detector takes an sRGB 8-bit image (H, W, 3) and returns every face it finds as a
+:class:`Detection`: 68 points in the iBUG order, in internal image coordinates
+(continuous pixels from the top-left *corner*, see :mod:`mitsuface.io.landmarks`).
+
+The one implementation is dlib's HOG face detector with its 68-point shape predictor
+(``shape_predictor_68_face_landmarks.dat`` from the ``face-recognition-models`` package),
+an optional extra: ``pip install 'mitsuface[detect]'``.  The predictor was trained on the
+iBUG 300-W data set, whose annotations are licensed for non-commercial research use only;
+check those terms before using its output commercially (or give your own landmarks in a
+``.pts`` file).
+
+dlib's convention: its parts are integer pixel indices (pixel (i, j) is the pixel whose
+centre is at internal (i + 0.5, j + 0.5)), so internal = part + 0.5.  Checked against the
+ground truth of ``einstein.pts`` (internal = pts - 0.5): on Einstein's ~90 px face the
+predictor's points lie 3.0 px (mean) from it, with a mean offset of (-0.65, +0.66) px,
+which cannot tell half-pixel conventions apart on one face but rules out a gross error.
+
+Choice of face: the HOG detector is run on the image and on the image upsampled 2x
+(``upsample_levels``), detections of the same face merged; the *largest* face wins,
+except that faces within a factor :data:`SIMILAR_AREA_RATIO` in area of it are ranked by
+detector score (a round mission patch or a portrait on the wall can be as large as the
+face and score much lower).  Several faces, a weak detection or a small face (often a
+different person or a false positive: the call of dlib's own example,
+``detector(image, 1)``, returns only the seated man in ``einstein.jpg``, a 52 px face
+408 px from the ground truth, because Einstein's HOG score is below the threshold on the
+upsampled image; ``detector(image, 0)`` finds only Einstein) produce warnings, logged and
+returned by :func:`detect_face`.
+
+Alternative not taken: MediaPipe's FaceLandmarker (PyPI ``mediapipe``; its model card
+states Apache-2.0) runs offline in ~20 ms, but it gives 478 mesh points, not the iBUG 68
+that the model's landmarks and ``.pts`` files use, so it would need a curated mapping (to
+the 68 or to model vertices); and it found no face at all in the grey, small-face
+``einstein.jpg``.
+"""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from ..io.errors import InputFileError
+
+__all__ = ["Detection", "LandmarkDetector", "DlibDetector", "DetectorUnavailableError",
+           "NoFaceError", "get_detector", "available_detectors", "detect_face",
+           "detect_landmarks", "choose_detection", "to_srgb_uint8", "DETECTORS"]
+
+log = logging.getLogger(__name__)
+
+DLIB_OFFSET = 0.5
+"""Added to dlib's integer part coordinates (pixel indices) to get internal coordinates."""
+SIMILAR_AREA_RATIO = 1.5
+"""Faces whose box area is within this factor of the largest are ranked by score."""
+SMALL_FACE_FRACTION = 0.08
+"""A chosen face whose box side is below this fraction of the image's shorter side is
+reported as small (possibly not the intended person)."""
+MIN_FACE_PX = 40
+"""A chosen face smaller than this many pixels is reported as too small for good landmarks."""
+WEAK_SCORE = 0.3
+"""dlib HOG scores below this are reported as weak detections."""
+MAX_DETECT_SIDE = 1280
+"""Large images are downscaled to this longer side for face *detection* (speed); the
+landmarks are always predicted on the full image."""
+
+INSTALL_HINT = ("pip install 'mitsuface[detect]' (dlib + face-recognition-models); note that its "
+                "68-point predictor was trained on iBUG 300-W, whose annotations are for "
+                "non-commercial research use only. Or give the landmarks yourself with "
+                "--landmarks FILE.pts")
+
+
+class DetectorUnavailableError(ImportError):
+    """The detector's optional dependencies are not installed."""
+
+
+class NoFaceError(InputFileError):
+    """No face was found in an image."""
+
+    def __init__(self, source, detector: str = "") -> None:
+        super().__init__(source, "a face the landmark detector can find", "no face")
+        pts = Path(str(source)).with_suffix(".pts")
+        by = f" (detector {detector})" if detector else ""
+        self.args = (f"no face found in {source}{by}: give landmarks with --landmarks {pts}",)
+
+    def __str__(self) -> str:
+        return self.args[0]
+
+
+@dataclass(frozen=True)
+class Detection:
+    """One detected face.
+
+    Attributes:
+        points: (68, 2) float64 iBUG landmarks, internal image coordinates (pixels from
+            the top-left corner, x right, y down).
+        box: (left, top, right, bottom) of the face box, internal image coordinates.
+        score: the detector's confidence (dlib HOG: > 0 accepted, ~1 or more is sure).
+    """
+
+    points: np.ndarray
+    box: tuple[float, float, float, float]
+    score: float
+
+    def __post_init__(self) -> None:
+        p = np.array(self.points, dtype=np.float64)
+        if p.shape != (68, 2):
+            raise ValueError(f"Detection.points must be (68, 2), got {p.shape}")
+        p.setflags(write=False)
+        object.__setattr__(self, "points", p)
+        object.__setattr__(self, "box", tuple(float(v) for v in self.box))
+        object.__setattr__(self, "score", float(self.score))
+
+    @property
+    def size_px(self) -> float:
+        """Side of the (square-ish) box: the geometric mean of its width and height."""
+        l, t, r, b = self.box
+        return float(np.sqrt(max(r - l, 0.0) * max(b - t, 0.0)))
+
+    @property
+    def area_px(self) -> float:
+        l, t, r, b = self.box
+        return max(r - l, 0.0) * max(b - t, 0.0)
+
+
+@runtime_checkable
+class LandmarkDetector(Protocol):
+    """What a landmark detector provides."""
+
+    name: str
+
+    def detect(self, image_srgb_uint8: np.ndarray) -> list[Detection]:
+        """All faces in an sRGB uint8 image (H, W, 3), best first; [] when none."""
+        ...
+
+
+def to_srgb_uint8(image: np.ndarray) -> np.ndarray:
+    """An image as sRGB uint8 (H, W, 3).
+
+    uint8 input is taken as already sRGB-encoded; float input as the program's *linear*
+    RGB (``read_image``) and encoded to sRGB.  Grey (H, W) images are repeated to 3 channels.
+    """
+    a = np.asarray(image)
+    if a.ndim == 2:
+        a = np.repeat(a[:, :, None], 3, axis=2)
+    if a.ndim != 3 or a.shape[2] not in (3, 4):
+        raise ValueError(f"image must be (H, W, 3), got shape {a.shape}")
+    a = a[:, :, :3]
+    if a.dtype == np.uint8:
+        return np.ascontiguousarray(a)
+    if np.issubdtype(a.dtype, np.floating):
+        from ..io.image import srgb_encode
+
+        return np.ascontiguousarray(np.round(np.clip(srgb_encode(a), 0.0, 1.0) * 255.0).astype(np.uint8))
+    raise ValueError(f"image must be uint8 sRGB or float linear RGB, got dtype {a.dtype}")
+
+
+def _iou(a, b) -> float:
+    l, t = max(a[0], b[0]), max(a[1], b[1])
+    r, bt = min(a[2], b[2]), min(a[3], b[3])
+    inter = max(r - l, 0.0) * max(bt - t, 0.0)
+    ua = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
+    return inter / ua if ua > 0 else 0.0
+
+
+class DlibDetector:
+    """dlib's HOG face detector + 68-point shape predictor (iBUG 300-W; non-commercial).
+
+    Args:
+        upsample_levels: the HOG detector is run once per level (0 = the image as is,
+            1 = upsampled 2x, finds faces down to ~40 px); detections are merged.
+        min_score: detections below this HOG score are dropped (dlib's default is 0).
+    Raises:
+        DetectorUnavailableError: dlib or face-recognition-models is not installed.
+    """
+
+    name = "dlib"
+
+    def __init__(self, upsample_levels: tuple[int, ...] = (0, 1), min_score: float = 0.0) -> None:
+        try:
+            import dlib
+            import face_recognition_models
+        except ImportError as e:
+            raise DetectorUnavailableError(
+                f"the dlib landmark detector is not installed ({e}): {INSTALL_HINT}") from None
+        self._dlib = dlib
+        self._face_detector = dlib.get_frontal_face_detector()
+        self._predictor = dlib.shape_predictor(face_recognition_models.pose_predictor_model_location())
+        self.upsample_levels = tuple(int(u) for u in upsample_levels)
+        self.min_score = float(min_score)
+
+    def detect(self, image_srgb_uint8: np.ndarray) -> list[Detection]:
+        img = to_srgb_uint8(image_srgb_uint8)
+        h, w = img.shape[:2]
+        scale = 1.0
+        small = img
+        if max(h, w) > MAX_DETECT_SIDE:
+            from PIL import Image
+
+            scale = MAX_DETECT_SIDE / max(h, w)
+            small = np.asarray(Image.fromarray(img).resize(
+                (max(1, round(w * scale)), max(1, round(h * scale))), Image.BILINEAR))
+        boxes: list[tuple[tuple[float, float, float, float], float]] = []
+        for up in self.upsample_levels:
+            rects, scores, _ = self._face_detector.run(small, up, self.min_score)
+            for r, s in zip(rects, scores):
+                if s < self.min_score:
+                    continue
+                # dlib rectangles are inclusive pixel indices: the box covers [left, right + 1)
+                box = (r.left() / scale, r.top() / scale, (r.right() + 1) / scale, (r.bottom() + 1) / scale)
+                dup = [i for i, (b, _) in enumerate(boxes) if _iou(b, box) > 0.5]
+                if dup:
+                    i = dup[0]
+                    if s > boxes[i][1]:
+                        boxes[i] = (box, float(s))
+                else:
+                    boxes.append((box, float(s)))
+        out = []
+        for box, s in boxes:
+            rect = self._dlib.rectangle(int(round(box[0])), int(round(box[1])),
+                                        int(round(box[2])) - 1, int(round(box[3])) - 1)
+            shape = self._predictor(img, rect)
+            pts = np.array([[p.x, p.y] for p in shape.parts()], np.float64) + DLIB_OFFSET
+            out.append(Detection(pts, box, s))
+        out.sort(key=lambda d: -d.score)
+        return out
+
+
+DETECTORS = {"dlib": DlibDetector}
+"""Detector name -> class; "auto" picks the first that is installed, in this order."""
+
+
+def available_detectors() -> list[str]:
+    """Names of the detectors whose dependencies are installed."""
+    names = []
+    for name, cls in DETECTORS.items():
+        try:
+            cls()
+        except DetectorUnavailableError:
+            continue
+        names.append(name)
+    return names
+
+
+def get_detector(name: str = "auto") -> LandmarkDetector:
+    """A landmark detector by name ("auto" = the first installed one, "dlib").
+
+    Raises:
+        ValueError: unknown name.
+        DetectorUnavailableError: the detector's extra is not installed.
+    """
+    if name == "auto":
+        errors = []
+        for cls in DETECTORS.values():
+            try:
+                return cls()
+            except DetectorUnavailableError as e:
+                errors.append(str(e))
+        raise DetectorUnavailableError("no landmark detector is installed: " + "; ".join(errors))
+    try:
+        cls = DETECTORS[name]
+    except KeyError:
+        raise ValueError(f"unknown landmark detector {name!r}; choose one of: auto, "
+                         f"{', '.join(DETECTORS)}") from None
+    return cls()
+
+
+def choose_detection(detections: list[Detection], image_shape) -> tuple[Detection, tuple[str, ...]]:
+    """The face to fit among several, and warnings about the choice.
+
+    The largest face wins; faces within :data:`SIMILAR_AREA_RATIO` in area of the largest
+    are ranked by score.  Warnings: several faces, a weak score, a small face.
+
+    Args:
+        detections: non-empty list.
+        image_shape: (H, W, ...) of the image.
+    """
+    if not detections:
+        raise ValueError("no detections to choose from")
+    largest = max(d.area_px for d in detections)
+    contenders = [d for d in detections if d.area_px * SIMILAR_AREA_RATIO >= largest]
+    best = max(contenders, key=lambda d: d.score)
+    notes = []
+    h, w = int(image_shape[0]), int(image_shape[1])
+    if len(detections) > 1:
+        others = ", ".join(f"{d.size_px:.0f} px (score {d.score:.2f})" for d in detections if d is not best)
+        notes.append(f"{len(detections)} faces found; using the one at box "
+                     f"({best.box[0]:.0f}, {best.box[1]:.0f})-({best.box[2]:.0f}, {best.box[3]:.0f}), "
+                     f"{best.size_px:.0f} px, score {best.score:.2f}; others: {others}")
+    if best.score < WEAK_SCORE:
+        notes.append(f"weak face detection (score {best.score:.2f} < {WEAK_SCORE}): check the landmarks")
+    if best.size_px < MIN_FACE_PX:
+        notes.append(f"the face is only {best.size_px:.0f} px: landmarks will be imprecise")
+    elif best.size_px < SMALL_FACE_FRACTION * min(h, w):
+        notes.append(f"the face box is small ({best.size_px:.0f} px, "
+                     f"{100 * best.size_px / min(h, w):.0f}% of the image's shorter side): it may be "
+                     f"a different person or a false detection; check it or give --landmarks")
+    return best, tuple(notes)
+
+
+def detect_face(image: np.ndarray, detector: LandmarkDetector | None = None, *,
+                source: str | Path = "<image>") -> tuple[Detection, tuple[str, ...]]:
+    """Detect the face to fit: (detection, warnings).  Warnings are also logged.
+
+    Args:
+        image: sRGB uint8 (H, W, 3) or linear float (H, W, 3) as ``read_image`` gives.
+        detector: a :class:`LandmarkDetector`; ``None`` = ``get_detector("auto")``.
+        source: the image's file name, for messages.
+    Raises:
+        NoFaceError: no face found.
+    """
+    det = get_detector("auto") if detector is None else detector
+    img = to_srgb_uint8(image)
+    found = det.detect(img)
+    if not found:
+        raise NoFaceError(source, getattr(det, "name", ""))
+    best, notes = choose_detection(found, img.shape)
+    for n in notes:
+        log.warning("%s: %s", source, n)
+    return best, notes
+
+
+def detect_landmarks(image: np.ndarray, detector: LandmarkDetector | None = None, *,
+                     source: str | Path = "<image>") -> np.ndarray:
+    """The 68 iBUG landmarks of the face to fit, (68, 2) float64 internal image coordinates.
+
+    See :func:`detect_face` (which also returns the warnings).
+    """
+    return detect_face(image, detector, source=source)[0].points.copy()
