@@ -1,0 +1,259 @@
+"""Placing a morphable face in a Mitsuba 3 scene file (the paper's "combination with other
+3D graphics"): studio lighting, an environment map, other objects.
+
+The hook
+--------
+A scene file for mitsuface is an ordinary Mitsuba 3 XML scene with one shape of id
+``face`` whose file name is the parameter ``$face``::
+
+    <shape type="ply" id="face">
+        <string name="filename" value="$face"/>
+        <transform name="to_world"> ... </transform>      <!-- places the face -->
+        <bsdf type="principled">
+            <texture type="mesh_attribute" name="base_color">
+                <string name="name" value="vertex_color"/>
+            </texture>
+        </bsdf>
+    </shape>
+
+mitsuface writes that PLY before loading the scene:
+
+* vertices in **metres** in the **model frame** (x to the subject's left, y up, z out of
+  the face; the origin is the model's, for the default ICT model inside the head), so
+  the shape's own ``to_world`` places, turns and scales the face;
+* triangles wound counter-clockwise seen from outside (normals point out of the face);
+* per-vertex colours = the model's **linear** albedo in [0, 1], which Mitsuba's PLY
+  loader exposes as the mesh attribute ``vertex_color`` (float properties, written with
+  Mitsuba's own ``Mesh.write_ply``; 8-bit sRGB PLY colours, as
+  :func:`mitsuface.io.mesh.save_mesh` writes them for viewers, would arrive unscaled).
+
+The scene may also use ``$spp``, ``$width`` and ``$height`` (declare them with
+``<default name="spp" value="64"/>`` etc.); they are passed only when the file refers to
+them, as Mitsuba rejects unused parameters.  Scenes shipped with mitsuface are in
+``scenes/`` (``studio.xml``, ``envmap.xml``, ``objects.xml``).
+
+Usage::
+
+    choose_variant()
+    images = render_in_scene(model, params, "scenes/studio.xml", spp=64, width=256, height=256)
+    views = render_in_scene(model, "face.ply", "scenes/envmap.xml", spp=32, turntable=8)
+"""
+from __future__ import annotations
+
+import math
+import re
+import tempfile
+from pathlib import Path
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from ..io.errors import InputFileError
+from ..model.morphable import MorphableModel
+from ..params import RenderParameters
+
+__all__ = ["render_in_scene", "load_face_scene", "write_face_ply", "add_eyeballs", "eyeball_mesh", "FACE_ID",
+           "SCENE_PARAMETERS"]
+
+FACE_ID = "face"
+"""Id of the hook shape."""
+SCENE_PARAMETERS = ("face", "spp", "width", "height")
+"""The ``$`` parameters mitsuface passes to a scene file (``face`` is required)."""
+MM = 1.0e-3
+
+
+def write_face_ply(path, vertices_m: np.ndarray, triangles: np.ndarray, colors_linear: np.ndarray) -> Path:
+    """Write the hook PLY: (n, 3) vertices (metres, model frame), (F, 3) triangles and
+    (n, 3) linear RGB albedo in [0, 1] as the float attribute ``vertex_color``."""
+    V = np.ascontiguousarray(vertices_m, np.float32).reshape(-1, 3)
+    T = np.ascontiguousarray(triangles, np.uint32).reshape(-1, 3)
+    C = np.clip(np.ascontiguousarray(colors_linear, np.float32).reshape(-1, 3), 0.0, 1.0)
+    if C.shape != V.shape:
+        raise ValueError(f"colours must be {V.shape}, got {C.shape}")
+    mesh = mi.Mesh(FACE_ID, V.shape[0], T.shape[0], has_vertex_normals=False)
+    p = mi.traverse(mesh)
+    p["vertex_positions"] = mi.Float(V.reshape(-1))
+    p["faces"] = mi.UInt32(T.reshape(-1))
+    mesh.add_attribute("vertex_color", 3, mi.Float(C.reshape(-1)))
+    p.update()
+    path = Path(path)
+    mesh.write_ply(str(path))
+    return path
+
+
+EYE_SCLERA = (0.62, 0.58, 0.55)
+EYE_IRIS = (0.09, 0.045, 0.022)
+EYE_PUPIL = (0.008, 0.008, 0.008)
+
+
+def eyeball_mesh(center_mm, radius_mm: float, *, n_rings: int = 20, n_segments: int = 28,
+                 iris_radius_mm: float = 5.8, pupil_radius_mm: float = 2.0):
+    """A UV sphere looking along +z (model frame) with sclera, iris and pupil as vertex
+    colours: ((n, 3) vertices mm, (F, 3) triangles, (n, 3) linear colours).  The rings
+    crowd towards the front, where the iris needs the resolution."""
+    th = np.pi * (np.arange(1, n_rings) / n_rings) ** 1.4  # polar angle from +z
+    ph = 2.0 * np.pi * np.arange(n_segments) / n_segments
+    T_, P_ = np.meshgrid(th, ph, indexing="ij")
+    ring = np.stack([np.sin(T_) * np.cos(P_), np.sin(T_) * np.sin(P_), np.cos(T_)], -1).reshape(-1, 3)
+    dirs = np.concatenate([[[0.0, 0.0, 1.0]], ring, [[0.0, 0.0, -1.0]]])
+    V = np.asarray(center_mm, np.float64) + radius_mm * dirs
+    tris = []
+    m = n_segments
+    for j in range(m):  # front cap (counter-clockwise seen from outside)
+        tris.append([0, 1 + j, 1 + (j + 1) % m])
+    for i in range(n_rings - 2):
+        for j in range(m):
+            a, b = 1 + i * m + j, 1 + i * m + (j + 1) % m
+            c, d = a + m, b + m
+            tris += [[a, c, b], [b, c, d]]
+    last, base = len(dirs) - 1, 1 + (n_rings - 2) * m
+    for j in range(m):
+        tris.append([last, base + (j + 1) % m, base + j])
+    off_axis = radius_mm * np.sqrt(np.clip(1.0 - dirs[:, 2] ** 2, 0.0, 1.0)) * (dirs[:, 2] > 0) + \
+        radius_mm * (dirs[:, 2] <= 0)  # distance from the gaze axis (front half only)
+    t_iris = np.clip((off_axis - iris_radius_mm) / 0.8 + 0.5, 0.0, 1.0)[:, None]
+    t_pupil = np.clip((off_axis - pupil_radius_mm) / 0.5 + 0.5, 0.0, 1.0)[:, None]
+    C = t_iris * np.array(EYE_SCLERA) + (1.0 - t_iris) * (t_pupil * np.array(EYE_IRIS) +
+                                                           (1.0 - t_pupil) * np.array(EYE_PUPIL))
+    return V, np.asarray(tris, np.int64), C
+
+
+def add_eyeballs(model: MorphableModel, V_mm, T, C):
+    """Append eyeballs behind the eye openings (iBUG-68 landmarks 36-41 and 42-47), sized
+    from the eye-corner distance (radius 0.47 x), their front 1.5 mm behind the lids.
+    Models without iBUG-68 landmarks are returned unchanged."""
+    if not model.has_ibug68:
+        return V_mm, T, C
+    L = V_mm[model.ibug68]
+    Vs, Ts, Cs = [V_mm], [T], [C]
+    n = V_mm.shape[0]
+    for first in (36, 42):
+        eye = L[first:first + 6]
+        width = float(np.linalg.norm(L[first] - L[first + 3]))
+        r = 0.47 * width
+        centre = eye.mean(axis=0) - np.array([0.0, 0.0, 1.5 + r])
+        v, t, c = eyeball_mesh(centre, r, iris_radius_mm=0.22 * width, pupil_radius_mm=0.08 * width)
+        Vs.append(v)
+        Ts.append(t + n)
+        Cs.append(c)
+        n += v.shape[0]
+    return np.concatenate(Vs), np.concatenate(Ts), np.concatenate(Cs)
+
+
+def _face_geometry(model: MorphableModel | None, face, eyes: bool = False):
+    """(vertices mm, triangles, linear colours) of the face to place."""
+    if isinstance(face, RenderParameters):
+        if model is None:
+            raise ValueError("render parameters need the model they belong to")
+        c = face.coefficients
+        V, T, C = (np.asarray(model.vertices(c), np.float64), np.asarray(model.triangles),
+                   np.asarray(model.colors(c), np.float64))
+        return add_eyeballs(model, V, T, C) if eyes else (V, T, C)
+    from ..io.mesh import load_mesh
+
+    mesh = load_mesh(face)  # raises InputFileError for a missing or bad file
+    colors = mesh.colors
+    if colors is None:
+        colors = np.full(mesh.vertices.shape, 0.5)
+    return np.asarray(mesh.vertices, np.float64), np.asarray(mesh.triangles), np.asarray(colors, np.float64)
+
+
+def _error_line(e: Exception) -> str:
+    msg = str(e).strip()
+    # Mitsuba prefixes "[parser.cpp:NNN] "; keep the message, drop the source location
+    msg = re.sub(r"\[[A-Za-z_]+\.(cpp|h):\d+\]\s*", "", msg)
+    return " ".join(msg.split())[:500]
+
+
+def load_face_scene(scene_path, face_ply, *, spp: int | None = None, width: int | None = None,
+                    height: int | None = None) -> mi.Scene:
+    """Load a scene file with its ``$face`` hook pointing at ``face_ply``.
+
+    Raises:
+        InputFileError: the file is missing, is not a valid Mitsuba 3 scene, or has no
+            hook shape (id ``face``, filename ``$face``).
+    """
+    scene_path = Path(scene_path)
+    if not scene_path.is_file():
+        raise InputFileError(scene_path, "a Mitsuba 3 scene file (XML)", "no such file")
+    try:
+        text = scene_path.read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputFileError(scene_path, "a Mitsuba 3 scene file (XML text)", f"unreadable ({e})") from None
+    used = set(re.findall(r"\$([A-Za-z_]\w*)", text))
+    if "face" not in used:
+        raise InputFileError(scene_path, f'a scene with the mitsuface hook <shape type="ply" id="{FACE_ID}"> '
+                             'whose filename is "$face"', "no $face parameter in the file")
+    values = {"face": str(face_ply), "spp": spp, "width": width, "height": height}
+    kwargs = {k: str(int(v)) if k != "face" else v for k, v in values.items() if v is not None and k in used}
+    try:
+        scene = mi.load_file(str(scene_path), **kwargs)
+    except Exception as e:  # Mitsuba raises RuntimeError for XML syntax and scene errors
+        raise InputFileError(scene_path, "a valid Mitsuba 3 scene", _error_line(e)) from None
+    if not any(s.id() == FACE_ID for s in scene.shapes()):
+        raise InputFileError(scene_path, f'a shape with id="{FACE_ID}" loading "$face"',
+                             f"shapes {sorted(s.id() for s in scene.shapes())}")
+    return scene
+
+
+def _rotation_y(theta: float) -> np.ndarray:
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def render_in_scene(model: MorphableModel | None, params, scene_path, *, spp: int = 64,
+                    width: int | None = None, height: int | None = None, turntable: int = 0,
+                    seed: int = 0, eyes: bool = True) -> list[np.ndarray]:
+    """Render a face placed in a scene file (see the module docstring for the hook).
+
+    Args:
+        model: the morphable model (may be ``None`` when ``params`` is a mesh file).
+        params: :class:`~mitsuface.params.RenderParameters` (only its coefficients are
+            used: the scene's camera, lights and the hook's ``to_world`` replace the
+            pose, camera, illumination and colour transform), or the path of a mesh file
+            (PLY/OBJ/GLB in millimetres, model frame, with optional colours).
+        scene_path: the Mitsuba 3 XML scene.
+        spp: samples per pixel (also passed as ``$spp`` when the file uses it).
+        width, height: image size as ``$width`` / ``$height`` (``None``: the file's).
+        turntable: 0 for the one view as placed; N > 0 for N views turning the face about
+            its vertical (model y) axis through the model origin, 360 / N degrees apart,
+            the first as placed.
+        seed: the sampler seed (view i uses ``seed + i``).
+        eyes: add eyeballs (sclera, iris and pupil as vertex colours, part of the face's
+            mesh) behind the eye openings of models with iBUG-68 landmarks, whose masks
+            (ICT, BFM) are open there; see :func:`add_eyeballs`.  Ignored for mesh files.
+    Returns:
+        A list of (H, W, 3) float32 linear RGB images (1 or ``turntable`` of them).
+    Raises:
+        InputFileError: missing/invalid scene file, no hook shape, or a bad mesh file.
+    """
+    if turntable < 0:
+        raise ValueError(f"turntable must be >= 0, got {turntable}")
+    V_mm, T, C = _face_geometry(model, params, eyes)
+    V = V_mm * MM
+    with tempfile.TemporaryDirectory(prefix="mitsuface-scene-") as tmp:
+        ply = write_face_ply(Path(tmp) / "face.ply", V, T, C)
+        scene = load_face_scene(scene_path, ply, spp=spp, width=width, height=height)
+    sp = mi.traverse(scene)
+    key = f"{FACE_ID}.vertex_positions"
+    world = np.asarray(sp[key].numpy(), np.float64).reshape(-1, 3)
+    if world.shape[0] != V.shape[0]:  # (a hook that ignores $face, e.g. a fixed file name)
+        raise InputFileError(scene_path, f'the shape id="{FACE_ID}" loaded from "$face"',
+                             f"a shape with {world.shape[0]} vertices, not the face's {V.shape[0]}")
+    # the hook's to_world, recovered exactly from the loaded (transformed) vertices
+    Vh = np.concatenate([V, np.ones((V.shape[0], 1))], axis=1)
+    A, *_ = np.linalg.lstsq(Vh, world, rcond=None)  # world = Vh @ A, A (4, 3)
+    images = []
+    n_views = max(1, turntable)
+    for i in range(n_views):
+        if i > 0:
+            Vr = V @ _rotation_y(2.0 * math.pi * i / n_views).T
+            moved = np.concatenate([Vr, np.ones((V.shape[0], 1))], axis=1) @ A
+            sp[key] = mi.Float(moved.astype(np.float32).reshape(-1))
+            sp.update()
+        with dr.suspend_grad():
+            img = mi.render(scene, spp=int(spp), seed=int(seed) + i)
+        a = np.asarray(img.numpy(), np.float32)
+        images.append(np.ascontiguousarray(a[..., :3]))
+    return images
