@@ -13,7 +13,10 @@ builds a :class:`~mitsuface.render.face_renderer.FaceRenderer` and measures
   and ``params.update()`` alone after new vertex positions (Embree BVH + normals);
 * **kernels** -- kernels compiled (or loaded from the disk cache) in a steady-state
   fwd+bwd iteration (target 0) and kernels launched per iteration;
-* **rss** -- the process's peak resident memory (``getrusage`` maxrss).
+* **rss** -- the process's peak resident memory (``getrusage`` maxrss);
+* **cpu** -- the CPU time of a fwd+bwd iteration over all threads: less disturbed by
+  other processes than the wall time; on an otherwise idle 2-core machine the wall time
+  is roughly cpu / 2 for the parallel parts (renders) plus the serial ones.
 
 Times are medians over ``--iterations`` iterations after ``--warmup`` warm-up ones,
 with ``dr.sync_thread()`` before each clock reading.  The machine's other load changes
@@ -74,6 +77,14 @@ def _sync():
     return time.perf_counter()
 
 
+def _cpu():
+    """CPU seconds of this process, all threads (Dr.Jit's workers included)."""
+    import drjit as dr
+
+    dr.sync_thread()
+    return time.process_time()
+
+
 def run_one(cfg: dict) -> dict:
     """Measure one configuration in this process; returns a result dict."""
     from mitsuface.render import choose_variant
@@ -103,20 +114,23 @@ def run_one(cfg: dict) -> dict:
     n_warm, n_it = cfg["warmup"], cfg["iterations"]
 
     # forward
-    fwd = []
+    fwd, fwd_cpu = [], []
     for it in range(n_warm + n_it):
+        c0 = _cpu()
         t0 = _sync()
         with dr.suspend_grad():
             img = r.render({k: opt[k] for k in keys}, seed=it + 1)
             dr.eval(img.rgb)
         fwd.append(_sync() - t0)
+        fwd_cpu.append(_cpu() - c0)
     first_fwd = fwd[0]
 
     # forward + backward (+ Adam step)
     dr.set_flag(dr.JitFlag.KernelHistory, True)
-    both, compiled, launched = [], [], []
+    both, both_cpu, compiled, launched = [], [], [], []
     for it in range(n_warm + n_it):
         dr.kernel_history()  # clear
+        c0 = _cpu()
         t0 = _sync()
         img = r.render({k: opt[k] for k in keys}, seed=it + 100)
         loss = dr.mean(dr.squared_norm(img.rgb - T))
@@ -124,6 +138,7 @@ def run_one(cfg: dict) -> dict:
         opt.step()
         dr.eval([opt[k] for k in keys])
         both.append(_sync() - t0)
+        both_cpu.append(_cpu() - c0)
         hist = [h for h in dr.kernel_history() if h.get("type") == dr.KernelType.JIT]
         compiled.append(sum(1 for h in hist if not h.get("cache_hit") or h.get("cache_disk")))
         launched.append(len(hist))
@@ -153,7 +168,7 @@ def run_one(cfg: dict) -> dict:
     return {
         "model": model_name, "n_vertices": int(model.n_vertices), "variant": variant,
         "integrator": integ, "res": res, "spp": spp,
-        "fwd_ms": med(fwd), "fwd_bwd_ms": med(both), "first_fwd_s": first_fwd, "first_fwd_bwd_s": both[0],
+        "fwd_ms": med(fwd), "fwd_bwd_ms": med(both), "fwd_cpu_ms": med(fwd_cpu), "fwd_bwd_cpu_ms": med(both_cpu), "first_fwd_s": first_fwd, "first_fwd_bwd_s": both[0],
         "update_ms": med(upd), "params_update_ms": med(bvh),
         "kernels_compiled_per_iter": max(compiled[n_warm:]), "kernels_compiled_first": compiled[0],
         "kernels_compiled_iter1": compiled[1] if len(compiled) > 1 else None,
@@ -177,7 +192,7 @@ def run_isolated(cfg: dict, timeout: float) -> dict:
 
 
 def print_table(rows: list[dict]) -> None:
-    head = (f"{'integrator':10s} {'res':>4s} {'spp':>3s} {'fwd ms':>8s} {'fwd+bwd ms':>10s} {'1st s':>6s} "
+    head = (f"{'integrator':10s} {'res':>4s} {'spp':>3s} {'fwd ms':>8s} {'fwd+bwd ms':>10s} {'cpu ms':>8s} {'1st s':>6s} "
             f"{'update ms':>9s} {'bvh ms':>7s} {'compiled/it':>11s} {'launched/it':>11s} {'rss MB':>7s}")
     print(head)
     print("-" * len(head))
@@ -186,6 +201,7 @@ def print_table(rows: list[dict]) -> None:
             print(f"{r['integrator']:10s} {r['res']:4d} {r['spp']:3d}  ERROR: {r['error']}")
             continue
         print(f"{r['integrator']:10s} {r['res']:4d} {r['spp']:3d} {r['fwd_ms']:8.1f} {r['fwd_bwd_ms']:10.1f} "
+              f"{r['fwd_bwd_cpu_ms']:8.1f} "
               f"{r['first_fwd_bwd_s']:6.2f} {r['update_ms']:9.1f} {r['params_update_ms']:7.1f} "
               f"{r['kernels_compiled_per_iter']:11d} {r['kernels_launched_per_iter']:11d} {r['peak_rss_mb']:7.0f}")
 
