@@ -74,12 +74,14 @@ def test_model_file_roundtrip(tiny_model, tmp_path):
     np.testing.assert_array_equal(m2.triangles, tiny_model.triangles)
     assert m2.expressions.names == tiny_model.expressions.names
     np.testing.assert_array_equal(m2.segments.weights, tiny_model.segments.weights)
-    assert m2.metadata == tiny_model.metadata
+    assert {k: v for k, v in m2.metadata.items() if k != "id"} == tiny_model.metadata
+    assert m2.metadata["id"] == tiny_model.id
 
 
 def test_model_file_float16_is_close(tiny_model, tmp_path):
     p = save_model(tiny_model, tmp_path / "m16.npz", basis_dtype=np.float16)
     m2 = load_model(p)
+    assert m2.id == tiny_model.id  # the id survives reduced-precision storage
     c = FaceCoefficients(np.ones(4, np.float32))
     np.testing.assert_allclose(m2.shape_vector(c), tiny_model.shape_vector(c), atol=0.05)
 

@@ -63,7 +63,7 @@ def save_model(model: MorphableModel, path, *, basis_dtype=np.float32, compress:
     arrays: dict[str, np.ndarray] = {
         "format": np.array(FORMAT),
         "format_version": np.int32(FORMAT_VERSION),
-        "metadata": np.array(json.dumps(model.metadata, sort_keys=True)),
+        "metadata": np.array(json.dumps({**model.metadata, "id": model.id}, sort_keys=True)),
         "triangles": model.triangles.astype(np.int32),
         "landmark_names": np.array(model.landmark_names, dtype=str),
         "landmark_vertices": model.landmark_vertices.astype(np.int32),

@@ -145,13 +145,23 @@ class MorphableModel:
 
     @cached_property
     def id(self) -> str:
-        """A content hash identifying the model (saved with every coefficient file)."""
+        """A content hash identifying the model (saved with every coefficient file).
+
+        A model read from a file keeps the id it was saved with (``metadata["id"]``), so
+        reduced-precision storage does not change it.
+        """
+        if self.metadata.get("id"):
+            return str(self.metadata["id"])
         h = hashlib.sha256()
         for a in (self.shape.mean, self.shape.std, self.shape.basis[:, : min(5, self.shape.n_components)],
-                  self.color.mean, self.color.std, self.triangles):
+                  self.color.mean, self.color.std, self.triangles, self.landmark_vertices):
             h.update(np.ascontiguousarray(a).tobytes())
         if self.expressions is not None:
             h.update(np.ascontiguousarray(self.expressions.scaled_basis[:, :3]).tobytes())
+        if self.segments is not None:
+            h.update(np.ascontiguousarray(self.segments.weights).tobytes())
+        for a in self.attributes:
+            h.update(a.name.encode() + a.stacked().tobytes())
         name = str(self.metadata.get("name", "model"))
         return f"{name}-{h.hexdigest()[:16]}"
 
