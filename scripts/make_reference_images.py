@@ -8,7 +8,7 @@ Usage::
 
 Writes ``tests/data/reference/<case>.exr`` (64 x 64 linear RGB + ``alpha``), a PNG
 preview under ``tests/data/reference/preview/`` and the model id of each case in
-``tests/data/reference/model_ids.json``, and prints the seed-to-seed noise that the
+``tests/data/reference/models.json``, and prints the seed-to-seed noise that the
 test thresholds are based on.  The cases and their parameters live in the test file,
 so that the test and this script cannot drift apart (running the test file as a script
 does the same).  Regenerate only after an intended change of the renderer, and look at

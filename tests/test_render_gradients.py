@@ -42,7 +42,8 @@ How it is made exact rather than statistical
   boundary either.
 
 Measured relative errors |AD - FD| / |FD| (this machine, 2 cores, fixed seeds) are in
-``TOLERANCES``' comments; each tolerance leaves a margin of 3x or more over them.
+the comments above ``CASES``; each tolerance leaves a margin of 2.4x (the noisy
+``pbr-amb-geometry`` case) to 6x or more over them.
 """
 from __future__ import annotations
 
@@ -240,10 +241,12 @@ def test_projective_integrator_recovers_silhouette_gradient(variant, tiny_model)
     The ambient is off so that only primary visibility is at stake (``sppi = 0`` does not
     estimate the ambient's self-occlusion term either, see ``pbr-amb-geometry``).  FD of a
     discontinuous integrand is noisy; it is averaged over 2 seed pairs at 64 spp with a
-    larger step (0.03 rad).  Measured (38 % of the pixels covered, target at +0.1 rad):
-    FD -1.704e-2 (spread over seed pairs 1 %), ``direct`` -0.335e-2 (80 % error: here
-    most of the gradient comes from the outline), ``direct_projective`` -1.697e-2 (0.4 %).
-    Tolerance 5 % (FD noise ~1.5 % at 2 pairs of 64 spp), and at most half of ``direct``'s.
+    larger step (0.03 rad).  Measured (38 % of the pixels covered, target at +0.1 rad),
+    with 3 seed pairs at 128 spp: FD -1.704e-2 (spread over the pairs 1 %), ``direct``
+    -0.335e-2 (80 % error: here most of the gradient comes from the outline),
+    ``direct_projective`` -1.697e-2 (0.4 %); with the test's 2 pairs at 64 spp: FD
+    -1.620e-2, ``direct`` 79 %, ``direct_projective`` 4.2 % (the FD's noise).  Tolerance
+    10 %, and at most half of ``direct``'s error.
     """
     res = measure_silhouette(tiny_model)
     fd, ad_direct, ad_proj = res["fd"], res["direct"], res["direct_projective"]
@@ -253,7 +256,7 @@ def test_projective_integrator_recovers_silhouette_gradient(variant, tiny_model)
     assert e_proj < SILHOUETTE_TOLERANCE, res
 
 
-SILHOUETTE_TOLERANCE = 0.05
+SILHOUETTE_TOLERANCE = 0.10
 SIL_RES, SIL_FOCAL, SIL_Z = 48, 120.0, -700.0
 
 

@@ -115,24 +115,40 @@ def reference_path(name: str) -> Path:
     return REFERENCE_DIR / f"{name}.exr"
 
 
-MODEL_IDS = REFERENCE_DIR / "model_ids.json"
-"""Which model (``MorphableModel.id``) each reference was rendered with."""
+MODELS = REFERENCE_DIR / "models.json"
+"""Which model each reference was rendered with: its ``id`` (for people) and a
+fingerprint of what the render uses (for the check; unlike ``MorphableModel.id`` it
+does not change when the model file gains metadata or the id's definition changes)."""
 
 
-def reference_model_id(name: str) -> str | None:
-    if not MODEL_IDS.is_file():
-        return None
-    return json.loads(MODEL_IDS.read_text()).get(name)
+def render_fingerprint(model) -> str:
+    """sha256 (16 hex) of the arrays a render reads: means, scaled bases, triangles."""
+    import hashlib
+
+    h = hashlib.sha256()
+    arrays = [model.shape.mean, model.shape.scaled_basis, model.color.mean, model.color.scaled_basis,
+              model.triangles]
+    if model.expressions is not None:
+        arrays.append(model.expressions.scaled_basis)
+    for a in arrays:
+        h.update(np.ascontiguousarray(a, dtype=np.float32 if a.dtype.kind == "f" else np.int64).tobytes())
+    return h.hexdigest()[:16]
 
 
-def write_reference(name: str, rgba: np.ndarray, model_id: str) -> Path:
+def reference_model(name: str) -> dict:
+    if not MODELS.is_file():
+        return {}
+    return json.loads(MODELS.read_text()).get(name, {})
+
+
+def write_reference(name: str, rgba: np.ndarray, model) -> Path:
     from mitsuface.io.image import write_exr, write_png
 
     path = write_exr(reference_path(name), rgba[..., :3], {"alpha": rgba[..., 3]})
     write_png(REFERENCE_DIR / "preview" / f"{name}.png", rgba[..., :3])
-    ids = json.loads(MODEL_IDS.read_text()) if MODEL_IDS.is_file() else {}
-    ids[name] = model_id
-    MODEL_IDS.write_text(json.dumps(dict(sorted(ids.items())), indent=1) + "\n")
+    info = json.loads(MODELS.read_text()) if MODELS.is_file() else {}
+    info[name] = {"model_id": model.id, "fingerprint": render_fingerprint(model)}
+    MODELS.write_text(json.dumps(dict(sorted(info.items())), indent=1) + "\n")
     return path
 
 
@@ -178,10 +194,10 @@ def test_render_matches_reference(variant, tiny_model, name):
     model = _model_or_skip(case, tiny_model)
     if not reference_path(name).is_file():
         pytest.skip(f"no reference {reference_path(name)}; run python tests/test_render_reference.py")
-    made_with = reference_model_id(name)
-    if made_with != model.id:
-        msg = (f"{reference_path(name)} was rendered with model {made_with}, this is {model.id}; "
-               "regenerate with python tests/test_render_reference.py")
+    made_with = reference_model(name)
+    if made_with.get("fingerprint") != render_fingerprint(model):
+        msg = (f"{reference_path(name)} was rendered with model {made_with.get('model_id')}, this is "
+               f"{model.id} (fingerprints differ); regenerate with python tests/test_render_reference.py")
         if case.model == "default":  # the default model is rebuilt by scripts/build_default_model.py
             pytest.skip(msg)
         pytest.fail(msg)
@@ -224,7 +240,7 @@ def regenerate(names=None, *, noise: bool = True) -> None:
             print(f"{name}: skipped (no default model)")
             continue
         rgba = render_case(case, model)
-        path = write_reference(name, rgba, model.id)
+        path = write_reference(name, rgba, model)
         msg = f"{name}: wrote {path} ({path.stat().st_size / 1024:.0f} KB)"
         if noise:
             m, x, b = measure_noise(case, model)
