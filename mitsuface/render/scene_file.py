@@ -188,7 +188,10 @@ def load_face_scene(scene_path, face_ply, *, spp: int | None = None, width: int 
     values = {"face": str(face_ply), "spp": spp, "width": width, "height": height}
     kwargs = {k: str(int(v)) if k != "face" else v for k, v in values.items() if v is not None and k in used}
     try:
-        scene = mi.load_file(str(scene_path), **kwargs)
+        # optimize=False: Mitsuba 3.9's scene optimisation (merging objects) puts the
+        # emitters in a varying order (seen in 1 load of 16), so that a fixed seed would
+        # sample other lights and not reproduce the image; without it the order is the file's
+        scene = mi.load_file(str(scene_path), optimize=False, **kwargs)
     except Exception as e:  # Mitsuba raises RuntimeError for XML syntax and scene errors
         raise InputFileError(scene_path, "a valid Mitsuba 3 scene", _error_line(e)) from None
     if not any(s.id() == FACE_ID for s in scene.shapes()):
