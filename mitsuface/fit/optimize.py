@@ -242,7 +242,7 @@ def fit(model: MorphableModel, targets: Sequence[FitTarget], initial: Sequence[R
             terms: dict[str, object] = {}
             for ti, vw in enumerate(views):
                 v = current(ti)
-                img = vw.renderer.render(v, seed=iteration_seed + it * len(views) + ti)
+                img = vw.renderer.render(v, seed=iteration_seed + it * len(views) + ti, spp_grad=stage.spp_grad)
                 weight = img.interior * vw.valid
                 e_img = image_error(img.rgb, vw.target, weight) * w_image
                 terms[f"image{ti}"] = e_img

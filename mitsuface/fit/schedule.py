@@ -86,7 +86,8 @@ class Stage:
         name: shown in progress and the report.
         iterations: Adam steps.
         resolution: longer image side in pixels of this stage's renders.
-        spp: samples per pixel.
+        spp: samples per pixel of the primal render.
+        spp_grad: samples per pixel of the gradient pass (``None``: ``spp``).
         free: latent variables optimised in this stage (the others stay fixed).
         n_shape, n_color, n_expression: active components (the rest are held at 0 or
             their current values); ``None`` = all the renderer carries.
@@ -100,6 +101,7 @@ class Stage:
     iterations: int
     resolution: int
     spp: int = 2
+    spp_grad: int | None = None
     free: tuple[str, ...] = ("shape", "color", "expression", "rotation", "translation", "ambient",
                              "directed", "light", "gains", "offsets", "contrast")
     n_shape: int | None = None
@@ -115,8 +117,8 @@ class Stage:
             raise ValueError(f"stage {self.name!r}: iterations must be >= 0")
         if self.resolution < 8:
             raise ValueError(f"stage {self.name!r}: resolution must be >= 8 px")
-        if self.spp < 1:
-            raise ValueError(f"stage {self.name!r}: spp must be >= 1")
+        if self.spp < 1 or (self.spp_grad is not None and self.spp_grad < 1):
+            raise ValueError(f"stage {self.name!r}: spp and spp_grad must be >= 1")
         bad = [k for k in self.free if k not in FREE_KEYS]
         if bad:
             raise ValueError(f"stage {self.name!r}: unknown free variables {bad}; known: {', '.join(FREE_KEYS)}")
@@ -159,7 +161,15 @@ class Schedule:
         return {"stage": out}
 
 
-_RHO = ("ambient", "directed", "light", "gains", "offsets", "contrast")
+_RHO = ("ambient", "directed", "light", "offsets")
+"""Rendering variables the default schedules free.  Gains and contrast are left fixed
+(gains at the brightness-matched start, contrast at 1, or 0 for grey photos): with RGB
+light intensities free the gains are redundant (a linear renderer gives
+gain * I(ambient, directed) = I(gain * ambient, gain * directed)), and because the colour
+transform acts on the primal render outside ``mi.render`` their gradient uses the same
+Monte Carlo samples as the residual, which biases it by gain * Var(I) (measured: +80 % at
+4 spp with ``direct``) and drags the gains down and the albedo up.  Free them in a schedule
+file where a camera's response needs them; use more spp then."""
 
 
 def default_schedule(final_resolution: int = 256) -> Schedule:
@@ -197,7 +207,7 @@ def _stage_from_dict(d: dict[str, Any], source: str) -> Stage:
             d["free"] = tuple(d["free"])
         return Stage(weights=weights, **d)
     except TypeError as e:
-        raise InputFileError(source, "stage tables with known keys (name, iterations, resolution, spp, free, "
+        raise InputFileError(source, "stage tables with known keys (name, iterations, resolution, spp, spp_grad, free, "
                                      "n_shape, n_color, n_expression, segmented, landmarks, learning_rates, weights)",
                              str(e)) from None
     except ValueError as e:

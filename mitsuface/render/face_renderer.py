@@ -260,14 +260,18 @@ class FaceRenderer:
 
     # ----------------------------------------------------------------- render
     def render(self, v: dict[str, mi.Float], *, seed: int = 0, spp: int | None = None,
-               seed_grad: int | None = None) -> RenderedImage:
+               seed_grad: int | None = None, spp_grad: int | None = None) -> RenderedImage:
         """Render the face for variables ``v``; differentiable w.r.t. every entry of ``v``.
 
         The colour transform (gains, offsets, contrast) is applied to the linear render.
+        ``spp_grad`` (default: ``spp``) sets the samples of the gradient pass, which is
+        about 70 % of an iteration's cost with ``direct``.
         """
         self.update(v)
         spp = self.settings.spp if spp is None else int(spp)
         kwargs = {} if seed_grad is None else {"seed_grad": seed_grad}
+        if spp_grad is not None:
+            kwargs["spp_grad"] = int(spp_grad)
         img = mi.render(self.scene, self.params, seed=seed, spp=spp, **kwargs)
         flat = img.array
         i = self._pix * 4
