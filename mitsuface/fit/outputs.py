@@ -24,6 +24,8 @@ __all__ = ["write_fit_outputs", "novel_view", "report_image", "OUTPUT_RESOLUTION
 
 OUTPUT_RESOLUTION = 512
 """Longer side of the output renders (px)."""
+BACKGROUND = 0.18
+"""Linear grey behind the novel views."""
 
 
 def novel_view(p: RenderParameters, azimuth_rad: float) -> RenderParameters:
@@ -72,8 +74,17 @@ def _curves(history, width: int, height: int) -> np.ndarray:
 
 
 def report_image(photo: np.ndarray, fit_rgb: np.ndarray, alpha: np.ndarray, views: list[np.ndarray],
-                 history, tile: int = 256) -> np.ndarray:
-    """input | fit | overlay | residual on top, novel views and energy curves below."""
+                 history, tile: int = 256, box: tuple[int, int, int] | None = None) -> np.ndarray:
+    """input | fit | overlay | residual on top, novel views and energy curves below.
+
+    ``box`` = (x0, y0, size) crops the top row to the face (see ``pipeline.face_crop``).
+    """
+    if box is not None:
+        from .pipeline import _crop
+
+        x0, y0, size = box
+        photo, fit_rgb = _crop(photo, x0, y0, size)[0], _crop(fit_rgb, x0, y0, size)[0]
+        alpha = _crop(alpha, x0, y0, size)[0]
     overlay = alpha[..., None] * fit_rgb + (1 - alpha[..., None]) * photo
     resid = np.abs(fit_rgb - photo).mean(axis=-1) * alpha
     resid_rgb = np.stack([np.clip(resid * 4, 0, 1)] * 3, -1) * np.array([1.0, 0.35, 0.1], np.float32)
@@ -116,16 +127,24 @@ def write_fit_outputs(model: MorphableModel, pf: PhotoFit, out, *, renderer: str
             from .optimize import resize_image
 
             photo_small = resize_image(photo.image, cam.width_px, cam.height_px)
+            from .pipeline import face_crop
+
+            box = face_crop(photo.landmarks * cam.width_px / w, cam.width_px, cam.height_px)
             composite = alpha[..., None] * rgb + (1 - alpha[..., None]) * photo_small
             resid = np.abs(rgb - photo_small) * alpha[..., None]
             views = []
             for az in (-math.pi / 4, 0.0, math.pi / 4):
-                vcam = dataclasses.replace(cam, width_px=256, height_px=256, focal_px=cam.focal_px * 256 / max(cam.width_px, cam.height_px), principal_point_px=None)
+                # frame the face: its height fills ~85 % of the tile at the fitted distance
+                extent = float(np.ptp(model.vertices(p.coefficients)[:, 1]))
+                f_view = 0.85 * 256 * abs(p.pose.translation_mm[2]) / max(extent, 1.0)
+                vcam = dataclasses.replace(cam, width_px=256, height_px=256, focal_px=f_view,
+                                           principal_point_px=None)
                 vr = FaceRenderer(model, vcam, RenderSettings(renderer=renderer, integrator=integ, spp=spp,
                                                               pixel_filter="gaussian",
                                                               segmented=p.coefficients.segmented))
                 vp = novel_view(p, az).replace(camera=vcam)
-                views.append(vr.render_numpy(vp, spp=spp)[0])
+                v_rgb, v_alpha = vr.render_numpy(vp, spp=spp)
+                views.append(v_rgb * v_alpha[..., None] + BACKGROUND * (1.0 - v_alpha[..., None]))
             files = {
                 f"params{sfx}.json": lambda path, p=p: p.save(path),
                 f"landmarks{sfx}.pts": lambda path, p=p: write_pts(path, _landmarks_px(model, p)),
@@ -136,7 +155,7 @@ def write_fit_outputs(model: MorphableModel, pf: PhotoFit, out, *, renderer: str
                 f"residual{sfx}.png": lambda path: write_png(path, np.clip(resid * 4, 0, 1)),
                 f"novel_views{sfx}.png": lambda path: write_png(path, np.concatenate(views, axis=1)),
                 f"report{sfx}.png": lambda path: write_png(path, report_image(photo_small, rgb, alpha, views,
-                                                                             pf.result.history)),
+                                                                             pf.result.history, box=box)),
             }
             for name, writer in files.items():
                 writer(tmp / name)

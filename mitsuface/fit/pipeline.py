@@ -5,12 +5,16 @@
 2. Its 68 iBUG landmarks come from a ``.pts`` file or a detector (:mod:`.detect`).
 3. Pose and scale in closed form, then a landmark-only fit of shape and expression
    (:mod:`.landmark_fit`), before any rendering.
-4. The illumination starts as a light at the camera, scaled so that the mean brightness
+4. The fit runs on a square crop around the face (:func:`face_crop`), so a stage's
+   resolution is the face's; the camera's principal point is shifted accordingly and
+   shifted back in the result.
+5. The illumination starts as a light at the camera, scaled so that the mean brightness
    of the face matches the photo.
-5. Analysis by synthesis over the schedule (:func:`.optimize.fit`).
+6. Analysis by synthesis over the schedule (:func:`.optimize.fit`).
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
@@ -18,7 +22,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from ..model.morphable import FaceCoefficients, MorphableModel
-from ..params import ColorTransform, Illumination, RenderParameters
+from ..params import Camera, ColorTransform, Illumination, RenderParameters
 from .landmark_fit import LandmarkFit, default_camera_for_image, fit_landmarks
 from .optimize import FitEvent, FitResult, FitTarget, fit, resize_image, stage_camera
 from .schedule import Schedule, default_schedule
@@ -118,6 +122,41 @@ def _match_brightness(model, p: RenderParameters, photo: Photo, renderer: str) -
                      color_transform=ColorTransform(gains, (0, 0, 0), p.color_transform.contrast))
 
 
+def face_crop(landmarks: np.ndarray, width: int, height: int, *, scale: float = 1.9) -> tuple[int, int, int]:
+    """A square box ``(x0, y0, size)`` around the face, in pixels of the photo.
+
+    Centred on the landmarks, ``scale`` x their larger extent (room for the forehead).
+    The fit runs on this crop so that a stage's resolution is the face's, whatever the
+    size of the face in the photo.  The box may extend past the photo's borders.
+    """
+    lm = np.asarray(landmarks, np.float64)
+    lo, hi = lm.min(axis=0), lm.max(axis=0)
+    centre = 0.5 * (lo + hi)
+    centre[1] -= 0.1 * (hi[1] - lo[1])  # the forehead lies above the landmarks
+    size = int(np.ceil(scale * max(hi - lo)))
+    size = max(32, min(size, 4 * max(width, height)))
+    x0, y0 = int(np.floor(centre[0] - size / 2)), int(np.floor(centre[1] - size / 2))
+    return x0, y0, size
+
+
+def _crop(image: np.ndarray, x0: int, y0: int, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """The crop (zero outside the photo) and its in-photo mask."""
+    h, w = image.shape[:2]
+    out = np.zeros((size, size) + image.shape[2:], np.float32)
+    inside = np.zeros((size, size), np.float32)
+    xs, ys = max(0, x0), max(0, y0)
+    xe, ye = min(w, x0 + size), min(h, y0 + size)
+    if xe > xs and ye > ys:
+        out[ys - y0:ye - y0, xs - x0:xe - x0] = image[ys:ye, xs:xe]
+        inside[ys - y0:ye - y0, xs - x0:xe - x0] = 1.0
+    return out, inside
+
+
+def _shift_camera(cam: Camera, dx: float, dy: float, width: int, height: int) -> Camera:
+    cx, cy = cam.principal_point
+    return Camera(width, height, cam.focal_px, (cx + dx, cy + dy))
+
+
 @dataclass(frozen=True)
 class PhotoFit:
     """A fit to photographs with what it started from."""
@@ -141,8 +180,18 @@ def fit_photos(model: MorphableModel, photos: Sequence[Photo], *, renderer: str 
     if len(inits) > 1:  # one identity: start from the mean of the per-image landmark fits
         shape = np.mean([p.coefficients.shape for p in inits], axis=0)
         inits = [p.replace(coefficients=p.coefficients.replace(shape=shape)) for p in inits]
-    targets = [FitTarget(ph.image, ph.landmarks, p.camera,
-                         face_region_mask(ph.landmarks, ph.image.shape[1], ph.image.shape[0]), ph.name)
-               for ph, p in zip(photos, inits)]
-    res = fit(model, targets, inits, schedule, renderer=renderer, seed=seed, callback=callback)
+    targets, crop_inits, boxes = [], [], []
+    for ph, p in zip(photos, inits):
+        x0, y0, size = face_crop(ph.landmarks, ph.image.shape[1], ph.image.shape[0])
+        img, inside = _crop(ph.image, x0, y0, size)
+        lm = ph.landmarks - np.array([x0, y0], np.float64)
+        valid = face_region_mask(lm, size, size) * inside
+        cam = _shift_camera(p.camera, -x0, -y0, size, size)
+        targets.append(FitTarget(img, lm, cam, valid, ph.name))
+        crop_inits.append(p.replace(camera=cam))
+        boxes.append((x0, y0))
+    res = fit(model, targets, crop_inits, schedule, renderer=renderer, seed=seed, callback=callback)
+    params = tuple(p.replace(camera=_shift_camera(p.camera, x0, y0, ph.image.shape[1], ph.image.shape[0]))
+                   for p, ph, (x0, y0) in zip(res.params, photos, boxes))
+    res = dataclasses.replace(res, params=params)
     return PhotoFit(res, tuple(photos), tuple(lfs), tuple(inits))

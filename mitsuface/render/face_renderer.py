@@ -35,6 +35,8 @@ __all__ = ["RenderSettings", "FaceRenderer", "RenderedImage", "RENDERERS", "PBR_
 RENDERERS = ("pbr", "phong")
 PBR_INTEGRATORS = ("direct", "prb", "path", "direct_projective")
 MM = 1.0e-3  # metres per millimetre
+AMBIENT_SAMPLING_WEIGHT = 1.0e-4
+"""Emitter-sampling weight of the ambient light relative to the directed light (1)."""
 
 
 @dataclass(frozen=True)
@@ -148,9 +150,11 @@ class FaceRenderer:
         m, s = self.model, self.settings
         props = mi.Properties()
         if s.renderer == "pbr":
+            # main_specular_sampling_rate 0.2: fewer samples wasted on the weak specular lobe
+            # (measured per-pixel noise at 2 spp: 0.133 -> 0.083 on the default face)
             bsdf = {"type": "principled",
                     "base_color": {"type": "mesh_attribute", "name": "vertex_color"},
-                    "roughness": 0.45, "specular": 0.35}
+                    "roughness": 0.45, "specular": 0.35, "main_specular_sampling_rate": 0.2}
         else:
             bsdf = {"type": "diffuse", "reflectance": {"type": "mesh_attribute", "name": "vertex_color"}}
         props["bsdf"] = mi.load_dict(bsdf)
@@ -183,8 +187,15 @@ class FaceRenderer:
             "face": self._mesh(),
         }
         if s.renderer == "pbr":
-            d["light"] = {"type": "mf_directional", "direction": [0.0, 0.0, 1.0], "irradiance": [1.0, 1.0, 1.0]}
-            d["ambient"] = {"type": "constant", "radiance": {"type": "rgb", "value": [0.5, 0.5, 0.5]}}
+            # Emitter sampling always picks the directed light (noise-free); the ambient light
+            # is reached by BSDF sampling, which for the diffuse lobe under a constant
+            # environment is a zero-variance estimator up to self-occlusion.  With equal
+            # weights each sample chose one of the two emitters: measured 0.26 rms noise
+            # per pixel at 2 spp on the default face (0.133 after).
+            d["light"] = {"type": "mf_directional", "direction": [0.0, 0.0, 1.0], "irradiance": [1.0, 1.0, 1.0],
+                          "sampling_weight": 1.0}
+            d["ambient"] = {"type": "constant", "radiance": {"type": "rgb", "value": [0.5, 0.5, 0.5]},
+                            "sampling_weight": AMBIENT_SAMPLING_WEIGHT}
         return d
 
     def _parameter_keys(self) -> dict[str, str]:
