@@ -247,11 +247,11 @@ def _run_fit(args, images, landmarks, out) -> int:
 
 
 def _fit_summary(model, pf, seconds: float) -> dict:
-    from .fit.outputs import _landmarks_px
+    from .fit.outputs import fitted_landmarks_px
 
     per_image = []
     for ph, p, lf in zip(pf.photos, pf.result.params, pf.landmark_fits):
-        lm = _landmarks_px(model, p)
+        lm = fitted_landmarks_px(model, p)
         per_image.append({
             "image": ph.source, "grey": ph.grey,
             "landmark_error_px_mean": float(np.linalg.norm(lm - ph.landmarks, axis=1).mean()),

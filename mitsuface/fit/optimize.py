@@ -269,9 +269,10 @@ def fit(model: MorphableModel, targets: Sequence[FitTarget], initial: Sequence[R
             terms["shape_prior"], terms["color_prior"] = e_s, e_c
             total += e_s + e_c
             dr.backward(total)
+            grads = [dr.grad(opt[k]) for k in opt.keys()]
+            dr.eval(total, *terms.values(), *grads)  # one launch, then cheap reads
             energy = float(total.numpy()[0])
-            if not math.isfinite(energy) or not all(
-                    np.all(np.isfinite(dr.grad(opt[k]).numpy())) for k in opt.keys()):
+            if not math.isfinite(energy) or not all(np.all(np.isfinite(g.numpy())) for g in grads):
                 failures += 1
                 if failures >= 3 or best[1] is None:
                     raise FitDivergedError(f"stage {stage.name!r}, iteration {it}: the energy is {energy} "

@@ -20,7 +20,7 @@ from ..params import Pose, RenderParameters, project_points
 from .optimize import stage_camera
 from .pipeline import PhotoFit
 
-__all__ = ["write_fit_outputs", "novel_view", "report_image", "OUTPUT_RESOLUTION"]
+__all__ = ["write_fit_outputs", "novel_view", "report_image", "fitted_landmarks_px", "OUTPUT_RESOLUTION"]
 
 OUTPUT_RESOLUTION = 512
 """Longer side of the output renders (px)."""
@@ -132,22 +132,19 @@ def write_fit_outputs(model: MorphableModel, pf: PhotoFit, out, *, renderer: str
             box = face_crop(photo.landmarks * cam.width_px / w, cam.width_px, cam.height_px)
             composite = alpha[..., None] * rgb + (1 - alpha[..., None]) * photo_small
             resid = np.abs(rgb - photo_small) * alpha[..., None]
+            # frame the face: its height fills ~85 % of the tile at the fitted distance
+            extent = float(np.ptp(model.vertices(p.coefficients)[:, 1]))
+            f_view = 0.85 * 256 * abs(p.pose.translation_mm[2]) / max(extent, 1.0)
+            vcam = dataclasses.replace(cam, width_px=256, height_px=256, focal_px=f_view, principal_point_px=None)
+            vr = FaceRenderer(model, vcam, RenderSettings(renderer=renderer, integrator=integ, spp=spp,
+                                                          pixel_filter="gaussian", segmented=p.coefficients.segmented))
             views = []
             for az in (-math.pi / 4, 0.0, math.pi / 4):
-                # frame the face: its height fills ~85 % of the tile at the fitted distance
-                extent = float(np.ptp(model.vertices(p.coefficients)[:, 1]))
-                f_view = 0.85 * 256 * abs(p.pose.translation_mm[2]) / max(extent, 1.0)
-                vcam = dataclasses.replace(cam, width_px=256, height_px=256, focal_px=f_view,
-                                           principal_point_px=None)
-                vr = FaceRenderer(model, vcam, RenderSettings(renderer=renderer, integrator=integ, spp=spp,
-                                                              pixel_filter="gaussian",
-                                                              segmented=p.coefficients.segmented))
-                vp = novel_view(p, az).replace(camera=vcam)
-                v_rgb, v_alpha = vr.render_numpy(vp, spp=spp)
+                v_rgb, v_alpha = vr.render_numpy(novel_view(p, az).replace(camera=vcam), spp=spp)
                 views.append(v_rgb * v_alpha[..., None] + BACKGROUND * (1.0 - v_alpha[..., None]))
             files = {
                 f"params{sfx}.json": lambda path, p=p: p.save(path),
-                f"landmarks{sfx}.pts": lambda path, p=p: write_pts(path, _landmarks_px(model, p)),
+                f"landmarks{sfx}.pts": lambda path, p=p: write_pts(path, fitted_landmarks_px(model, p)),
                 f"fit{sfx}.png": lambda path: write_png(path, composite),
                 f"fit{sfx}.exr": lambda path: write_exr(path, rgb, {"albedo": aov["albedo"], "normals": aov["normals"],
                                                                     "depth": aov["depth"], "mask": alpha}),
@@ -182,7 +179,7 @@ def write_fit_outputs(model: MorphableModel, pf: PhotoFit, out, *, renderer: str
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _landmarks_px(model: MorphableModel, p: RenderParameters) -> np.ndarray:
+def fitted_landmarks_px(model: MorphableModel, p: RenderParameters) -> np.ndarray:
     """The fitted model's 68 landmarks projected into the input image (internal coords)."""
     V = model.vertices(p.coefficients)[model.ibug68]
     return project_points(p.pose.transform(V), p.camera)
