@@ -127,3 +127,19 @@ def test_schedule_toml_roundtrip_and_errors(tmp_path):
         load_schedule(tmp_path / "broken.toml")
     d = default_schedule(256)
     assert d.stages[0].resolution < d.stages[-1].resolution and d.stages[-1].segmented
+    # to_dict gives the TOML layout back: write it and read it again
+    import tomllib
+
+    dd = d.to_dict()
+    assert dd["stage"][0]["name"] == "coarse" and isinstance(dd["stage"][0]["weights"]["sigma_rho"], dict)
+    lines = []
+    for st in dd["stage"]:
+        lines.append("[[stage]]")
+        for k in ("name", "iterations", "resolution", "spp", "segmented"):
+            lines.append(f"{k} = {st[k]!r}".replace("True", "true").replace("False", "false").replace("'", '"'))
+        lines.append("free = [" + ", ".join(f'"{x}"' for x in st["free"]) + "]")
+    (tmp_path / "rt.toml").write_text("\n".join(lines) + "\n")
+    back = load_schedule(tmp_path / "rt.toml")
+    assert [s.name for s in back.stages] == [s.name for s in d.stages]
+    assert [s.free for s in back.stages] == [s.free for s in d.stages]
+    assert tomllib.loads((tmp_path / "rt.toml").read_text())["stage"][-1]["segmented"] is True

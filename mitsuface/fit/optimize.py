@@ -264,8 +264,11 @@ def fit(model: MorphableModel, targets: Sequence[FitTarget], initial: Sequence[R
                         terms[f"rho_{key}{ti}"] = e_r
                         total += e_r
             v0 = current(0)
-            e_s = sum_of_squares(v0["shape"]) * w.shape_prior
-            e_c = sum_of_squares(v0["color"]) * w.color_prior
+            # per-segment coefficients: the prior is averaged over the segments, so that
+            # equal coefficients in every segment cost what the global face costs
+            seg_norm = 1.0 / max(n_seg, 1)
+            e_s = sum_of_squares(v0["shape"]) * (w.shape_prior * seg_norm)
+            e_c = sum_of_squares(v0["color"]) * (w.color_prior * seg_norm)
             terms["shape_prior"], terms["color_prior"] = e_s, e_c
             total += e_s + e_c
             dr.backward(total)

@@ -151,12 +151,16 @@ class Schedule:
                               for s in self.stages))
 
     def to_dict(self) -> dict[str, Any]:
+        """Plain data in the TOML layout of :func:`load_schedule` (``{"stage": [...]}``)."""
+        def plain(dc) -> dict[str, Any]:
+            return {f.name: getattr(dc, f.name) for f in dataclasses.fields(dc)}
+
         out = []
         for s in self.stages:
-            d = dataclasses.asdict(s)
-            d["learning_rates"] = dict(s.learning_rates)
-            d["weights"] = {**dataclasses.asdict(s.weights), "sigma_rho": dict(s.weights.sigma_rho)}
+            d = plain(s)
             d["free"] = list(s.free)
+            d["learning_rates"] = dict(s.learning_rates)
+            d["weights"] = {**plain(s.weights), "sigma_rho": dict(s.weights.sigma_rho)}
             out.append(d)
         return {"stage": out}
 
