@@ -42,6 +42,15 @@ def _save_face(model, c, out: Path, name: str, fmt: str) -> Path:
     return path
 
 
+def _write_faces(model, named_faces, out: Path, fmt: str, sheet: bool) -> None:
+    """Write each (name, coefficients) as a mesh + JSON, and optionally a contact sheet."""
+    out.mkdir(parents=True, exist_ok=True)
+    for name, c in named_faces:
+        print(_save_face(model, c, out, name, fmt))
+    if sheet:
+        print(_sheet(model, [c for _, c in named_faces], out))
+
+
 def _load_coefficients(model, path):
     from .io.errors import InputFileError
     from .params import RenderParameters
@@ -94,15 +103,8 @@ def cmd_morph(args) -> int:
     m = _model(args.model)
     a = _load_coefficients(m, args.a).coefficients
     b = _load_coefficients(m, args.b).coefficients
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    faces = []
-    for i, t in enumerate(np.linspace(0.0, 1.0, args.steps)):
-        c = morph(a, b, float(t))
-        faces.append(c)
-        print(_save_face(m, c, out, f"morph_{i:03d}", args.format))
-    if args.sheet:
-        print(_sheet(m, faces, out))
+    faces = [(f"morph_{i:03d}", morph(a, b, float(t))) for i, t in enumerate(np.linspace(0.0, 1.0, args.steps))]
+    _write_faces(m, faces, Path(args.out), args.format, args.sheet)
     return 0
 
 
@@ -111,15 +113,8 @@ def cmd_caricature(args) -> int:
 
     m = _model(args.model)
     c = _load_coefficients(m, args.face).coefficients
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    faces = []
-    for f in args.factor:
-        cc = caricature(c, f)
-        faces.append(cc)
-        print(_save_face(m, cc, out, f"caricature_{f:+.2f}", args.format))
-    if args.sheet:
-        print(_sheet(m, faces, out))
+    faces = [(f"caricature_{f:+.2f}", caricature(c, f)) for f in args.factor]
+    _write_faces(m, faces, Path(args.out), args.format, args.sheet)
     return 0
 
 

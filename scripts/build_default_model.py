@@ -98,29 +98,23 @@ def clip_region(vertices: np.ndarray, polygons: np.ndarray, polygon_uv: np.ndarr
     vsrc: list[tuple] = []
     tsrc: list[tuple] = []
 
-    def vid(a, b, t):
-        if t == 0.0 or a == b:
-            key = (a, a, 0.0)
-        elif a > b:
-            key = (b, a, round(1.0 - t, 9))
-        else:
-            key = (a, b, round(t, 9))
-        if key not in vkey:
-            vkey[key] = len(vsrc)
-            vsrc.append(key)
-        return vkey[key]
+    def interner(index: dict[tuple, int], sources: list[tuple]):
+        """Id of the point t of the way from a to b (a vertex or a UV), shared when repeated."""
+        def intern(a, b, t):
+            if t == 0.0 or a == b:
+                key = (a, a, 0.0)
+            elif a > b:
+                key = (b, a, round(1.0 - t, 9))
+            else:
+                key = (a, b, round(t, 9))
+            if key not in index:
+                index[key] = len(sources)
+                sources.append(key)
+            return index[key]
+        return intern
 
-    def tid(a, b, t):
-        if t == 0.0 or a == b:
-            key = (a, a, 0.0)
-        elif a > b:
-            key = (b, a, round(1.0 - t, 9))
-        else:
-            key = (a, b, round(t, 9))
-        if key not in tkey:
-            tkey[key] = len(tsrc)
-            tsrc.append(key)
-        return tkey[key]
+    vid = interner(vkey, vsrc)
+    tid = interner(tkey, tsrc)
 
     tris, ftc = [], []
     for poly, puv in zip(polygons, polygon_uv):
