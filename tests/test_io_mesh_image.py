@@ -258,7 +258,8 @@ def test_read_einstein_pts(tmp_path):
 
 
 def test_pts_errors(tmp_path):
-    pts = np.arange(136, dtype=float).reshape(68, 2)
+    i = np.arange(68, dtype=float)
+    pts = np.stack([3.0 * i, 5.0 * ((i * i) % 17)], axis=1)  # spread over an area, not on a line
     good = write_pts(tmp_path / "good.pts", pts).read_text().splitlines()
     with pytest.raises(InputFileError, match="no such file"):
         read_pts(tmp_path / "absent.pts")
@@ -284,3 +285,9 @@ def test_pts_errors(tmp_path):
         read_pts(nostart)
     with pytest.raises(ValueError):
         write_pts(tmp_path / "nan.pts", np.full((68, 2), np.nan))
+    same = write_pts(tmp_path / "same.pts", np.full((68, 2), 40.0))
+    with pytest.raises(InputFileError, match="same.pts.*degenerate"):
+        read_pts(same)
+    line = write_pts(tmp_path / "line.pts", np.stack([i, 2 * i + 1], axis=1))
+    with pytest.raises(InputFileError, match="line.pts.*one line"):
+        read_pts(line)

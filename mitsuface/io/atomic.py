@@ -1,13 +1,61 @@
-"""Atomic file output: write beside the target, then move over it only on success."""
+"""Atomic output: write beside the target, then move over it only on success.
+
+:func:`atomic_output` does this for one file, :func:`atomic_folder` for a folder of
+results (a fit's outputs), which replaces the earlier folder as a set: the new folder is
+built complete beside the target and swapped in; the old one is moved aside by the same
+swap and removed only afterwards, so no stale file of the old result survives and the
+target is never half old, half new.
+
+Every temporary file or folder in use is listed in a registry, so that an entry point
+interrupted by a signal can remove the ones a ``finally`` did not reach
+(:func:`remove_temporaries`).
+
+Test hook: when the environment variable ``MITSUFACE_TEST_PAUSE_BEFORE_SWAP`` holds a
+number of seconds, :func:`atomic_folder` prints ``mitsuface: test hook: pausing before
+replacing PATH`` to stderr and sleeps that long after the new folder is complete and
+before the swap (used by the signal tests to interrupt a run while it is writing; nothing
+else reads it).
+"""
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import os
+import shutil
+import signal
+import sys
 import tempfile
+import threading
+import time
 from pathlib import Path
 from typing import Iterator
 
-__all__ = ["atomic_output"]
+__all__ = ["atomic_output", "atomic_folder", "remove_temporaries", "live_temporaries", "PAUSE_ENV"]
+
+PAUSE_ENV = "MITSUFACE_TEST_PAUSE_BEFORE_SWAP"
+
+_LIVE: set[Path] = set()
+"""Temporary files and folders currently in use by the atomic writers."""
+
+
+def live_temporaries() -> list[Path]:
+    return sorted(_LIVE)
+
+
+def remove_temporaries() -> list[Path]:
+    """Remove every registered temporary file/folder still present; return those removed."""
+    removed = []
+    for p in list(_LIVE):
+        try:
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p, ignore_errors=True)
+            elif p.exists():
+                p.unlink()
+            removed.append(p)
+        except OSError:
+            pass
+        _LIVE.discard(p)
+    return removed
 
 
 def _umask() -> int:
@@ -29,6 +77,7 @@ def atomic_output(path, suffix: str = "") -> Iterator[Path]:
     fd, tmp = tempfile.mkstemp(prefix="." + path.name + ".", suffix=".tmp" + suffix, dir=path.parent)
     os.close(fd)
     tmp_path = Path(tmp)
+    _LIVE.add(tmp_path)
     try:
         yield tmp_path
         os.chmod(tmp_path, 0o666 & ~_umask())
@@ -36,3 +85,92 @@ def atomic_output(path, suffix: str = "") -> Iterator[Path]:
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
+        _LIVE.discard(tmp_path)
+
+
+@contextlib.contextmanager
+def _signals_blocked() -> Iterator[None]:
+    """SIGINT/SIGTERM held back (delivered on exit) around a few renames; main thread only."""
+    if threading.current_thread() is not threading.main_thread() or not hasattr(signal, "pthread_sigmask"):
+        yield
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
+_RENAME_EXCHANGE = 2
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two paths in one step (Linux renameat2 RENAME_EXCHANGE); False if unsupported."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        fn = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    fn.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    at_fdcwd = -100
+    if fn(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), _RENAME_EXCHANGE) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (22, 38, 95):  # EINVAL, ENOSYS, EOPNOTSUPP: the file system cannot exchange
+        return False
+    raise OSError(err, os.strerror(err), str(b))
+
+
+def _test_pause(path: Path) -> None:
+    s = os.environ.get(PAUSE_ENV)
+    if not s:
+        return
+    print(f"mitsuface: test hook: pausing before replacing {path}", file=sys.stderr, flush=True)
+    time.sleep(float(s))
+
+
+@contextlib.contextmanager
+def atomic_folder(path) -> Iterator[Path]:
+    """Yield a fresh temporary folder beside ``path``; on success it replaces ``path`` as a set.
+
+    The earlier folder at ``path`` (if any) is swapped out in one step (or two renames
+    where the file system cannot exchange) and removed afterwards; SIGINT/SIGTERM are
+    held back during the swap.  If the body raises (or a signal interrupts it), the
+    temporary folder is removed and ``path`` is left untouched.
+
+    Raises:
+        NotADirectoryError: ``path`` exists and is not a folder.
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise NotADirectoryError(20, "not a folder", str(path))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.new.", dir=path.parent))
+    _LIVE.add(tmp)
+    old: Path | None = None
+    try:
+        yield tmp
+        _test_pause(path)
+        os.chmod(tmp, 0o777 & ~_umask())
+        with _signals_blocked():
+            if path.exists():
+                if _exchange(tmp, path):
+                    old = tmp  # after the exchange the temporary name holds the old result
+                else:
+                    old = Path(tempfile.mkdtemp(prefix=f".{path.name}.old.", dir=path.parent))
+                    os.rmdir(old)
+                    _LIVE.add(old)
+                    os.rename(path, old)
+                    os.rename(tmp, path)
+            else:
+                os.rename(tmp, path)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    finally:
+        for p in (tmp, old):
+            if p is not None:
+                if p.exists() and p != path:
+                    shutil.rmtree(p, ignore_errors=True)
+                _LIVE.discard(p)

@@ -26,7 +26,7 @@ import numpy as np
 from .atomic import atomic_output
 from .errors import InputFileError
 
-__all__ = ["read_image", "write_png", "write_exr", "read_exr", "srgb_decode", "srgb_encode",
+__all__ = ["read_image", "exif_orientation", "write_png", "write_exr", "read_exr", "srgb_decode", "srgb_encode",
            "atomic_output", "MIN_IMAGE_SIDE", "MAX_IMAGE_SIDE"]
 
 MIN_IMAGE_SIDE = 32
@@ -76,6 +76,44 @@ def _check_size(path: Path, h: int, w: int) -> None:
 
 
 # ------------------------------------------------------------------ reading
+EXIF_ORIENTATION_TAG = 0x0112
+"""The EXIF Orientation tag: 1 = upright; 2-8 = mirrored and/or rotated (phones store the
+sensor's pixels and this tag instead of rotating the pixels)."""
+
+
+def exif_orientation(path) -> int:
+    """The EXIF Orientation value of an image file (1 when absent, unreadable or not EXIF).
+
+    :func:`read_image` applies it, as photo viewers do, so landmarks drawn on the photo as
+    displayed match the pixels; record this value next to results made from the image.
+    """
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            v = im.getexif().get(EXIF_ORIENTATION_TAG, 1)
+    except Exception:  # any unreadable file: read_image reports it properly
+        return 1
+    try:
+        v = int(v)
+    except (TypeError, ValueError):
+        return 1
+    return v if 1 <= v <= 8 else 1
+
+
+def _upright(im):
+    """The image as displayed: EXIF orientation applied (Pillow's ``ImageOps.exif_transpose``)."""
+    from PIL import ImageOps
+
+    try:
+        orientation = int(im.getexif().get(EXIF_ORIENTATION_TAG, 1))
+    except (TypeError, ValueError):
+        orientation = 1
+    if orientation in (2, 3, 4, 5, 6, 7, 8):
+        return ImageOps.exif_transpose(im)
+    return im
+
+
 def _png_bit_depth(path: Path) -> int | None:
     """Bit depth per sample from a PNG's IHDR chunk, or None when not a PNG.
 
@@ -93,6 +131,8 @@ def read_image(path, *, allow_grey: bool = False) -> np.ndarray:
 
     PNG/JPEG (and other 8-bit formats Pillow reads) are treated as sRGB-encoded and
     decoded to linear; ``.exr`` is read as linear already (its ``R, G, B`` channels).
+    An EXIF Orientation tag is applied (the pixels are returned as a viewer shows them;
+    :func:`exif_orientation` tells which value was applied).
 
     Args:
         path: the image file.
@@ -128,7 +168,8 @@ def read_image(path, *, allow_grey: bool = False) -> np.ndarray:
         raise InputFileError(path, "an 8-bit image",
                              f"a {depth}-bit PNG; convert it to 8-bit sRGB (or give a linear .exr)")
     try:
-        with Image.open(path) as im:
+        with Image.open(path) as im_file:
+            im = _upright(im_file)
             mode = im.mode
             w, h = im.size
             _check_size(path, h, w)
@@ -147,8 +188,8 @@ def read_image(path, *, allow_grey: bool = False) -> np.ndarray:
             if mode in ("1", "L"):
                 if not allow_grey:
                     raise InputFileError(path, "a colour (RGB) image",
-                                         f"a grey image (mode {mode}); pass allow_grey=True to use it "
-                                         "with the same value in R, G and B")
+                                         f"a grey image (mode {mode}); pass --allow-grey (allow_grey=True "
+                                         "from Python) to use it with the same value in R, G and B")
                 data = np.asarray(im.convert("L"), dtype=np.uint8)
                 data = np.repeat(data[..., None], 3, axis=2)
             else:

@@ -47,7 +47,8 @@ def read_pts(path, expected: int | None = 68) -> np.ndarray:
         top-left corner of the image): ``.pts`` values minus 0.5.
     Raises:
         InputFileError: missing file, missing ``{``/``}``, a line that is not two
-            numbers, or a point count differing from the header or from ``expected``.
+            numbers, a point count differing from the header or from ``expected``, or a
+            degenerate set (3 or more points on one spot or on one line).
     """
     path = Path(path)
     if not path.is_file():
@@ -94,7 +95,29 @@ def read_pts(path, expected: int | None = 68) -> np.ndarray:
         hdr = f"n_points header says {header_n}" if header_n is not None else "no n_points header"
         raise InputFileError(path, f"{want} points" if want is not None else f"{n} points",
                              f"{n} points between the braces ({hdr})")
-    return np.asarray(points, dtype=np.float64).reshape(n, 2) - PTS_OFFSET
+    pts = np.asarray(points, dtype=np.float64).reshape(n, 2)
+    _check_spread(path, pts)
+    return pts - PTS_OFFSET
+
+
+MIN_LANDMARK_EXTENT_PX = 4.0
+"""Smallest width and height (px) of a set of 3 or more landmarks; less is a degenerate file."""
+MIN_LANDMARK_ASPECT = 0.01
+"""Smallest ratio of the point cloud's minor to major axis; less means the points lie on a line."""
+
+
+def _check_spread(path: Path, pts: np.ndarray) -> None:
+    """Refuse degenerate point sets (all points at one place or on one line)."""
+    if len(pts) < 3:
+        return
+    extent = pts.max(axis=0) - pts.min(axis=0)
+    if extent.min() < MIN_LANDMARK_EXTENT_PX:
+        raise InputFileError(path, f"landmarks spread over at least {MIN_LANDMARK_EXTENT_PX:g} px in x and y",
+                             f"a degenerate point set {extent[0]:.3g} x {extent[1]:.3g} px")
+    sv = np.linalg.svd(pts - pts.mean(axis=0), compute_uv=False)
+    if sv[1] < MIN_LANDMARK_ASPECT * sv[0]:
+        raise InputFileError(path, "landmarks spread over an area (a face)",
+                             "points that lie on one line")
 
 
 def write_pts(path, points) -> Path:
