@@ -23,6 +23,7 @@ Schedules can be written as TOML (``--schedule FILE.toml``)::
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -202,7 +203,55 @@ def quick_schedule(final_resolution: int = 64) -> Schedule:
     ))
 
 
-def _stage_from_dict(d: dict[str, Any], source: str) -> Stage:
+_INT_KEYS = ("iterations", "resolution", "spp", "spp_grad", "n_shape", "n_color", "n_expression")
+_BOOL_KEYS = ("segmented", "landmarks")
+_TABLE_KEYS = ("learning_rates", "weights")
+
+
+def _type_name(v) -> str:
+    return {bool: "a boolean", int: "an integer", float: "a number", str: "a string", list: "an array",
+            dict: "a table"}.get(type(v), type(v).__name__)
+
+
+def _check_stage_types(d: Any, where: str, source: str) -> None:
+    """Refuse values of the wrong TOML type before the dataclasses see them."""
+    def bad(key, expected, v):
+        raise InputFileError(source, f"{where}: {key} = {expected}", f"{key} = {v!r} ({_type_name(v)})")
+
+    if not isinstance(d, dict):
+        raise InputFileError(source, f"{where}: a [[stage]] table (name = ..., iterations = ...)",
+                             f"{d!r} ({_type_name(d)}); write stages as [[stage]] tables")
+    if "name" in d and not isinstance(d["name"], str):
+        bad("name", "a string", d["name"])
+    for k in _INT_KEYS:
+        if k in d and (isinstance(d[k], bool) or not isinstance(d[k], int)):
+            bad(k, "an integer", d[k])
+        if k in d and d[k] < 0:
+            bad(k, "an integer >= 0", d[k])
+    for k in _BOOL_KEYS:
+        if k in d and not isinstance(d[k], bool):
+            bad(k, "true or false", d[k])
+    if "free" in d and (not isinstance(d["free"], list) or not all(isinstance(x, str) for x in d["free"])):
+        bad("free", "an array of names, e.g. [\"shape\", \"color\"]", d["free"])
+    for k in _TABLE_KEYS:
+        if k in d and not isinstance(d[k], dict):
+            bad(k, "a table", d[k])
+    for k, v in d.get("learning_rates", {}).items():
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+            bad(f"learning_rates.{k}", "a finite number >= 0", v)
+    for k, v in d.get("weights", {}).items():
+        if k == "sigma_rho":
+            if not isinstance(v, dict):
+                bad("weights.sigma_rho", "a table", v)
+            for kk, vv in v.items():
+                if isinstance(vv, bool) or not isinstance(vv, (int, float)) or not math.isfinite(vv) or vv <= 0:
+                    bad(f"weights.sigma_rho.{kk}", "a finite number > 0", vv)
+        elif isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            bad(f"weights.{k}", "a finite number", v)
+
+
+def _stage_from_dict(d: dict[str, Any], source: str, index: int = 0) -> Stage:
+    _check_stage_types(d, f"stage {index + 1}", source)
     d = dict(d)
     try:
         w = d.pop("weights", {}) or {}
@@ -228,6 +277,9 @@ def load_schedule(path) -> Schedule:
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise InputFileError(path, "TOML text", f"invalid TOML ({e})") from None
     stages = data.get("stage")
+    if isinstance(stages, dict):
+        raise InputFileError(path, "[[stage]] tables (double brackets: an array of tables)",
+                             "a single [stage] table")
     if not isinstance(stages, list) or not stages:
         raise InputFileError(path, "one or more [[stage]] tables", f"keys {sorted(data)}")
-    return Schedule(tuple(_stage_from_dict(s, str(path)) for s in stages))
+    return Schedule(tuple(_stage_from_dict(s, str(path), i) for i, s in enumerate(stages)))

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import json
 import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -130,52 +131,65 @@ def load_model(path) -> MorphableModel:
         z = np.load(path, allow_pickle=False)
     except (OSError, ValueError, zipfile.BadZipFile) as e:
         raise InputFileError(path, "a mitsuface model file (.npz archive)", f"unreadable data ({e})") from None
-    with z:
-        keys = set(z.files)
-        if "format" not in keys:
-            raise InputFileError(path, f"a {FORMAT} archive",
-                                 f"an archive without a 'format' entry (keys: {', '.join(sorted(keys)[:6])})")
-        fmt = str(z["format"])
-        if fmt != FORMAT:
-            raise InputFileError(path, f"a {FORMAT} archive", f"format {fmt!r}")
-        version = int(z["format_version"])
-        if version > FORMAT_VERSION:
-            raise InputFileError(path, f"format version <= {FORMAT_VERSION}",
-                                 f"version {version} (written by a newer mitsuface)")
-        try:
-            metadata = json.loads(str(z["metadata"]))
-            kind = str(z["expr/kind"])
-            if kind == "blendshapes":
-                expressions = Blendshapes(tuple(z["expr/names"].tolist()),
-                                          z["expr/deltas"].astype(np.float32), float(z["expr/prior_std"]))
-            elif kind == "pca":
-                expressions = _pca(z, "expr")
-            else:
-                expressions = None
-            segments = None
-            if "segments/names" in keys:
-                w = z["segments/weights"].astype(np.float32)
-                w = w / w.sum(axis=0, keepdims=True)
-                segments = Segmentation(tuple(z["segments/names"].tolist()), w)
-            attr_names = sorted({k.split("/")[1] for k in keys if k.startswith("attr/")})
-            attributes = tuple(
-                Attribute(n, z[f"attr/{n}/shape"], z[f"attr/{n}/color"], z[f"attr/{n}/expression"],
-                          str(z[f"attr/{n}/description"]), str(z[f"attr/{n}/unit"]))
-                for n in attr_names)
-            return MorphableModel(
-                shape=_pca(z, "shape"),
-                color=_pca(z, "color"),
-                triangles=z["triangles"],
-                expressions=expressions,
-                texcoords=z["texcoords"] if "texcoords" in keys else None,
-                face_texcoords=z["face_texcoords"] if "face_texcoords" in keys else None,
-                landmark_names=tuple(z["landmark_names"].tolist()),
-                landmark_vertices=z["landmark_vertices"],
-                segments=segments,
-                attributes=attributes,
-                metadata=metadata,
-            )
-        except KeyError as e:
-            raise InputFileError(path, f"a complete {FORMAT} archive", f"entry {e} missing") from None
-        except (ValueError, zipfile.BadZipFile, OSError) as e:
-            raise InputFileError(path, f"a consistent {FORMAT} archive", str(e)) from None
+    try:
+        with z:
+            return _read_archive(z, path)
+    except InputFileError:
+        raise
+    except KeyError as e:
+        raise InputFileError(path, f"a complete {FORMAT} archive", f"entry {e} missing") from None
+    except (ValueError, TypeError, IndexError, EOFError, zipfile.BadZipFile, zlib.error, OSError) as e:
+        raise InputFileError(path, f"an undamaged {FORMAT} archive",
+                             f"a damaged entry ({type(e).__name__}: {e})") from None
+
+
+def _read_archive(z, path: Path) -> MorphableModel:
+    """The model in an open archive (members are decompressed as they are read)."""
+    keys = set(z.files)
+    if "format" not in keys:
+        raise InputFileError(path, f"a {FORMAT} archive",
+                             f"an archive without a 'format' entry (keys: {', '.join(sorted(keys)[:6])})")
+    fmt = str(z["format"])
+    if fmt != FORMAT:
+        raise InputFileError(path, f"a {FORMAT} archive", f"format {fmt!r}")
+    version = int(z["format_version"])
+    if version > FORMAT_VERSION:
+        raise InputFileError(path, f"format version <= {FORMAT_VERSION}",
+                             f"version {version} (written by a newer mitsuface)")
+    try:
+        metadata = json.loads(str(z["metadata"]))
+        kind = str(z["expr/kind"])
+        if kind == "blendshapes":
+            expressions = Blendshapes(tuple(z["expr/names"].tolist()),
+                                      z["expr/deltas"].astype(np.float32), float(z["expr/prior_std"]))
+        elif kind == "pca":
+            expressions = _pca(z, "expr")
+        else:
+            expressions = None
+        segments = None
+        if "segments/names" in keys:
+            w = z["segments/weights"].astype(np.float32)
+            w = w / w.sum(axis=0, keepdims=True)
+            segments = Segmentation(tuple(z["segments/names"].tolist()), w)
+        attr_names = sorted({k.split("/")[1] for k in keys if k.startswith("attr/")})
+        attributes = tuple(
+            Attribute(n, z[f"attr/{n}/shape"], z[f"attr/{n}/color"], z[f"attr/{n}/expression"],
+                      str(z[f"attr/{n}/description"]), str(z[f"attr/{n}/unit"]))
+            for n in attr_names)
+        return MorphableModel(
+            shape=_pca(z, "shape"),
+            color=_pca(z, "color"),
+            triangles=z["triangles"],
+            expressions=expressions,
+            texcoords=z["texcoords"] if "texcoords" in keys else None,
+            face_texcoords=z["face_texcoords"] if "face_texcoords" in keys else None,
+            landmark_names=tuple(z["landmark_names"].tolist()),
+            landmark_vertices=z["landmark_vertices"],
+            segments=segments,
+            attributes=attributes,
+            metadata=metadata,
+        )
+    except KeyError as e:
+        raise InputFileError(path, f"a complete {FORMAT} archive", f"entry {e} missing") from None
+    except (ValueError, zipfile.BadZipFile, OSError) as e:
+        raise InputFileError(path, f"a consistent {FORMAT} archive", str(e)) from None
