@@ -1,0 +1,483 @@
+"""Bringing a 3D face scan into the model's correspondence (Blanz & Vetter 1999, §3).
+
+Steps (:func:`register_scan`):
+
+1. **Similarity** from the scan's 3D landmarks to the model's landmark vertices (Umeyama),
+   after converting the scan to millimetres when its size says it is in other units.
+2. **Model fit** to the scan geometry: shape and expression coefficients of the model and
+   the similarity, alternating closest-point matching (point-to-plane, with rejection of
+   scan-border and far matches) and a linear MAP solve with the model's prior
+   (coefficients in standard deviations, so the prior is ``|c|^2``).
+3. **Non-rigid refinement** of the fitted template onto the scan, by optimal-step
+   non-rigid ICP (:mod:`mitsuface.model.nicp`, the default) or by the paper's optic flow
+   between cylindrical maps (:mod:`mitsuface.model.cylinder_flow`).
+4. **Texture transfer**: per-vertex colour from the scan's closest surface point, and a
+   UV map on the model's layout with a mask of where the scan had no data.
+
+The registered vertices are in correspondence with the model's (vertex i is the same
+point of every registered face), so a folder of registered scans can be fed to
+:func:`mitsuface.model.build.build_model`; :func:`bootstrap_model` runs the paper's
+bootstrapping (register, build, refit, refine, rebuild).
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+import warnings
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+
+from .morphable import FaceCoefficients, MorphableModel
+from .nicp import NicpSettings, nicp
+from .rigid import Similarity, umeyama
+from .surface import SurfaceQuery, boundary_vertices, vertex_normals
+
+__all__ = ["FitSettings", "RegistrationSettings", "Registration", "register_scan", "fit_model_to_surface",
+           "face_region", "surface_distances", "transfer_colors", "uv_texture", "bootstrap_model",
+           "METHODS", "REGISTRATION_FORMAT", "REGISTRATION_VERSION"]
+
+REGISTRATION_FORMAT = "mitsuface-registration"
+REGISTRATION_VERSION = 1
+METHODS = ("nicp", "flow", "none")
+
+
+@dataclass(frozen=True)
+class FitSettings:
+    """Model fit to a surface (step 2).  Lengths in mm.
+
+    Attributes:
+        iterations: closest-point / solve rounds.
+        n_shape: shape components used (None: all).  expressions: fit expressions too.
+        sigma_mm: assumed noise of a point-to-plane residual (data weight 1/sigma^2).
+        effective_points: the data term is scaled to this many independent observations
+            (neighbouring residuals are strongly correlated; without it the prior vanishes).
+        landmark_sigma_mm: noise of a 3D landmark.
+        max_distance_mm: closest-point matches farther than this are rejected, at the end
+            of the schedule (the first rounds accept up to 3x this).
+        update_similarity: re-estimate the similarity from the matches each round.
+    """
+
+    iterations: int = 8
+    n_shape: int | None = None
+    expressions: bool = True
+    sigma_mm: float = 1.0
+    effective_points: float = 2000.0
+    landmark_sigma_mm: float = 3.0
+    max_distance_mm: float = 8.0
+    update_similarity: bool = True
+
+
+@dataclass(frozen=True)
+class RegistrationSettings:
+    """All settings of :func:`register_scan`.
+
+    Attributes:
+        method: ``"nicp"`` (default), ``"flow"`` (optic flow on cylindrical maps) or
+            ``"none"`` (the model fit only).
+        fit, nicp: settings of steps 2 and 3.
+        flow: settings of the optic-flow route (``None``: its defaults).
+        texture_size: side of the UV texture map in pixels (0: no UV map).
+        color_max_distance_mm: a registered vertex further than this from the scan gets no
+            colour (the no-data mask).
+    """
+
+    method: str = "nicp"
+    fit: FitSettings = FitSettings()
+    nicp: NicpSettings = NicpSettings()
+    flow: object | None = None
+    texture_size: int = 1024
+    color_max_distance_mm: float = 3.0
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ValueError(f"registration method must be one of {METHODS}, got {self.method!r}")
+
+
+@dataclass(frozen=True, eq=False)
+class Registration:
+    """A scan registered to a model.
+
+    Attributes:
+        vertices: (n, 3) float64 registered vertices, model frame, mm (in the model's
+            correspondence: n = model.n_vertices).
+        to_scan: similarity from the model frame (mm) to the scan's coordinates.
+        coefficients: the model fit of step 2 (shape, expression; colour projected from
+            the transferred colours when the model has a colour model).
+        fitted: (n, 3) the model fit's vertices (step 2), model frame.
+        colors: (n, 3) float32 linear RGB transferred from the scan (0 where no data).
+        color_valid: (n,) bool: the scan had data at the vertex.
+        texture, texture_mask: (S, S, 3) float32 UV map on the model's layout and (S, S)
+            bool mask of texels with scan data; None when no UV map was made.
+        residual_mm: (n,) distance from each registered vertex to the scan (NaN where the
+            closest scan point is on the scan's border, i.e. no data).
+        units_to_mm: factor from the scan's units to mm.
+        metrics: JSON-friendly figures (distances, landmark error, times).
+    """
+
+    vertices: np.ndarray
+    to_scan: Similarity
+    coefficients: FaceCoefficients
+    fitted: np.ndarray
+    colors: np.ndarray
+    color_valid: np.ndarray
+    texture: np.ndarray | None
+    texture_mask: np.ndarray | None
+    residual_mm: np.ndarray
+    units_to_mm: float
+    metrics: dict = field(default_factory=dict)
+
+    def vertices_in_scan(self) -> np.ndarray:
+        """(n, 3) registered vertices in the scan's own coordinates and units."""
+        return self.to_scan.apply(self.vertices)
+
+
+# ---------------------------------------------------------------- regions and distances
+def face_region(model: MorphableModel) -> np.ndarray:
+    """(n,) bool: the model's face region (forehead to chin, no ears or neck).
+
+    The model's ``metadata["regions"]["narrow_face"]["first_vertices"]`` when it has one
+    (the default ICT model: 6,694 vertices), otherwise every vertex.
+    """
+    n = model.n_vertices
+    try:
+        k = int(model.metadata["regions"]["narrow_face"]["first_vertices"])
+    except (KeyError, TypeError, ValueError):
+        return np.ones(n, bool)
+    out = np.zeros(n, bool)
+    out[:min(k, n)] = True
+    return out
+
+
+def _sub_triangles(triangles, keep) -> np.ndarray:
+    T = np.asarray(triangles, np.int64)
+    return T[np.all(keep[T], axis=1)]
+
+
+def surface_distances(registered, triangles, region, scan_vertices, scan_triangles) -> dict:
+    """Distances between a registered mesh (inside a region) and a scan, both ways, mm.
+
+    * registered -> scan: every region vertex to the scan surface, except those whose
+      closest scan point lies on the scan's open border (the scan has no data there).
+    * scan -> registered: every scan vertex to the region's surface, except those whose
+      closest point lies on the region's border (scan parts outside the face region).
+
+    Returns:
+        dict with ``reg_to_scan`` and ``scan_to_reg`` (each: median, p90, mean, max, count)
+        and ``per_vertex`` (n,) registered -> scan distances (NaN where excluded).
+    """
+    R = np.asarray(registered, np.float64)
+    region = np.asarray(region, bool)
+    sq = SurfaceQuery(scan_vertices, scan_triangles)
+    c = sq.query(R)
+    per_vertex = np.where(c.on_border, np.nan, c.distance)
+    d1 = per_vertex[region & np.isfinite(per_vertex)]
+    sub = _sub_triangles(triangles, region)
+    rq = SurfaceQuery(R, sub)
+    c2 = rq.query(scan_vertices)
+    d2 = c2.distance[~c2.on_border]
+
+    def stats(d):
+        if d.size == 0:
+            return {"median": None, "p90": None, "mean": None, "max": None, "count": 0}
+        return {"median": float(np.median(d)), "p90": float(np.percentile(d, 90)), "mean": float(d.mean()),
+                "max": float(d.max()), "count": int(d.size)}
+
+    return {"reg_to_scan": stats(d1), "scan_to_reg": stats(d2), "per_vertex": per_vertex}
+
+
+# ---------------------------------------------------------------- step 2: the model fit
+def _basis(model: MorphableModel, settings: FitSettings):
+    """(n, 3, k) displacement basis of [shape | expression] and (k,) prior std."""
+    ks = model.shape.n_components if settings.n_shape is None else min(settings.n_shape, model.shape.n_components)
+    B = [model.shape.scaled_basis[:, :ks]]
+    std = [np.ones(ks)]
+    ke = 0
+    if settings.expressions and model.expressions is not None:
+        ke = model.n_expressions
+        B.append(model.expressions.scaled_basis)
+        pstd = getattr(model.expressions, "prior_std", 1.0)
+        std.append(np.full(ke, float(pstd)))
+    Bm = np.hstack(B).astype(np.float64).reshape(model.n_vertices, 3, -1)
+    return Bm, np.concatenate(std), ks, ke
+
+
+def fit_model_to_surface(model: MorphableModel, target: SurfaceQuery, similarity: Similarity, *,
+                         scan_landmarks=None, settings: FitSettings = FitSettings(), region=None,
+                         progress: Callable[[str, float], None] | None = None):
+    """Fit shape and expression coefficients and the similarity to a scan surface (step 2).
+
+    The scan surface ``target`` is in the scan's (mm) frame; ``similarity`` maps the model
+    frame into it.  Each round matches model vertices to their closest scan points in
+    the scan frame, rejects border, far and back-facing matches, and solves
+
+        min_c  sum_i w |n_i . (s R v_i(c) + t - q_i)|^2 / sigma^2 + |L(c) - L_scan|^2 / sigma_L^2
+               + |c / std_prior|^2
+
+    (linear in c for a fixed similarity; the similarity is then re-estimated from the
+    matches by Umeyama).
+
+    Returns:
+        (FaceCoefficients, Similarity, (n, 3) model-frame vertices of the fit).
+    """
+    s = settings
+    Bm, pstd, ks, ke = _basis(model, s)
+    mean = model.shape.mean.astype(np.float64).reshape(-1, 3)
+    n = model.n_vertices
+    region = np.ones(n, bool) if region is None else np.asarray(region, bool)
+    lv = model.ibug68 if (scan_landmarks is not None and model.has_ibug68) else None
+    c = np.zeros(Bm.shape[2])
+    sim = similarity
+    tri = model.triangles
+    for it in range(s.iterations):
+        V = mean + Bm @ c
+        Vs = sim.apply(V)
+        N = vertex_normals(Vs, tri)
+        cl = target.query(Vs[region])
+        frac = it / max(s.iterations - 1, 1)
+        dmax = s.max_distance_mm * (3.0 - 2.0 * frac)
+        ok = (~cl.on_border) & (cl.distance < dmax) & (np.sum(N[region] * cl.normal, axis=1) > 0.5)
+        idx = np.nonzero(region)[0][ok]
+        q = cl.points[ok]
+        nrm = cl.normal[ok]
+        # residual n . (s R (mean + B c) + t - q): rows a = s n^T R B_i, b = n . (q - t - s R mean_i)
+        nR = sim.scale * nrm @ sim.rotation  # (k, 3): s R^T n
+        A = np.einsum("kj,kjc->kc", nR, Bm[idx])
+        b = np.einsum("kj,kj->k", nrm, q - sim.translation) - np.einsum("kj,kj->k", nR, mean[idx])
+        wd = (s.effective_points / max(len(idx), 1)) / s.sigma_mm ** 2
+        H = wd * A.T @ A + np.diag(1.0 / pstd ** 2)
+        g = wd * A.T @ b
+        if lv is not None:
+            L = np.asarray(scan_landmarks, np.float64)
+            BL = Bm[lv]  # (68, 3, k)
+            AL = sim.scale * np.einsum("ij,ljc->lic", sim.rotation, BL).reshape(-1, Bm.shape[2])
+            bL = (L - sim.apply(mean[lv])).reshape(-1)
+            wl = 1.0 / s.landmark_sigma_mm ** 2
+            H += wl * AL.T @ AL
+            g += wl * AL.T @ bL
+        c = np.linalg.solve(H, g)
+        if s.update_similarity:
+            V = mean + Bm @ c
+            src = [V[idx]]
+            dst = [q]
+            if lv is not None:
+                src.append(V[lv])
+                dst.append(np.asarray(scan_landmarks, np.float64))
+            sim = umeyama(np.vstack(src), np.vstack(dst))
+        if progress:
+            progress("model fit", (it + 1) / s.iterations)
+    V = mean + Bm @ c
+    shape = np.zeros(model.shape.n_components, np.float32)
+    shape[:ks] = c[:ks]
+    expr = np.zeros(model.n_expressions, np.float32)
+    if ke:
+        expr[:] = c[ks:ks + ke]
+    return FaceCoefficients(shape, np.zeros(model.color.n_components, np.float32), expr), sim, V
+
+
+# ---------------------------------------------------------------- step 4: colour
+def transfer_colors(points_scan, scan, max_distance: float):
+    """Colour of the scan at its closest surface points to ``points_scan`` (scan frame).
+
+    Returns:
+        ((k, 3) float32 linear RGB, (k,) bool valid: a closest point not on the scan's
+        border and nearer than ``max_distance`` in scan units, on a coloured scan).
+    """
+    from ..io.scan import sample_texture
+
+    P = np.asarray(points_scan, np.float64)
+    sq = SurfaceQuery(scan.vertices, scan.triangles)
+    c = sq.query(P)
+    valid = (~c.on_border) & (c.distance < max_distance)
+    if scan.texture is not None and scan.texcoords is not None:
+        uvt = scan.texcoords[scan.face_texcoords[c.triangle]]  # (k, 3, 2)
+        uv = np.einsum("kj,kjc->kc", c.bary, uvt)
+        col = sample_texture(scan.texture, uv)
+    elif scan.colors is not None:
+        col = np.einsum("kj,kjc->kc", c.bary, scan.colors[scan.triangles[c.triangle]]).astype(np.float32)
+    else:
+        return np.zeros((P.shape[0], 3), np.float32), np.zeros(P.shape[0], bool)
+    col = np.where(valid[:, None], col, 0.0).astype(np.float32)
+    return col, valid
+
+
+def uv_texture(model: MorphableModel, vertices_scan, scan, size: int, max_distance: float):
+    """A UV texture map of the scan on the model's UV layout (step 4).
+
+    Each texel inside a UV triangle is mapped to its point on the registered surface
+    (``vertices_scan``: registered vertices in the scan frame), then to the scan's
+    closest surface point and its colour.
+
+    Returns:
+        ((size, size, 3) float32 linear RGB, row 0 at v = 1; (size, size) bool mask of
+        texels with scan data), or (None, None) without UVs or colour.
+    """
+    from .preview import rasterize
+
+    if model.texcoords is None or not scan.has_color or size <= 0:
+        return None, None
+    uv = model.texcoords.astype(np.float64)
+    xy = np.stack([uv[:, 0] * size, (1.0 - uv[:, 1]) * size], axis=1)
+    FT = model.face_texcoords.astype(np.int64)
+    tri_id, bary = rasterize(xy, np.zeros(uv.shape[0]), FT, size, size)
+    hit = tri_id >= 0
+    V = np.asarray(vertices_scan, np.float64)
+    corners = V[model.triangles[tri_id[hit]]]  # (h, 3, 3)
+    pts = np.einsum("hj,hjc->hc", bary[hit].astype(np.float64), corners)
+    col, valid = transfer_colors(pts, scan, max_distance)
+    tex = np.zeros((size, size, 3), np.float32)
+    mask = np.zeros((size, size), bool)
+    ys, xs = np.nonzero(hit)
+    tex[ys, xs] = col
+    mask[ys, xs] = valid
+    return tex, mask
+
+
+# ---------------------------------------------------------------- the pipeline
+def _as_mm(scan, landmarks, units_to_mm: float | None):
+    from ..io.scan import ScanWarning, detect_units_to_mm
+
+    L = np.asarray(landmarks, np.float64)
+    f = detect_units_to_mm(L) if units_to_mm is None else float(units_to_mm)
+    if f != 1.0 and units_to_mm is None:
+        names = {1000.0: "metres", 10.0: "centimetres", 25.4: "inches"}
+        warnings.warn(f"{scan.source}: the face measures {np.linalg.norm(L[16] - L[0]):.4g} units across; "
+                      f"taking the scan to be in {names.get(f, f'units of {1 / f} mm')} and scaling by {f:g}",
+                      ScanWarning, stacklevel=3)
+    return f
+
+
+def register_scan(model: MorphableModel, scan, landmarks, *,
+                  settings: RegistrationSettings = RegistrationSettings(), units_to_mm: float | None = None,
+                  progress: Callable[[str, float], None] | None = None) -> Registration:
+    """Register a scan to a model (steps 1-4 of the module docstring).
+
+    Args:
+        model: the morphable model (with the 68 iBUG landmark vertices).
+        scan: a :class:`mitsuface.io.scan.Scan`.
+        landmarks: (68, 3) the scan's iBUG landmarks, scan coordinates.
+        units_to_mm: the scan's unit in mm; ``None`` detects it from the face's size
+            (warning when it is not 1).
+        progress: optional ``progress(stage, fraction_done)``.
+    Returns:
+        A :class:`Registration`.
+    """
+    if not model.has_ibug68:
+        raise ValueError("registration needs a model with the 68 iBUG landmark vertices")
+    times = {}
+    t0 = time.perf_counter()
+    f = _as_mm(scan, landmarks, units_to_mm)
+    to_mm = Similarity(f)
+    scan_mm = scan.transformed(to_mm)
+    L = np.asarray(landmarks, np.float64) * f
+    mean = model.shape.mean.astype(np.float64).reshape(-1, 3)
+    lv = model.ibug68
+    sim0 = umeyama(mean[lv], L)
+    target = SurfaceQuery(scan_mm.vertices, scan_mm.triangles)
+    region = face_region(model)
+    times["similarity_s"] = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    coeffs, sim, fitted = fit_model_to_surface(model, target, sim0, scan_landmarks=L, settings=settings.fit,
+                                               region=region, progress=progress)
+    times["model_fit_s"] = time.perf_counter() - t1
+    t2 = time.perf_counter()
+    fitted_s = sim.apply(fitted)  # scan frame, mm
+    if settings.method == "nicp":
+        reg_s = nicp(fitted_s, model.triangles, target, settings=settings.nicp, landmark_vertices=lv,
+                     landmark_targets=L, progress=progress)
+    elif settings.method == "flow":
+        from .cylinder_flow import FlowSettings, flow_register
+
+        reg_s = flow_register(fitted_s, model.triangles, scan_mm, sim, settings=settings.flow or FlowSettings(),
+                              region=region, progress=progress)
+    else:
+        reg_s = fitted_s
+    times["refine_s"] = time.perf_counter() - t2
+    t3 = time.perf_counter()
+    inv = sim.inverse()
+    vertices = inv.apply(reg_s)
+    colors, valid = transfer_colors(reg_s, scan_mm, settings.color_max_distance_mm)
+    to_scan = to_mm.inverse().compose(sim)  # model frame -> scan units
+    reg_units = to_scan.apply(vertices)
+    tex, mask = uv_texture(model, reg_units, scan, settings.texture_size, settings.color_max_distance_mm / f)
+    if model.color.n_components and np.any(valid):
+        coeffs = coeffs.replace(color=_project_colors(model, colors, valid))
+    times["texture_s"] = time.perf_counter() - t3
+    dist = surface_distances(reg_s, model.triangles, region, scan_mm.vertices, scan_mm.triangles)
+    dfit = surface_distances(fitted_s, model.triangles, region, scan_mm.vertices, scan_mm.triangles)
+    times["total_s"] = time.perf_counter() - t0
+    lm_err = np.linalg.norm(reg_s[lv] - L, axis=1)
+    lm_fit = np.linalg.norm(fitted_s[lv] - L, axis=1)
+    lm_init = np.linalg.norm(sim0.apply(mean[lv]) - L, axis=1)
+    metrics = {
+        "method": settings.method,
+        "units_to_mm": f,
+        "scale_model_to_scan_mm": sim.scale,
+        "face_region_vertices": int(region.sum()),
+        "registered": {k: dist[k] for k in ("reg_to_scan", "scan_to_reg")},
+        "model_fit": {k: dfit[k] for k in ("reg_to_scan", "scan_to_reg")},
+        "landmark_error_mm": {"registered_mean": float(lm_err.mean()), "registered_median": float(np.median(lm_err)),
+                              "model_fit_mean": float(lm_fit.mean()), "mean_face_similarity_mean": float(lm_init.mean()),
+                              "registered_inner_mean": float(lm_err[17:].mean()),
+                              "registered_jaw_mean": float(lm_err[:17].mean())},
+        "colour_coverage": float(valid[region].mean()),
+        "texture_coverage": None if mask is None else float(mask.mean()),
+        "times_s": {k: round(v, 3) for k, v in times.items()},
+    }
+    return Registration(vertices, to_scan, coeffs, fitted, colors, valid, tex, mask, dist["per_vertex"], f,
+                        metrics)
+
+
+def _project_colors(model: MorphableModel, colors, valid) -> np.ndarray:
+    """Colour coefficients of the transferred colours (valid vertices only, with the prior)."""
+    B = model.color.scaled_basis.astype(np.float64).reshape(model.n_vertices, 3, -1)[valid].reshape(-1, model.color.n_components)
+    r = (np.asarray(colors, np.float64)[valid] - model.color.mean.reshape(-1, 3)[valid]).reshape(-1)
+    sigma2 = 0.05 ** 2 * max(1.0, B.shape[0] / 3000.0)
+    H = B.T @ B / sigma2 + np.eye(B.shape[1])
+    return np.linalg.solve(H, B.T @ r / sigma2).astype(np.float32)
+
+
+# ---------------------------------------------------------------- bootstrapping
+def bootstrap_model(reference: MorphableModel, scans: Sequence, landmarks: Sequence, *, rounds: int = 1,
+                    n_components: int | None = None, settings: RegistrationSettings = RegistrationSettings(),
+                    progress: Callable[[str, float], None] | None = None):
+    """The paper's bootstrapping: register every scan, build a model, refit, refine, rebuild.
+
+    Args:
+        reference: the starting model (its mean is the reference face; its components,
+            if any, guide the first model fit).  It supplies the topology, landmarks, UVs
+            and face region of every model built.
+        scans, landmarks: the scans and their (68, 3) landmarks.
+        rounds: how many rebuild-and-reregister rounds follow the first registration.
+        n_components: components of each built model (None: all).
+    Returns:
+        (the final model, list of Registration or an Exception per scan).
+    """
+    from .build import Exemplars, build_model
+
+    model = reference
+    results: list = []
+    for r in range(rounds + 1):
+        results = []
+        for i, (sc, lm) in enumerate(zip(scans, landmarks)):
+            try:
+                results.append(register_scan(model, sc, lm, settings=settings))
+            except (ValueError, np.linalg.LinAlgError) as e:
+                results.append(e)
+            if progress:
+                progress(f"round {r} registering", (i + 1) / len(scans))
+        good = [x for x in results if isinstance(x, Registration)]
+        if len(good) < 2:
+            raise ValueError(f"only {len(good)} of {len(scans)} scans registered; a model needs 2")
+        V = np.stack([x.vertices for x in good])
+        C = np.stack([x.colors for x in good]) if all(np.all(x.color_valid) for x in good) else None
+        ex = Exemplars.from_arrays(V, reference.triangles, C)
+        built = build_model(ex, n_components=None if n_components is None else min(n_components, len(good) - 1),
+                            metadata={"provenance": f"bootstrapped from {len(good)} registered scans, round {r}"})
+        color = built.color if C is not None else reference.color
+        model = dataclasses.replace(reference, shape=built.shape, color=color if color.dim == reference.color.dim
+                                    else reference.color, expressions=reference.expressions,
+                                    attributes=(), metadata={**reference.metadata, **built.metadata,
+                                                             "name": "bootstrapped", "id": ""})
+    return model, results
