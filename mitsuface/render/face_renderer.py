@@ -27,6 +27,7 @@ import numpy as np
 
 from ..model.morphable import MorphableModel
 from ..params import LUMINANCE_WEIGHTS, Camera, RenderParameters
+from .albedo_source import AlbedoSource, VertexAlbedo, gather3
 from .drmodel import DrMorphableModel, rotation_dr
 from .variables import from_variables, to_variables
 
@@ -122,6 +123,9 @@ class FaceRenderer:
         model: the morphable model.
         camera: image size and intrinsics of the renders (focal is a variable).
         settings: renderer choice, integrator, samples.
+        albedo: where the diffuse albedo comes from (:mod:`.albedo_source`); default the
+            colour model per vertex (:class:`VertexAlbedo`), or a UV bitmap
+            (:class:`TextureAlbedo`, whose texels are the extra variable ``texture``).
     Example::
 
         choose_variant()
@@ -133,10 +137,14 @@ class FaceRenderer:
         dr.backward(loss)
     """
 
-    def __init__(self, model: MorphableModel, camera: Camera, settings: RenderSettings = RenderSettings()):
+    def __init__(self, model: MorphableModel, camera: Camera, settings: RenderSettings = RenderSettings(),
+                 *, albedo: AlbedoSource | None = None):
         self.model = model
         self.camera = camera
         self.settings = settings
+        self.albedo = VertexAlbedo() if albedo is None else albedo
+        self.albedo.prepare(model)
+        self._albedo_key = "face.bsdf.base_color" if settings.renderer == "pbr" else "face.bsdf.reflectance"
         self.dm = DrMorphableModel(model, n_shape=settings.n_shape, n_color=settings.n_color,
                                    n_expression=settings.n_expression, segmented=settings.segmented)
         self.n_segments = self.dm.n_segments if settings.segmented else 0
@@ -147,23 +155,30 @@ class FaceRenderer:
 
     # ------------------------------------------------------------------ build
     def _mesh(self) -> mi.Mesh:
-        m, s = self.model, self.settings
+        m, s, src = self.model, self.settings, self.albedo
         props = mi.Properties()
         if s.renderer == "pbr":
             # main_specular_sampling_rate 0.2: fewer samples wasted on the weak specular lobe
             # (measured per-pixel noise at 2 spp: 0.133 -> 0.083 on the default face)
-            bsdf = {"type": "principled",
-                    "base_color": {"type": "mesh_attribute", "name": "vertex_color"},
+            bsdf = {"type": "principled", "base_color": src.texture_dict(),
                     "roughness": 0.45, "specular": 0.35, "main_specular_sampling_rate": 0.2}
         else:
-            bsdf = {"type": "diffuse", "reflectance": {"type": "mesh_attribute", "name": "vertex_color"}}
+            bsdf = {"type": "diffuse", "reflectance": src.texture_dict()}
         props["bsdf"] = mi.load_dict(bsdf)
-        mesh = mi.Mesh("face", m.n_vertices, m.triangles.shape[0], props, has_vertex_normals=True)
-        mesh.add_attribute("vertex_color", 3, mi.Float(np.clip(m.color.mean, 0, 1)))
+        tris = np.asarray(src.mesh_triangles(m))
+        uv = src.mesh_texcoords()
+        V = m.shape.mean.reshape(-1, 3)
+        if src.vertex_ids is not None:
+            V = V[src.vertex_ids]
+        mesh = mi.Mesh("face", V.shape[0], tris.shape[0], props, has_vertex_normals=True,
+                       has_vertex_texcoords=uv is not None)
+        src.attach(mesh, m)
         p = mi.traverse(mesh)
-        V = (m.shape.mean.reshape(-1, 3) * MM + np.array([0, 0, -1.0], np.float32)).reshape(-1)
+        V = (V * MM + np.array([0, 0, -1.0], np.float32)).reshape(-1)
         p["vertex_positions"] = mi.Float(V.astype(np.float32))
-        p["faces"] = mi.UInt32(m.triangles.reshape(-1).astype(np.uint32))
+        p["faces"] = mi.UInt32(tris.reshape(-1).astype(np.uint32))
+        if uv is not None:
+            p["vertex_texcoords"] = mi.Float(np.ascontiguousarray(uv, np.float32).reshape(-1))
         p.update()
         return mesh
 
@@ -205,7 +220,7 @@ class FaceRenderer:
         else:
             keys = {"ambient": "integrator.ambient", "light_direction": "integrator.light_direction",
                     "directed": "integrator.light_irradiance"}
-        keys.update({"positions": "face.vertex_positions", "colors": "face.vertex_color",
+        keys.update({"positions": "face.vertex_positions", "normals": "face.vertex_normals",
                      "fov": "sensor.x_fov", "ppx": "sensor.principal_point_offset_x",
                      "ppy": "sensor.principal_point_offset_y"})
         missing = [k for k in keys.values() if k not in self.params]
@@ -216,8 +231,11 @@ class FaceRenderer:
 
     # ------------------------------------------------------------- variables
     def variables(self, p: RenderParameters) -> dict[str, mi.Float]:
-        """The latent Dr.Jit variables for parameters ``p`` (see :mod:`.variables`)."""
-        return to_variables(p, self.dm.sizes, self.n_segments, self.camera)
+        """The latent Dr.Jit variables for parameters ``p`` (see :mod:`.variables`), plus
+        those of the albedo source (``texture`` for :class:`TextureAlbedo`)."""
+        v = to_variables(p, self.dm.sizes, self.n_segments, self.camera)
+        v.update(self.albedo.variables())
+        return v
 
     def parameters(self, v: dict[str, mi.Float], base: RenderParameters) -> RenderParameters:
         """Parameters back from variables (``base`` supplies what ``v`` lacks)."""
@@ -257,8 +275,16 @@ class FaceRenderer:
         k, cam = self._keys, self.camera
         P = self.camera_points_mm(v)
         self.last_points_mm = P
-        self.params[k["positions"]] = dr.ravel(P * MM)
-        self.params[k["colors"]] = self.dm.albedo(v["color"], self.n_segments > 0)
+        ids = self.albedo.vertex_ids
+        if ids is None:
+            self.params[k["positions"]] = dr.ravel(P * MM)
+        else:  # the mesh is split along UV seams: one Mitsuba vertex per UV
+            idx = getattr(self, "_split_ids", None)
+            if idx is None:
+                idx = self._split_ids = mi.UInt32(np.asarray(ids, np.uint32))
+            self.params[k["positions"]] = dr.ravel(gather3(mi.Point3f, P, idx) * MM)
+            self.params[k["normals"]] = dr.ravel(self.albedo.normals(P))
+        self.albedo.write(self.params, self._albedo_key, v, self.dm, self.n_segments > 0)
         f = dr.gather(mi.Float, v["focal"], 0)
         self.params[k["fov"]] = 2.0 * dr.atan(cam.width_px / (2.0 * f)) * (180.0 / math.pi)
         cx, cy = cam.principal_point

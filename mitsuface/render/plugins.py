@@ -5,7 +5,8 @@
   Parameters ``direction`` (towards the light, world frame) and ``irradiance`` (RGB).
 * ``mf_phong``: the paper's illumination model as an integrator, the baseline renderer:
   per primary ray, ``L = rho * (ambient + E/pi * max(0, n.l) * V) + E/pi * ks * max(0, r.v)^nu * V``
-  with ``rho`` the per-vertex albedo (mesh attribute ``vertex_color``), ``E`` the directed
+  with ``rho`` the diffuse reflectance of the shape's BSDF (the albedo source's per-vertex
+  attribute or UV bitmap), ``E`` the directed
   irradiance, ``l`` the light direction, ``V`` the cast-shadow visibility (optional, as in
   the paper), ``r`` the reflected light direction and ``v`` the view direction.  The
   ambient term has no occlusion and no noise, like the paper's.  Differentiable in every
@@ -108,7 +109,9 @@ class PhongIntegrator(mi.ad.integrators.common.ADIntegrator):
         with dr.resume_grad(when=not primal):
             si = scene.ray_intersect(ray, ray_flags=mi.RayFlags.All, coherent=True, active=active)
             valid = si.is_valid() & active
-            albedo = si.shape.eval_attribute_3("vertex_color", si, valid)
+            # the face BSDF's diffuse colour: the albedo source's texture (per-vertex
+            # attribute or UV bitmap, see mitsuface.render.albedo_source)
+            albedo = si.bsdf().eval_diffuse_reflectance(si, valid)
             v = -ray.d
             n = si.sh_frame.n
             n = dr.select(dr.dot(n, v) < 0, -n, n)
