@@ -4,9 +4,10 @@ A detector takes an sRGB 8-bit image (H, W, 3) and returns every face it finds a
 :class:`Detection`: 68 points in the iBUG order, in internal image coordinates
 (continuous pixels from the top-left *corner*, see :mod:`mitsuface.io.landmarks`).
 
-The one implementation is dlib's HOG face detector with its 68-point shape predictor
+Two implementations: :class:`MediaPipeDetector` (the default of ``"auto"``, in the
+default install; below) and dlib's HOG face detector with its 68-point shape predictor
 (``shape_predictor_68_face_landmarks.dat`` from the ``face-recognition-models`` package),
-an optional extra: ``pip install 'mitsuface[detect]'``.  The predictor was trained on the
+an optional extra: ``pip install 'mitsuface[detect]'``.  dlib's predictor was trained on the
 iBUG 300-W data set, whose annotations are licensed for non-commercial research use only;
 check those terms before using its output commercially (or give your own landmarks in a
 ``.pts`` file).
@@ -28,15 +29,24 @@ different person or a false positive: the call of dlib's own example,
 upsampled image; ``detector(image, 0)`` finds only Einstein) produce warnings, logged and
 returned by :func:`detect_face`.
 
-Alternative not taken: MediaPipe's FaceLandmarker (PyPI ``mediapipe``; its model card
-states Apache-2.0) runs offline in ~20 ms, but it gives 478 mesh points, not the iBUG 68
-that the model's landmarks and ``.pts`` files use, so it would need a curated mapping (to
-the 68 or to model vertices); and it found no face at all in the grey, small-face
-``einstein.jpg``.
+MediaPipe (the default, installed with mitsuface): Google's FaceLandmarker bundle
+(``mitsuface/data/face_landmarker.task``, Apache-2.0, see
+``mitsuface/data/LICENSE-MediaPipe-FaceLandmarker.txt``) run through the PyPI package
+``mediapipe``.  Its 478 mesh points are mapped to the iBUG 68 by the derived sparse affine
+map of :mod:`.mediapipe_ibug68`.  Its face detector (BlazeFace short range) expects a face
+that fills a good part of its 128 x 128 input, so it misses small faces in a large picture
+(it finds no face in the full ``einstein.jpg``).  :class:`MediaPipeDetector` therefore
+searches a fixed pyramid of overlapping square tiles when the whole image gives no face
+(each level's tile side is 1/sqrt(2) of the previous one, half-tile stride, down to
+:data:`MP_MIN_TILE_PX`), merges the candidate boxes by non-maximum suppression, and
+verifies each candidate by running the landmarker on a square crop
+(:data:`MP_CROP_FACTOR` x the box) centred on it: a candidate counts only if the
+landmarker finds a face there whose mesh lies on the box.  Everything is deterministic.
 """
 from __future__ import annotations
 
 import logging
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol, runtime_checkable
@@ -45,7 +55,8 @@ import numpy as np
 
 from ..io.errors import InputFileError
 
-__all__ = ["Detection", "LandmarkDetector", "DlibDetector", "DetectorUnavailableError",
+__all__ = ["Detection", "LandmarkDetector", "DlibDetector", "MediaPipeDetector", "MeshFace",
+           "DetectorUnavailableError",
            "NoFaceError", "get_detector", "available_detectors", "detect_face",
            "detect_landmarks", "choose_detection", "to_srgb_uint8", "DETECTORS"]
 
@@ -228,7 +239,288 @@ class DlibDetector:
         return out
 
 
-DETECTORS = {"dlib": DlibDetector}
+MP_BUNDLE = "face_landmarker.task"
+"""The MediaPipe FaceLandmarker bundle shipped in ``mitsuface/data``."""
+MP_MIN_SCORE = 0.5
+"""Face detector score needed for a candidate (MediaPipe's own default)."""
+MP_MIN_TILE_PX = 160
+"""Smallest tile of the search pyramid (finds faces down to about a third of it)."""
+MP_CROP_FACTOR = 3.0
+"""Side of the verification / landmark crop, in face-box sides."""
+MP_CROP_MIN_PX = 256
+"""Crops smaller than this are resampled up to it (bicubic) before MediaPipe sees them."""
+MP_REFINE_PASSES = 1
+"""Re-crops centred on the last mesh and turned upright (see ``_landmarks_at``)."""
+MP_MAX_CANDIDATES = 8
+"""At most this many candidate boxes (best scores first) are verified by the landmarker."""
+
+MP_INSTALL_HINT = ("pip install mediapipe (a dependency of mitsuface; its FaceLandmarker bundle "
+                   "ships in mitsuface/data), or use --detector dlib, or give the landmarks "
+                   "yourself with --landmarks FILE.pts")
+
+
+@dataclass(frozen=True)
+class MeshFace:
+    """One face as MediaPipe's 478 points (internal image coordinates; z in pixels, scaled
+    like x, towards the camera negative), its detector box and score."""
+
+    points: np.ndarray
+    box: tuple[float, float, float, float]
+    score: float
+
+
+class _NativeStderrToLog:
+    """Send what native code writes to file descriptor 2 (MediaPipe's glog/TFLite start-up
+    chatter) to this module's DEBUG log instead of the terminal."""
+
+    def __enter__(self):
+        import sys
+        import tempfile
+
+        try:
+            sys.stderr.flush()
+            self._saved = os.dup(2)
+        except (OSError, ValueError):
+            self._saved = None
+            return self
+        self._tmp = tempfile.TemporaryFile()
+        os.dup2(self._tmp.fileno(), 2)
+        return self
+
+    def __exit__(self, *exc):
+        if self._saved is None:
+            return False
+        os.dup2(self._saved, 2)
+        os.close(self._saved)
+        self._tmp.seek(0)
+        text = self._tmp.read().decode("utf-8", "replace").strip()
+        self._tmp.close()
+        if text:
+            log.debug("mediapipe: %s", text)
+        return False
+
+
+def _square_tiles(h: int, w: int, side: int) -> list[tuple[int, int]]:
+    """Top-left corners of square tiles of ``side`` covering (h, w) with about half-tile overlap."""
+    def starts(n):
+        if side >= n:
+            return [0]
+        k = int(np.ceil((n - side) / (side / 2))) + 1
+        return sorted({int(round(v)) for v in np.linspace(0, n - side, k)})
+    return [(x, y) for y in starts(h) for x in starts(w)]
+
+
+def _bbox(p: np.ndarray) -> tuple[float, float, float, float]:
+    return (float(p[:, 0].min()), float(p[:, 1].min()), float(p[:, 0].max()), float(p[:, 1].max()))
+
+
+def _square_frame(centre, side: float, angle: float, out: int) -> tuple[np.ndarray, np.ndarray]:
+    """(A, c) with image point = A @ crop point + c for an ``out`` x ``out`` crop of a square
+    of ``side`` pixels centred on ``centre``, turned by ``angle`` (continuous coordinates)."""
+    s = side / out
+    ca, sa = np.cos(angle), np.sin(angle)
+    A = s * np.array([[ca, -sa], [sa, ca]])
+    c = np.asarray(centre, np.float64) - A @ np.array([out / 2.0, out / 2.0])
+    return A, c
+
+
+def _warp(img: np.ndarray, A: np.ndarray, c: np.ndarray, out: int) -> np.ndarray:
+    """The ``out`` x ``out`` image whose point x is ``img`` at ``A @ x + c`` (bicubic; mid-grey
+    outside).  Pillow's affine transform maps output pixel centres in the same continuous
+    convention, so an integer shift with A = I is an exact crop (tested)."""
+    from PIL import Image
+
+    data = (A[0, 0], A[0, 1], c[0], A[1, 0], A[1, 1], c[1])
+    im = Image.fromarray(img).transform((out, out), Image.AFFINE, data, resample=Image.BICUBIC,
+                                        fillcolor=(127, 127, 127))
+    return np.asarray(im)
+
+
+def _nms(boxes: list[tuple[tuple[float, float, float, float], float]], iou: float = 0.3):
+    """Greedy non-maximum suppression: best score first, drop boxes overlapping a kept one."""
+    kept: list[tuple[tuple[float, float, float, float], float]] = []
+    for box, s in sorted(boxes, key=lambda bs: -bs[1]):
+        if all(_iou(box, k) <= iou for k, _ in kept):
+            kept.append((box, s))
+    return kept
+
+
+class MediaPipeDetector:
+    """Google MediaPipe FaceLandmarker (Apache-2.0), 478 points mapped to the iBUG 68.
+
+    Args:
+        bundle: the ``.task`` file (default: the one shipped in ``mitsuface/data``).
+        min_score: face detector score needed for a candidate.
+        mapping: a :class:`~.mediapipe_ibug68.LandmarkMapping` (default: the shipped one).
+    Raises:
+        DetectorUnavailableError: ``mediapipe`` is not installed.
+    """
+
+    name = "mediapipe"
+
+    def __init__(self, bundle: str | Path | None = None, min_score: float = MP_MIN_SCORE,
+                 mapping=None) -> None:
+        try:
+            with _NativeStderrToLog():
+                import mediapipe
+                from mediapipe.tasks.python import BaseOptions, vision
+        except ImportError as e:
+            raise DetectorUnavailableError(
+                f"the MediaPipe landmark detector is not installed ({e}): {MP_INSTALL_HINT}") from None
+        import zipfile
+
+        from ..data import data_path
+
+        self._mp, self._vision, self._base = mediapipe, vision, BaseOptions
+        self.bundle = Path(bundle) if bundle is not None else data_path(MP_BUNDLE)
+        try:
+            self._bundle_bytes = self.bundle.read_bytes()
+            with zipfile.ZipFile(self.bundle) as z:
+                self._detector_bytes = z.read("face_detector.tflite")
+        except (OSError, KeyError, zipfile.BadZipFile) as e:
+            raise InputFileError(self.bundle, "a MediaPipe FaceLandmarker .task bundle "
+                                 "(zip with face_detector.tflite)", str(e)) from None
+        self.min_score = float(min_score)
+        self._mapping = mapping
+
+    @property
+    def mapping(self):
+        """The 478 -> 68 map (the shipped one unless given)."""
+        if self._mapping is None:
+            from .mediapipe_ibug68 import default_mapping
+
+            self._mapping = default_mapping()
+        return self._mapping
+
+    # ------------------------------------------------------------------ parts
+    def _mp_image(self, rgb8: np.ndarray):
+        return self._mp.Image(image_format=self._mp.ImageFormat.SRGB, data=np.ascontiguousarray(rgb8))
+
+    def _open(self):
+        v, B = self._vision, self._base
+        det = v.FaceDetector.create_from_options(v.FaceDetectorOptions(
+            base_options=B(model_asset_buffer=self._detector_bytes),
+            min_detection_confidence=self.min_score))
+        lmk = v.FaceLandmarker.create_from_options(v.FaceLandmarkerOptions(
+            base_options=B(model_asset_buffer=self._bundle_bytes), num_faces=3,
+            min_face_detection_confidence=self.min_score, min_face_presence_confidence=self.min_score))
+        return det, lmk
+
+    def _candidates(self, det, img: np.ndarray, sides: list[int | None]):
+        """Detector boxes (full-image coordinates) over the tiles of the given levels."""
+        h, w = img.shape[:2]
+        scale = 1.0
+        small = img
+        if max(h, w) > MAX_DETECT_SIDE:
+            from PIL import Image
+
+            scale = MAX_DETECT_SIDE / max(h, w)
+            small = np.asarray(Image.fromarray(img).resize(
+                (max(1, round(w * scale)), max(1, round(h * scale))), Image.BILINEAR))
+        sh, sw = small.shape[:2]
+        boxes = []
+        for side in sides:
+            tiles = [(0, 0, sw, sh)] if side is None else [(x, y, side, side)
+                                                        for x, y in _square_tiles(sh, sw, side)]
+            for x, y, tw, th in tiles:
+                res = det.detect(self._mp_image(small[y:y + th, x:x + tw]))
+                for d in res.detections:
+                    b = d.bounding_box
+                    s = float(d.categories[0].score) if d.categories else 0.0
+                    box = ((x + b.origin_x) / scale, (y + b.origin_y) / scale,
+                           (x + b.origin_x + b.width) / scale, (y + b.origin_y + b.height) / scale)
+                    boxes.append((box, s))
+        return boxes
+
+    def _mesh_in_square(self, lmk, img: np.ndarray, centre, side: float, angle: float):
+        """The landmarker on a square of ``side`` pixels centred on ``centre`` and turned by
+        ``angle`` (radians, image coordinates: x right, y down), resampled to at least
+        :data:`MP_CROP_MIN_PX` pixels; every face found, as (478, 3) image-coordinate points."""
+        out = int(max(MP_CROP_MIN_PX, np.ceil(side)))
+        A, c = _square_frame(centre, side, angle, out)
+        crop = _warp(img, A, c, out)
+        res = lmk.detect(self._mp_image(crop))
+        faces = []
+        for face in res.face_landmarks:
+            q = np.array([[f.x * out, f.y * out, f.z * out] for f in face], np.float64)
+            p = np.empty_like(q)
+            p[:, :2] = q[:, :2] @ A.T + c
+            p[:, 2] = q[:, 2] * (side / out)
+            faces.append(p)
+        return faces
+
+    def _landmarks_at(self, lmk, img: np.ndarray, box) -> np.ndarray | None:
+        """The face on a candidate ``box``: the landmarker on a square crop
+        (:data:`MP_CROP_FACTOR` x the box) centred on it, then once more on the same size of
+        square centred on that mesh and turned upright (the line between its iris centres
+        horizontal), as MediaPipe's own tracking re-crops from the last landmarks; the face
+        whose mesh centre lies in the box, or ``None``."""
+        l, t, r, b = box
+        side = MP_CROP_FACTOR * max(r - l, b - t)
+        best = None
+        for p in self._mesh_in_square(lmk, img, ((l + r) / 2, (t + b) / 2), side, 0.0):
+            mbox = _bbox(p)
+            cx, cy = (mbox[0] + mbox[2]) / 2, (mbox[1] + mbox[3]) / 2
+            o = _iou(mbox, box)
+            if l <= cx <= r and t <= cy <= b and o > 0.2 and (best is None or o > best[1]):
+                best = (p, o)
+        if best is None:
+            return None
+        p = best[0]
+        for _ in range(MP_REFINE_PASSES):
+            d = p[473:478, :2].mean(0) - p[468:473, :2].mean(0)
+            angle = float(np.arctan2(d[1], d[0]))
+            if d[0] < 0:                       # keep the face upright whichever iris is first
+                angle -= np.pi
+            mbox = _bbox(p)
+            centre = ((mbox[0] + mbox[2]) / 2, (mbox[1] + mbox[3]) / 2)
+            again = [q for q in self._mesh_in_square(lmk, img, centre, side, angle)
+                     if _iou(_bbox(q), mbox) > 0.5]
+            if not again:
+                break
+            p = max(again, key=lambda q: _iou(_bbox(q), mbox))
+        return p
+
+    # ------------------------------------------------------------------ API
+    def detect_mesh(self, image_srgb_uint8: np.ndarray) -> list[MeshFace]:
+        """All verified faces as 478 MediaPipe points, best score first."""
+        img = to_srgb_uint8(image_srgb_uint8)
+        h, w = img.shape[:2]
+        s = min(h, w) * (min(1.0, MAX_DETECT_SIDE / max(h, w)))
+        levels: list[int] = []
+        side = s / np.sqrt(2.0)
+        while side >= MP_MIN_TILE_PX:
+            levels.append(int(round(side)))
+            side /= np.sqrt(2.0)
+        with _NativeStderrToLog():
+            det, lmk = self._open()
+            try:
+                faces: list[MeshFace] = []
+                for sides in ([None], levels):
+                    if not sides:
+                        continue
+                    for box, score in _nms(self._candidates(det, img, sides))[:MP_MAX_CANDIDATES]:
+                        pts = self._landmarks_at(lmk, img, box)
+                        if pts is None:
+                            continue
+                        if any(_iou(_bbox(pts), _bbox(f.points)) > 0.5 for f in faces):
+                            continue
+                        faces.append(MeshFace(pts, box, score))
+                    if faces:          # the whole image found a face: no tile search
+                        break
+            finally:
+                lmk.close()
+                det.close()
+        faces.sort(key=lambda f: -f.score)
+        return faces
+
+    def detect(self, image_srgb_uint8: np.ndarray) -> list[Detection]:
+        off = np.asarray(self.mapping.metadata.get("offset_px", (0.0, 0.0)), np.float64)
+        return [Detection(self.mapping.apply(f.points[:, :2]) + off, f.box, f.score)
+                for f in self.detect_mesh(image_srgb_uint8)]
+
+
+DETECTORS = {"mediapipe": MediaPipeDetector, "dlib": DlibDetector}
 """Detector name -> class; "auto" picks the first that is installed, in this order."""
 
 
@@ -245,7 +537,8 @@ def available_detectors() -> list[str]:
 
 
 def get_detector(name: str = "auto") -> LandmarkDetector:
-    """A landmark detector by name ("auto" = the first installed one, "dlib").
+    """A landmark detector by name: "auto" (MediaPipe, else dlib: the first installed one in
+    :data:`DETECTORS` order), "mediapipe" or "dlib".
 
     Raises:
         ValueError: unknown name.
