@@ -213,6 +213,10 @@ def _type_name(v) -> str:
             dict: "a table"}.get(type(v), type(v).__name__)
 
 
+def _field_types(cls) -> dict[str, str]:
+    return {f.name: str(f.type) for f in dataclasses.fields(cls)}
+
+
 def _check_stage_types(d: Any, where: str, source: str) -> None:
     """Refuse values of the wrong TOML type before the dataclasses see them."""
     def bad(key, expected, v):
@@ -239,6 +243,7 @@ def _check_stage_types(d: Any, where: str, source: str) -> None:
     for k, v in d.get("learning_rates", {}).items():
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
             bad(f"learning_rates.{k}", "a finite number >= 0", v)
+    _WEIGHT_TYPES = _field_types(EnergyWeights)
     for k, v in d.get("weights", {}).items():
         if k == "sigma_rho":
             if not isinstance(v, dict):
@@ -246,6 +251,9 @@ def _check_stage_types(d: Any, where: str, source: str) -> None:
             for kk, vv in v.items():
                 if isinstance(vv, bool) or not isinstance(vv, (int, float)) or not math.isfinite(vv) or vv <= 0:
                     bad(f"weights.sigma_rho.{kk}", "a finite number > 0", vv)
+        elif _WEIGHT_TYPES.get(k) == "bool":
+            if not isinstance(v, bool):
+                bad(f"weights.{k}", "true or false", v)
         elif isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
             bad(f"weights.{k}", "a finite number", v)
 
