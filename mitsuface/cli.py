@@ -1,12 +1,18 @@
 """The ``mitsuface`` command line.  Every command calls the library; no logic lives here.
 
-Bad input gives one line ``mitsuface: error: FILE: expected ..., found ...`` and exit
-status 2; nothing already in the output location is overwritten in that case.
+Bad input gives one line ``mitsuface: error: FILE: expected ..., found ...`` (or
+``ARGUMENT: expected ..., found ...``) and exit status 2; every argument and input is
+checked before work starts (:mod:`mitsuface.validate`), and nothing already in the output
+location is overwritten in that case.  Any other failure is one line too, with a hint to
+rerun with ``--debug`` for the traceback (exit status 1).  SIGINT/SIGTERM remove temporary
+files and exit 130/143.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -25,9 +31,12 @@ def _model(path):
 
 
 def _variant(args):
-    from .render.variant import choose_variant
+    from .render.variant import choose_variant, set_deterministic
 
-    return choose_variant(getattr(args, "variant", "auto"))
+    v = choose_variant(getattr(args, "variant", "auto"))
+    if getattr(args, "deterministic", False):
+        set_deterministic()
+    return v
 
 
 def _save_face(model, c, out: Path, name: str, fmt: str) -> Path:
@@ -52,13 +61,9 @@ def _write_faces(model, named_faces, out: Path, fmt: str, sheet: bool) -> None:
 
 
 def _load_coefficients(model, path):
-    from .io.errors import InputFileError
-    from .params import RenderParameters
+    from .validate import load_params
 
-    p = RenderParameters.load(path)
-    if p.model_id and p.model_id != model.id:
-        raise InputFileError(path, f"coefficients of model {model.id}", f"coefficients of model {p.model_id}")
-    return p
+    return load_params(path, model)
 
 
 def _sheet(model, coeffs, out: Path, name="sheet.png") -> Path:
@@ -126,10 +131,7 @@ def cmd_edit(args) -> int:
     c = p.coefficients
     for spec in args.attribute:
         name, _, s = spec.partition("=")
-        try:
-            strength = float(s) if s else 1.0
-        except ValueError:
-            raise SystemExit(f"mitsuface: error: --attribute {spec!r}: expected NAME=STRENGTH") from None
+        strength = float(s) if s else 1.0  # checked by validate()
         c = apply_attribute(m, c, name, strength, keep_others=not args.no_keep_others)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -163,12 +165,12 @@ def cmd_convert_model(args) -> int:
 
 
 def cmd_render(args) -> int:
-    _variant(args)
-    from .render.scene_file import render_in_scene
-
     m = _model(args.model)
     src = Path(args.params)
     face = _load_coefficients(m, src) if src.suffix.lower() == ".json" else src
+    _variant(args)
+    from .render.scene_file import render_in_scene
+
     images = render_in_scene(m, face, args.scene, spp=args.spp, width=args.width, height=args.height,
                              turntable=args.turntable)
     from .io.image import write_exr, write_png
@@ -213,28 +215,32 @@ def _progress_printer():
 
 
 def _run_fit(args, images, landmarks, out) -> int:
-    _variant(args)
     from .fit.outputs import write_fit_outputs
     from .fit.pipeline import fit_photos, load_photo
     from .fit.schedule import default_schedule, load_schedule
+    from .io.image import exif_orientation
+    from .validate import check_fit_inputs, check_schedule_limits
 
-    m = _model(args.model)
-    if landmarks and len(landmarks) not in (1, len(images)):
-        raise SystemExit(f"mitsuface: error: {len(images)} images but {len(landmarks)} --landmarks")
-    lms = landmarks or ["auto"]
-    if len(lms) == 1:
-        lms = lms * len(images)
-    photos = [load_photo(img, None if lm == "auto" else lm, allow_grey=args.allow_grey)
-              for img, lm in zip(images, lms)]
+    # every input is read and checked before the variant is chosen and the fit starts
+    lms = check_fit_inputs(images, landmarks, no_limits=args.no_limits)
     schedule = load_schedule(args.schedule) if args.schedule else default_schedule(args.resolution)
     if args.iterations_scale != 1.0:
         schedule = schedule.scaled(args.iterations_scale)
+    check_schedule_limits(schedule, args.schedule or "--resolution/--iterations-scale", no_limits=args.no_limits)
+    photos = [load_photo(img, None if lm == "auto" else lm, allow_grey=args.allow_grey)
+              for img, lm in zip(images, lms)]
+    m = _model(args.model)
+    _variant(args)
     t0 = time.perf_counter()
     pf = fit_photos(m, photos, renderer=args.renderer, schedule=schedule, seed=args.seed,
                     callback=None if args.quiet else _progress_printer())
-    files = write_fit_outputs(m, pf, out, renderer=args.renderer, spp=args.spp)
     summary = _fit_summary(m, pf, time.perf_counter() - t0)
-    (Path(out) / "summary.json").write_text(json.dumps(summary, indent=1))
+    summary["deterministic"] = bool(args.deterministic)
+    summary["seed"] = int(args.seed)
+    for entry, img in zip(summary["images"], images):
+        entry["exif_orientation"] = exif_orientation(img)  # applied on reading (1 = none)
+    files = write_fit_outputs(m, pf, out, renderer=args.renderer, spp=args.spp,
+                              extra_files={"summary.json": lambda path: path.write_text(json.dumps(summary, indent=1))})
     for name in sorted(files):
         print(files[name])
     print(json.dumps(summary, indent=1))
@@ -267,6 +273,7 @@ def cmd_demo(args) -> int:
     from .data import data_path
 
     args.allow_grey = False
+    args.no_limits = getattr(args, "no_limits", False)
     return _run_fit(args, [data_path("astronaut.png")], [str(data_path("astronaut.pts"))], args.out)
 
 
@@ -351,6 +358,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--height", type=int, default=None)
     p.add_argument("--turntable", type=int, default=0, help="render N views around the face")
     p.add_argument("--variant", default="auto")
+    p.add_argument("--deterministic", action="store_true",
+                   help="bitwise-reproducible output: Dr.Jit on one thread (slower)")
     p.set_defaults(func=cmd_render)
 
     def fit_args(p):
@@ -362,6 +371,8 @@ def _parser() -> argparse.ArgumentParser:
         p.add_argument("--seed", type=int, default=0)
         p.add_argument("--spp", type=int, default=32, help="samples per pixel of the output renders")
         p.add_argument("--variant", default="auto")
+        p.add_argument("--deterministic", action="store_true",
+                       help="bitwise-identical results for a seed: Dr.Jit on one thread (slower, see README)")
         p.add_argument("--quiet", action="store_true")
         p.add_argument("--out", required=True)
 
@@ -375,27 +386,114 @@ def _parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="fit the default model to the bundled portrait")
     fit_args(p)
     p.set_defaults(func=cmd_demo)
+    _add_common_flags(ap, sub)
     return ap
+
+
+def _add_common_flags(ap: argparse.ArgumentParser, sub) -> None:
+    """--debug and --no-limits on the main parser and every subcommand (also ones added later)."""
+    debug_help = "show the traceback of an unexpected error"
+    ap.add_argument("--debug", action="store_true", help=debug_help)
+    ap.add_argument("--no-limits", action="store_true", help="lift the limits against runaway work")
+    for p in sub.choices.values():
+        opts = {o for a in p._actions for o in a.option_strings}
+        if "--debug" not in opts:
+            p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=debug_help)
+        if "--no-limits" not in opts:
+            p.add_argument("--no-limits", action="store_true", default=argparse.SUPPRESS,
+                           help="lift the limits on counts, samples, views and resolutions (see mitsuface.validate)")
+
+
+# ----------------------------------------------------------------- faults and signals
+class Interrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM arrived; carries the signal number."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
+        self.signum = signum
+
+
+_SIGNAL_SEEN: list[int] = []
+
+
+def _on_signal(signum, frame) -> None:
+    _SIGNAL_SEEN.append(signum)
+    raise Interrupted(signum)
+
+
+def _install_signal_handlers() -> None:
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, _on_signal)
+
+
+def _interrupted(signum: int) -> int:
+    from .io.atomic import remove_temporaries
+
+    remove_temporaries()
+    name = signal.Signals(signum).name
+    print(f"mitsuface: stopped by {name}; temporary files removed, earlier results left as they were",
+          file=sys.stderr)
+    return 128 + signum
+
+
+def _one_line(e: BaseException) -> str:
+    text = str(e).strip().splitlines()
+    return text[0] if text else type(e).__name__
 
 
 def main(argv=None) -> int:
     from .io.errors import InputFileError
-    from .fit.optimize import FitDivergedError
-    from .render.variant import RenderBackendError
+    from .validate import ArgumentError, validate
 
-    args = _parser().parse_args(argv)
+    _install_signal_handlers()
     try:
+        args = _parser().parse_args(argv)
+    except KeyboardInterrupt as e:
+        return _interrupted(getattr(e, "signum", signal.SIGINT))
+    debug = bool(getattr(args, "debug", False) or os.environ.get("MITSUFACE_DEBUG"))
+    if not hasattr(args, "no_limits"):
+        args.no_limits = False
+    try:
+        validate(args)
         return int(args.func(args) or 0)
-    except (InputFileError, RenderBackendError) as e:
-        print(f"mitsuface: error: {e}", file=sys.stderr)
-        return 2
-    except FitDivergedError as e:
-        print(f"mitsuface: error: the fit diverged: {e}", file=sys.stderr)
-        return 3
-    except (KeyError, ValueError) as e:
-        msg = e.args[0] if isinstance(e, KeyError) and e.args else e
-        print(f"mitsuface: error: {msg}", file=sys.stderr)
-        return 2
+    except KeyboardInterrupt as e:
+        return _interrupted(getattr(e, "signum", signal.SIGINT))
+    except BaseException as e:  # noqa: BLE001 -- the one place that turns every failure into a line
+        if _SIGNAL_SEEN:  # a signal that surfaced wrapped in another exception (e.g. through Dr.Jit)
+            return _interrupted(_SIGNAL_SEEN[-1])
+        if isinstance(e, SystemExit):
+            raise
+        from .fit.optimize import FitDivergedError
+        from .render.variant import RenderBackendError
+
+        if debug:
+            import traceback
+
+            traceback.print_exc()
+        if isinstance(e, (InputFileError, ArgumentError, RenderBackendError)):
+            print(f"mitsuface: error: {e}", file=sys.stderr)
+            return 2
+        if isinstance(e, FitDivergedError):
+            print(f"mitsuface: error: the fit diverged: {e}", file=sys.stderr)
+            return 3
+        if isinstance(e, OSError) and (e.filename or e.strerror):
+            where = f"{e.filename}: " if e.filename else ""
+            print(f"mitsuface: error: {where}could not read or write ({e.strerror or _one_line(e)})", file=sys.stderr)
+            return 2
+        if isinstance(e, (KeyError, ValueError)):
+            msg = e.args[0] if isinstance(e, KeyError) and e.args else _one_line(e)
+            print(f"mitsuface: error: {msg}", file=sys.stderr)
+            return 2
+        if isinstance(e, MemoryError):
+            print("mitsuface: error: out of memory (try a smaller resolution, fewer samples or views)",
+                  file=sys.stderr)
+            return 1
+        hint = "" if debug else " (rerun with --debug for the traceback)"
+        print(f"mitsuface: error: unexpected {type(e).__name__}: {_one_line(e)}{hint}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -1,17 +1,17 @@
 """Writing a fit's results: parameters, meshes, renders, residuals, novel views, report.
 
-Everything is written into a fresh temporary folder beside ``out`` first and moved into
-place only when all files are complete, so a failure never leaves a half-written or
-mixed set of outputs over a good earlier one.
+The results are replaced as a set (:func:`mitsuface.io.atomic.atomic_folder`): every
+file, the caller's extra files such as ``summary.json`` included, is written into a fresh
+folder beside ``out``, which is then swapped in; the earlier result is moved aside by the
+swap and removed afterwards, so no stale file of an earlier fit (e.g. the ``*_1`` files of
+a two-photo fit) survives, and a failure or a signal leaves the earlier result as it was.
 """
 from __future__ import annotations
 
 import dataclasses
 import math
-import os
-import shutil
-import tempfile
 from pathlib import Path
+from typing import Callable, Mapping
 
 import numpy as np
 
@@ -98,22 +98,25 @@ def report_image(photo: np.ndarray, fit_rgb: np.ndarray, alpha: np.ndarray, view
 
 
 def write_fit_outputs(model: MorphableModel, pf: PhotoFit, out, *, renderer: str = "pbr",
-                      final_integrator: str = "path", spp: int = 32) -> dict[str, Path]:
-    """Render and write all outputs of a fit into folder ``out`` (see the module docstring).
+                      final_integrator: str = "path", spp: int = 32,
+                      extra_files: Mapping[str, Callable[[Path], object]] | None = None) -> dict[str, Path]:
+    """Render and write all outputs of a fit as folder ``out`` (see the module docstring).
 
+    Args:
+        extra_files: name -> writer(path) of more files written inside the same atomic
+            step (the CLI's ``summary.json``).
     Returns:
         name -> final path of every file written.
     """
+    from ..io.atomic import atomic_folder
     from ..io.image import write_exr, write_png
     from ..io.landmarks import write_pts
     from ..io.mesh import save_mesh
     from ..render.face_renderer import FaceRenderer, RenderSettings
 
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
     written: dict[str, str] = {}
-    try:
+    with atomic_folder(out) as tmp:
         integ = final_integrator if renderer == "pbr" else "direct"
         for i, (photo, p) in enumerate(zip(pf.photos, pf.result.params)):
             sfx = "" if i == 0 else f"_{i}"
@@ -165,18 +168,14 @@ def write_fit_outputs(model: MorphableModel, pf: PhotoFit, out, *, renderer: str
                   face_texcoords=model.face_texcoords)
         written["face.ply"] = "face.ply"
         written["face.obj"] = "face.obj"
-        for extra in tmp.iterdir():
-            written.setdefault(extra.name, extra.name)
-        out.mkdir(parents=True, exist_ok=True)
-        final = {}
-        for name in written:
-            src = tmp / name
-            if src.exists():
-                os.replace(src, out / name)
-                final[name] = out / name
-        return final
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        if model.texcoords is not None:  # albedo/confidence/lit textures, textured OBJ and GLB, scene.xml
+            from ..texture.outputs import write_fit_texture
+
+            write_fit_texture(model, pf, tmp, renderer=renderer)
+        for name, writer in (extra_files or {}).items():
+            writer(tmp / name)
+        names = sorted(e.name for e in tmp.iterdir())
+    return {name: out / name for name in names}
 
 
 def fitted_landmarks_px(model: MorphableModel, p: RenderParameters) -> np.ndarray:
