@@ -227,7 +227,8 @@ def _run_fit(args, images, landmarks, out) -> int:
     if args.iterations_scale != 1.0:
         schedule = schedule.scaled(args.iterations_scale)
     check_schedule_limits(schedule, args.schedule or "--resolution/--iterations-scale", no_limits=args.no_limits)
-    photos = [load_photo(img, None if lm == "auto" else lm, allow_grey=args.allow_grey)
+    photos = [load_photo(img, None if lm == "auto" else lm, allow_grey=args.allow_grey,
+                         detector_name=getattr(args, "detector", "auto"))
               for img, lm in zip(images, lms)]
     m = _model(args.model)
     _variant(args)
@@ -378,7 +379,9 @@ def _parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("fit", help="fit the model to one or more photos of one person")
     p.add_argument("images", nargs="+")
-    p.add_argument("--landmarks", nargs="+", default=None, help=".pts per image, or 'auto' (dlib extra)")
+    p.add_argument("--landmarks", nargs="+", default=None, help=".pts per image, or 'auto' (detected)")
+    p.add_argument("--detector", choices=("auto", "mediapipe", "dlib"), default="auto",
+                   help="landmark detector for --landmarks auto (auto: MediaPipe, else the dlib extra)")
     p.add_argument("--allow-grey", action="store_true", help="accept grey photos (colour contrast starts at 0)")
     fit_args(p)
     p.set_defaults(func=cmd_fit)
