@@ -1,4 +1,5 @@
-"""Landmark detectors: the missing-extra error, the choice among faces, dlib on real photos."""
+"""Landmark detectors: the missing-package errors, the choice among faces, MediaPipe (the
+default) and dlib on real photos, the shipped 478 -> 68 map and bundle, no-face errors."""
 from __future__ import annotations
 
 import sys
@@ -62,19 +63,28 @@ class _FixedDetector:
 @pytest.mark.parametrize("missing", ["dlib", "face_recognition_models"])
 def test_missing_extra_names_the_install_command_and_the_terms(monkeypatch, missing):
     monkeypatch.setitem(sys.modules, missing, None)      # makes "import <missing>" fail
-    for name in ("dlib", "auto"):
+    names = ["dlib", "auto"]
+    monkeypatch.setitem(sys.modules, "mediapipe", None)  # "auto" falls back to dlib only without it
+    for name in names:
         with pytest.raises(DetectorUnavailableError) as err:
             get_detector(name)
         msg = str(err.value)
         assert "pip install 'mitsuface[detect]'" in msg
         assert "300-W" in msg and "non-commercial" in msg
         assert "--landmarks" in msg
+    assert "pip install mediapipe" in str(pytest.raises(DetectorUnavailableError, get_detector, "auto").value)
     assert issubclass(DetectorUnavailableError, ImportError)
 
 
-def test_unknown_detector_name():
-    with pytest.raises(ValueError, match="unknown landmark detector 'mediapipe'.*dlib"):
+def test_missing_mediapipe_names_the_install_command(monkeypatch):
+    monkeypatch.setitem(sys.modules, "mediapipe", None)
+    with pytest.raises(DetectorUnavailableError, match="pip install mediapipe.*--landmarks"):
         get_detector("mediapipe")
+
+
+def test_unknown_detector_name():
+    with pytest.raises(ValueError, match="unknown landmark detector 'opencv'.*mediapipe, dlib"):
+        get_detector("opencv")
 
 
 def test_no_face_error_tells_how_to_give_landmarks():
@@ -165,3 +175,174 @@ def test_dlib_on_einstein_against_ground_truth(dlib_detector):
     assert err.mean() < 4.0, f"mean error {err.mean():.2f} px"
     assert np.abs((det.points - gt).mean(axis=0)).max() < 1.5    # no systematic offset
     assert any("faces found" in n for n in notes)
+
+
+# ---------------------------------------------------------- MediaPipe (default install)
+def _iod(points: np.ndarray) -> float:
+    return float(np.linalg.norm(points[36:42].mean(0) - points[42:48].mean(0)))
+
+
+@pytest.fixture(scope="module")
+def mp_detector():
+    from mitsuface.fit.detect import MediaPipeDetector
+
+    return MediaPipeDetector()
+
+
+def test_auto_prefers_mediapipe(mp_detector):
+    det = get_detector("auto")
+    assert det.name == "mediapipe" and isinstance(det, LandmarkDetector)
+    assert isinstance(mp_detector, LandmarkDetector)
+
+
+def test_mediapipe_on_the_bundled_photo_matches_the_bundled_pts(mp_detector):
+    """astronaut.pts was made by dlib (not ground truth): the two detectors agree within
+    about 2.4 px (5 % of the inter-ocular distance) on this 88 px face; measured 2.39 px mean,
+    1.86 px on the 51 inner points."""
+    img = _read_rgb8(data_path("astronaut.png"))
+    det, notes = detect_face(img, mp_detector, source="astronaut.png")
+    ref = read_pts(data_path("astronaut.pts"))
+    err = np.linalg.norm(det.points - ref, axis=1)
+    assert err.mean() < 3.2, f"mean {err.mean():.2f} px"
+    assert err[17:].mean() < 2.5, f"inner mean {err[17:].mean():.2f} px"
+    assert np.abs((det.points - ref)[17:].mean(axis=0)).max() < 1.5
+    assert not any("faces found" in n for n in notes)      # one face (no mission patch)
+    assert det.score > 0.5
+
+
+def test_mediapipe_linear_float_and_grey_input(mp_detector):
+    from mitsuface.io.image import read_image
+
+    rgb8 = _read_rgb8(data_path("astronaut.png"))
+    a = detect_landmarks(read_image(data_path("astronaut.png")), mp_detector)
+    b = detect_landmarks(rgb8, mp_detector)
+    assert np.abs(a - b).mean() < 0.5
+    grey = np.round(rgb8 @ np.array([0.299, 0.587, 0.114])).astype(np.uint8)    # (H, W)
+    c = detect_landmarks(grey, mp_detector)
+    assert np.linalg.norm(c - b, axis=1).mean() < 2.0
+
+
+def test_mediapipe_follows_an_in_plane_rotation(mp_detector):
+    """The demo photo turned by 25 degrees: the upright re-crop gives the same points, turned."""
+    from PIL import Image
+
+    img = _read_rgb8(data_path("astronaut.png"))
+    ref = detect_landmarks(img, mp_detector)
+    ang = np.radians(25.0)
+    turned = np.asarray(Image.fromarray(img).rotate(25.0, resample=Image.BICUBIC, center=(256, 256),
+                                                    fillcolor=(127, 127, 127)))
+    # PIL turns counter-clockwise on screen: image point p -> c + R(-ang) (p - c), y down
+    R = np.array([[np.cos(ang), np.sin(ang)], [-np.sin(ang), np.cos(ang)]])
+    expected = (ref - 256.0) @ R.T + 256.0
+    got = detect_landmarks(turned, mp_detector)
+    err = np.linalg.norm(got - expected, axis=1)
+    assert err[17:].mean() < 2.0, f"inner mean {err[17:].mean():.2f} px"
+
+
+def test_mediapipe_on_einstein_against_ground_truth(mp_detector):
+    """The whole image gives MediaPipe no face (small grey face); the tile search finds
+    Einstein and the seated man, the largest-face rule takes Einstein.  Measured: 3.63 px
+    mean (11.0 % of the inter-ocular distance), 2.45 px on the 51 inner points (dlib: 3.01
+    and 2.95); the jaw points (7.1 px) lie along the outline, where the model's jaw vertices
+    and the annotators' convention differ, and the fit slides them."""
+    path = shared_file("images/einstein.jpg")
+    gt = read_pts(shared_file("images/einstein.pts"))
+    det, notes = detect_face(_read_rgb8(path), mp_detector, source=path)
+    err = np.linalg.norm(det.points - gt, axis=1)
+    assert err.mean() < 4.5, f"mean error {err.mean():.2f} px"
+    assert err[17:].mean() < 3.2, f"inner mean {err[17:].mean():.2f} px"
+    assert 100 * err.mean() / _iod(gt) < 14.0
+    assert any("faces found" in n for n in notes)
+
+
+def test_no_face_in_a_real_picture_is_an_input_error(mp_detector, tmp_path):
+    """A gradient with noise, written and read back as a PNG: no face -> NoFaceError naming
+    the file; and the CLI exits 2 with that message, writing nothing."""
+    import subprocess
+
+    from PIL import Image
+
+    from mitsuface.fit.pipeline import load_photo
+    from mitsuface.io.errors import InputFileError
+
+    rng = np.random.default_rng(3)
+    h, w = 360, 480
+    grad = np.linspace(30, 220, w)[None, :, None] * np.ones((h, 1, 3))
+    pic = np.clip(0.75 * grad + rng.normal(0, 25, (h, w, 3)), 0, 255).astype(np.uint8)
+    path = tmp_path / "wall.png"
+    Image.fromarray(pic).save(path)
+    assert mp_detector.detect(_read_rgb8(path)) == []
+    with pytest.raises(NoFaceError) as err:
+        load_photo(path, None)
+    assert isinstance(err.value, InputFileError) and err.value.path == path
+    assert f"no face found in {path} (detector mediapipe)" in str(err.value)
+    out = tmp_path / "out"
+    r = subprocess.run([sys.executable, "-m", "mitsuface.cli", "fit", str(path), "--landmarks", "auto",
+                        "--out", str(out)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2, r.stderr
+    assert "no face found in" in r.stderr and "wall.png" in r.stderr and "--landmarks" in r.stderr
+    assert not out.exists()
+
+
+# ------------------------------------------------------ the shipped map and bundle
+def test_the_shipped_map_is_complete_affine_and_matches_the_bundle():
+    import hashlib
+
+    from mitsuface.data import load_default_model
+    from mitsuface.fit.mediapipe_ibug68 import N_MEDIAPIPE, default_mapping
+
+    m = default_mapping()
+    assert m.indices.shape[0] == 68 and m.weights.shape == m.indices.shape
+    assert m.indices.min() >= 0 and m.indices.max() < N_MEDIAPIPE
+    assert m.weights.min() >= 0.0 and np.allclose(m.weights.sum(1), 1.0)
+    assert len(np.unique(m.indices)) > 100                   # spread over the mesh, not a few points
+    bundle = data_path("face_landmarker.task")
+    assert m.metadata["bundle_sha256"] == hashlib.sha256(bundle.read_bytes()).hexdigest()
+    assert m.metadata["model_id"] == load_default_model().id
+    assert m.metadata["source"] == "scripts/derive_mediapipe_ibug68.py"
+    # affine weights: mapping commutes with any affine map of the image
+    rng = np.random.default_rng(0)
+    P = rng.uniform(0, 500, (N_MEDIAPIPE, 2))
+    A, t = np.array([[0.8, -0.3], [0.4, 1.1]]), np.array([12.0, -7.0])
+    np.testing.assert_allclose(m.apply(P @ A.T + t), m.apply(P) @ A.T + t, atol=1e-9)
+
+
+def test_a_corrupt_map_file_is_an_input_error(tmp_path):
+    import json
+
+    from mitsuface.fit.mediapipe_ibug68 import load_mapping
+    from mitsuface.io.errors import InputFileError
+
+    d = json.loads(data_path("mediapipe_ibug68.json").read_text())
+    bad = dict(d, format_version=99)
+    (tmp_path / "v.json").write_text(json.dumps(bad))
+    with pytest.raises(InputFileError, match="version"):
+        load_mapping(tmp_path / "v.json")
+    bad = dict(d, indices=[row[:-1] for row in d["indices"]])
+    (tmp_path / "s.json").write_text(json.dumps(bad))
+    with pytest.raises(InputFileError, match=r"\(68, K\)"):
+        load_mapping(tmp_path / "s.json")
+    (tmp_path / "t.json").write_text("{not json")
+    with pytest.raises(InputFileError):
+        load_mapping(tmp_path / "t.json")
+
+
+def test_the_bundle_ships_with_its_licence():
+    import zipfile
+
+    text = data_path("LICENSE-MediaPipe-FaceLandmarker.txt").read_text()
+    assert "Apache License" in text and "Version 2.0, January 2004" in text
+    assert "TERMS AND CONDITIONS FOR USE, REPRODUCTION, AND DISTRIBUTION" in text
+    with zipfile.ZipFile(data_path("face_landmarker.task")) as z:
+        names = set(z.namelist())
+    assert {"face_detector.tflite", "face_landmarks_detector.tflite"} <= names
+
+
+def test_crop_warp_is_an_exact_crop_for_a_shift():
+    from mitsuface.fit.detect import _square_frame, _warp
+
+    img = np.random.default_rng(0).integers(0, 255, (60, 80, 3), dtype=np.uint8)
+    A, c = _square_frame((40.0, 30.0), 20.0, 0.0, 20)
+    np.testing.assert_array_equal(_warp(img, A, c, 20), img[20:40, 30:50])
+    A, c = _square_frame((40.0, 30.0), 20.0, np.pi / 2, 20)     # a quarter turn
+    np.testing.assert_array_equal(_warp(img, A, c, 20), np.rot90(img[20:40, 30:50], k=1))
