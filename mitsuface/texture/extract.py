@@ -1,0 +1,328 @@
+"""Illumination-corrected texture extraction (Blanz & Vetter 1999, section 4).
+
+For every texel of the model's UV layout (default 1024^2):
+
+1. its surface point and normal on the fitted face (camera frame): the UV layout is
+   rasterised by a Mitsuba ray query (:mod:`.maps`), the fitted vertices and their normals
+   are interpolated with the texel's barycentrics;
+2. camera visibility and shadowing by the fitted light: Mitsuba ray queries
+   (:func:`mitsuface.render.texture_queries.visibility_and_shadow`);
+3. the photo sampled (bilinearly) at the point's projection;
+4. the fitted colour transform undone in closed form: with ``y = (I' - o) / g`` and
+   ``L`` the luminance, ``I = (y - (1 - c) L(y)) / c``; for a grey photo (``c`` < 0.05)
+   only the luminance ``L(I) = L(y)`` is known, so the albedo keeps the model's chroma and
+   takes its luminance from the photo (``grey = True`` in the result);
+5. the fitted specular ``B`` subtracted and the fitted shading ``S`` divided out:
+   the renderer's radiance is affine in the albedo, ``I = albedo * S + B``, with ``S``
+   and ``B`` the directed light (evaluated per texel with the renderer's own BSDF and the
+   texel's shadow ray) plus the ambient light (``pbr``: rendered in image space with the
+   directed light off and albedo 1 and 0, which includes the ambient occlusion;
+   ``phong``: unoccluded, ``S = ambient``);
+6. a confidence in [0, 1] per texel: camera visibility x viewing angle x distance to
+   the silhouette x distance to the face-region border x shading magnitude x unclipped
+   photo pixels (:class:`ExtractionSettings` sets the ramps);
+7. the albedo blended with the fallback by the confidence, where the fallback is the
+   colour model's albedo times a smooth tone field (the confidence-weighted log ratio
+   photo/model, push-pull filled at low resolution, :mod:`.fill`), optionally first from
+   the mirrored texel (``symmetric_fill``).  Where the photo agrees with the model the
+   fallback is the model's albedo; texels no photo sees have no holes or seams.
+
+Several photos of one person are extracted separately and blended by confidence
+(:func:`blend_extractions`).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..model.morphable import MorphableModel
+from ..params import LUMINANCE_WEIGHTS, RenderParameters, project_points
+from .fill import downsample_weighted, push_pull, soft_border, upsample
+from .maps import fill_empty_texels, texel_map
+
+__all__ = ["ExtractionSettings", "TextureExtraction", "extract_texture", "blend_extractions",
+           "sample_bilinear", "model_albedo_texture"]
+
+LUM = np.asarray(LUMINANCE_WEIGHTS, np.float64)
+
+
+@dataclass(frozen=True)
+class ExtractionSettings:
+    """Options of the extraction (named defaults; see the module docstring).
+
+    Attributes:
+        resolution: texture side R (R x R texels).
+        ambient_spp: samples per pixel of the ambient shading renders (``pbr``).
+        ambient_max_px: longer side of those renders (px).
+        view_cos: (start, full) of the viewing-angle ramp on cos(normal, view).
+        border_fraction: distance to the silhouette and to the face-region border at which
+            the confidence reaches 1, as a fraction of the face's size in the photo.
+        shading_fraction: (start, full) of the shading-magnitude ramp, relative to the
+            median shading of the seen texels.
+        clip_high, clip_low: photo values (linear) at or beyond which a pixel is clipped.
+        grey_contrast: colour contrast below which the photo is treated as grey.
+        tone_resolution: side of the tone field's grid (low-pass of the fallback's tone).
+        use_face_region: weight by the landmark face region (hair and background out).
+        symmetric_fill: fill unseen texels from their mirror image first.
+        blend: ``"confidence"`` (the full method) or ``"none"`` (raw division wherever the
+            camera sees the texel, model elsewhere: an ablation).
+    """
+
+    resolution: int = 1024
+    ambient_spp: int = 32
+    ambient_max_px: int = 512
+    view_cos: tuple[float, float] = (0.15, 0.45)
+    border_fraction: float = 0.05
+    shading_fraction: tuple[float, float] = (0.08, 0.3)
+    clip_high: float = 0.985
+    clip_low: float = 2e-4
+    grey_contrast: float = 0.05
+    tone_resolution: int = 32
+    use_face_region: bool = True
+    symmetric_fill: bool = False
+    blend: str = "confidence"
+
+    def __post_init__(self) -> None:
+        if self.resolution < 16:
+            raise ValueError(f"resolution must be >= 16, got {self.resolution}")
+        if self.blend not in ("confidence", "none"):
+            raise ValueError(f"blend must be confidence or none, got {self.blend!r}")
+
+
+@dataclass(frozen=True, eq=False)
+class TextureExtraction:
+    """The result of an extraction, all (R, R[, 3]) float32, row 0 at the top (v = 1).
+
+    Attributes:
+        albedo: the final linear albedo texture (blended, filled).
+        extracted: the raw illumination-corrected albedo (0 where no confidence).
+        confidence: per texel, in [0, 1].
+        lit: the photo as seen by each texel (linear, colour transform not undone; 0 where
+            the camera does not see it): the raw lit texture.
+        model_albedo: the colour model's albedo on the layout.
+        covered: texels inside the UV layout.
+        grey: only the luminance came from the photo (grey input, model chroma kept).
+        seconds: time of the extraction.
+    """
+
+    albedo: np.ndarray
+    extracted: np.ndarray
+    confidence: np.ndarray
+    lit: np.ndarray
+    model_albedo: np.ndarray
+    covered: np.ndarray
+    grey: bool
+    seconds: float
+
+
+def sample_bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Bilinear samples of (H, W[, C]) at continuous pixel coordinates (pixel (i, j) has
+    its centre at (j + 0.5, i + 0.5)); clamped at the borders."""
+    H, W = img.shape[:2]
+    fx = np.clip(np.asarray(x, np.float64) - 0.5, 0, W - 1)
+    fy = np.clip(np.asarray(y, np.float64) - 0.5, 0, H - 1)
+    x0, y0 = np.floor(fx).astype(np.int64), np.floor(fy).astype(np.int64)
+    x1, y1 = np.minimum(x0 + 1, W - 1), np.minimum(y0 + 1, H - 1)
+    ax, ay = fx - x0, fy - y0
+    if img.ndim == 3:
+        ax, ay = ax[:, None], ay[:, None]
+    I = np.asarray(img)
+    return ((I[y0, x0] * (1 - ax) + I[y0, x1] * ax) * (1 - ay) + (I[y1, x0] * (1 - ax) + I[y1, x1] * ax) * ay)
+
+
+def model_albedo_texture(model: MorphableModel, coefficients, resolution: int = 1024) -> np.ndarray:
+    """The colour model's albedo of ``coefficients`` on the layout, (R, R, 3) linear."""
+    from .maps import bake_vertex_data
+
+    return np.clip(bake_vertex_data(model, np.clip(model.colors(coefficients), 0, 1), resolution), 0, 1)
+
+
+def _ramp(x, lo, hi):
+    return np.clip((np.asarray(x, np.float64) - lo) / max(hi - lo, 1e-12), 0.0, 1.0)
+
+
+def _inverse_color_transform(I, ct):
+    g = np.asarray(ct.gains, np.float64)
+    o = np.asarray(ct.offsets, np.float64)
+    return (np.asarray(I, np.float64) - o) / np.where(np.abs(g) < 1e-6, 1e-6, g)
+
+
+def extract_texture(model: MorphableModel, image: np.ndarray, params: RenderParameters, *,
+                    landmarks: np.ndarray | None = None, renderer: str = "pbr",
+                    settings: ExtractionSettings = ExtractionSettings(), seed: int = 0) -> TextureExtraction:
+    """Extract the illumination-corrected albedo texture of one photo (module docstring).
+
+    Args:
+        model: the morphable model (with a UV layout).
+        image: (H, W, 3) linear RGB photo; ``params.camera`` must be at its resolution.
+        params: the fitted parameters for this photo.
+        landmarks: (68, 2) the photo's landmarks (for the face-region weight), or None.
+        renderer: the renderer of the fit (``pbr`` or ``phong``): its shading is divided out.
+    """
+    from ..render.texture_queries import (ambient_shading_images, directed_shading, vertex_normals,
+                                          visibility_and_shadow)
+
+    t0 = time.perf_counter()
+    s = settings
+    img = np.asarray(image, np.float32)
+    H, W = img.shape[:2]
+    cam = params.camera
+    if (cam.width_px, cam.height_px) != (W, H):
+        raise ValueError(f"params.camera is {cam.width_px}x{cam.height_px}, the image {W}x{H}")
+    tm = texel_map(model, s.resolution)
+    R = tm.resolution
+    ids = tm.ids
+    c = params.coefficients
+    V_cam = params.pose.transform(model.vertices(c))
+    T = np.asarray(model.triangles, np.int64)
+    N_cam = vertex_normals(V_cam, T)
+    P = tm.interpolate(V_cam, ids)
+    N = tm.interpolate(N_cam, ids)
+    N /= np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-12)
+    il = params.illumination
+    ldir = il.direction
+    seen, lit = visibility_and_shadow(V_cam, T, P, N, ldir)
+    xy = project_points(P, cam)
+    inside = (xy[:, 0] >= 0.5) & (xy[:, 0] <= W - 0.5) & (xy[:, 1] >= 0.5) & (xy[:, 1] <= H - 0.5)
+    seen &= inside
+    photo = sample_bilinear(img, xy[:, 0], xy[:, 1])
+    # the shading: directed light per texel, ambient in image space
+    S_dir, B_dir = directed_shading(P, N, ldir, lit, il.directed_rgb, params.material, renderer)
+    scale = min(1.0, s.ambient_max_px / max(W, H))
+    acam = cam.scaled(max(1, int(round(W * scale))), max(1, int(round(H * scale))))
+    S_amb_img, B_amb_img, alpha = ambient_shading_images(model, params, acam, renderer=renderer,
+                                                         spp=s.ambient_spp, seed=seed)
+    ax, ay = xy[:, 0] * acam.width_px / W, xy[:, 1] * acam.height_px / H
+    S = S_dir + sample_bilinear(S_amb_img, ax, ay)
+    B = B_dir + sample_bilinear(B_amb_img, ax, ay)
+    M = np.clip(tm.interpolate(np.clip(model.colors(c), 0, 1), ids), 0, 1)
+    # undo the colour transform
+    ct = params.color_transform
+    y = _inverse_color_transform(photo, ct)
+    grey = ct.contrast < s.grey_contrast
+    if grey:
+        num = y @ LUM - B @ LUM
+        den = np.maximum((M * S) @ LUM, 1e-6)
+        rho = M * (num / den)[:, None]
+    else:
+        Ly = y @ LUM
+        I = (y - (1.0 - ct.contrast) * Ly[:, None]) / ct.contrast
+        rho = (I - B) / np.maximum(S, 1e-6)
+    # confidence
+    v = -P / np.maximum(np.linalg.norm(P, axis=1, keepdims=True), 1e-9)
+    conf = seen.astype(np.float64) * _ramp(np.einsum("ij,ij->i", N, v), *s.view_cos)
+    face_px = _face_size_px(alpha, landmarks, acam.width_px / W)
+    r_border = max(1, int(round(s.border_fraction * face_px)))
+    sil = soft_border(alpha > 0.5, r_border)
+    conf *= sample_bilinear(sil, ax, ay)
+    if s.use_face_region and landmarks is not None:
+        from ..fit.pipeline import face_region_mask
+
+        region = face_region_mask(np.asarray(landmarks) * acam.width_px / W, acam.width_px, acam.height_px)
+        conf *= sample_bilinear(soft_border(region > 0.5, r_border), ax, ay)
+    SL = S @ LUM
+    med = float(np.median(SL[conf > 0])) if np.any(conf > 0) else 1.0
+    conf *= _ramp(SL / max(med, 1e-9), *s.shading_fraction)
+    clipped = _clipped(img, xy, s.clip_low, s.clip_high)
+    conf *= ~clipped
+    bad = ~np.all(np.isfinite(rho), axis=1)
+    rho = np.where(bad[:, None], M, rho)
+    conf[bad] = 0.0
+    rho = np.clip(rho, 0.0, 1.0)
+    extracted = np.zeros((R * R, 3))
+    extracted[ids] = rho * (conf > 0)[:, None]
+    conf_full = np.zeros(R * R)
+    conf_full[ids] = conf
+    lit_tex = np.zeros((R * R, 3))
+    lit_tex[ids] = photo * seen[:, None]
+    Mtex = np.zeros((R * R, 3))
+    Mtex[ids] = M
+    raw = np.zeros((R * R, 3))
+    raw[ids] = rho
+    seen_full = np.zeros(R * R, bool)
+    seen_full[ids] = seen
+    albedo = _blend(raw.reshape(R, R, 3), conf_full.reshape(R, R), Mtex.reshape(R, R, 3), tm,
+                    s, seen_full.reshape(R, R), model.shape.mean.reshape(-1, 3))
+    return TextureExtraction(albedo.astype(np.float32), extracted.reshape(R, R, 3).astype(np.float32),
+                             conf_full.reshape(R, R).astype(np.float32), lit_tex.reshape(R, R, 3).astype(np.float32),
+                             fill_empty_texels(Mtex.reshape(R, R, 3), tm.covered), tm.covered, bool(grey),
+                             time.perf_counter() - t0)
+
+
+def _face_size_px(alpha: np.ndarray, landmarks, scale: float) -> float:
+    if landmarks is not None:
+        lm = np.asarray(landmarks, np.float64) * scale
+        return float(max(np.ptp(lm[:, 0]), np.ptp(lm[:, 1])))
+    ys, xs = np.nonzero(alpha > 0.5)
+    return float(max(np.ptp(xs), np.ptp(ys))) if xs.size else 1.0
+
+
+def _clipped(img, xy, lo, hi):
+    """A texel's photo sample touches a clipped pixel (any of its 4 bilinear taps)."""
+    H, W = img.shape[:2]
+    fx = np.clip(xy[:, 0] - 0.5, 0, W - 1)
+    fy = np.clip(xy[:, 1] - 0.5, 0, H - 1)
+    x0, y0 = np.floor(fx).astype(np.int64), np.floor(fy).astype(np.int64)
+    out = np.zeros(xy.shape[0], bool)
+    for dy in (0, 1):
+        for dx in (0, 1):
+            p = img[np.minimum(y0 + dy, H - 1), np.minimum(x0 + dx, W - 1)]
+            out |= (p.max(axis=1) >= hi) | (p.max(axis=1) <= lo)
+    return out
+
+
+def _tone_field(rho, conf, M, covered, tone_res):
+    """exp of the low-pass, push-pull filled, confidence-weighted log(rho / M)."""
+    R = rho.shape[0]
+    logr = np.log(np.maximum(rho, 1e-3)) - np.log(np.maximum(M, 1e-3))
+    x, w = logr, conf * covered
+    while x.shape[0] > tone_res:
+        x, w = downsample_weighted(x, w)
+    field = push_pull(x, np.clip(w * 4.0, 0.0, 1.0))
+    return np.exp(upsample(field, (R, R)))
+
+
+def _blend(rho, conf, M, tm, s: ExtractionSettings, seen, mean_vertices):
+    covered = tm.covered
+    if s.blend == "none":
+        out = np.where(seen[..., None], rho, M)
+        return fill_empty_texels(out, covered)
+    fallback = M * _tone_field(rho, conf, M, covered, s.tone_resolution)
+    if s.symmetric_fill:
+        from .symmetry import mirror_texels
+
+        mids = mirror_texels(tm, mean_vertices)
+        R = covered.shape[0]
+        fr, fc = rho.reshape(-1, 3), conf.reshape(-1)
+        mrho = np.where(mids[:, None] >= 0, fr[np.maximum(mids, 0)], 0.0)
+        mconf = np.where(mids >= 0, fc[np.maximum(mids, 0)], 0.0)
+        fb = fallback.reshape(-1, 3)
+        fallback = (mconf[:, None] * mrho + (1 - mconf[:, None]) * fb).reshape(R, R, 3)
+    out = conf[..., None] * rho + (1.0 - conf[..., None]) * fallback
+    out = np.where(covered[..., None], np.clip(out, 0.0, 1.0), 0.0)
+    return fill_empty_texels(out, covered)
+
+
+def blend_extractions(items: list[TextureExtraction], model: MorphableModel,
+                      settings: ExtractionSettings = ExtractionSettings()) -> TextureExtraction:
+    """One texture from several photos of one person: the raw albedos averaged with
+    their confidences as weights, the confidence ``1 - prod(1 - c_i)``, then blended
+    with the fallback as for one photo."""
+    if len(items) == 1:
+        return items[0]
+    tm = texel_map(model, settings.resolution)
+    C = np.stack([e.confidence.astype(np.float64) for e in items])
+    X = np.stack([e.extracted.astype(np.float64) for e in items])
+    wsum = C.sum(0)
+    rho = (C[..., None] * X).sum(0) / np.maximum(wsum[..., None], 1e-9)
+    conf = 1.0 - np.prod(1.0 - C, axis=0)
+    M = items[0].model_albedo
+    rho = np.where(wsum[..., None] > 0, rho, M)
+    seen = np.any(np.stack([e.lit.max(-1) > 0 for e in items]), axis=0)
+    albedo = _blend(rho, conf, M, tm, settings, seen, model.shape.mean.reshape(-1, 3))
+    lit = items[int(np.argmax([e.confidence.sum() for e in items]))].lit
+    return TextureExtraction(albedo.astype(np.float32), (rho * (conf > 0)[..., None]).astype(np.float32),
+                             conf.astype(np.float32), lit, M, items[0].covered,
+                             all(e.grey for e in items), sum(e.seconds for e in items))

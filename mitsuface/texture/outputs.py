@@ -1,0 +1,129 @@
+"""The textured outputs of a fit, written into a folder (the fit writer's temporary one).
+
+Files (all on the model's UV layout, row 0 at the top = v 1):
+
+* ``albedo.exr``  -- the extracted albedo, **linear** RGB float (R, G, B only, so that
+  Mitsuba's ``bitmap`` reads it);
+* ``albedo.png``  -- the same, **sRGB**-encoded 8 bit (for viewers);
+* ``confidence.png`` -- the confidence in [0, 1] as grey (stored as is, no transfer curve);
+* ``lit.png``     -- the raw lit texture: the photo as each texel sees it (sRGB);
+* ``face.obj`` + ``face.mtl`` + ``face.png`` -- the fitted mesh (mm, model frame) with
+  the albedo texture (sRGB PNG, as OBJ viewers expect);
+* ``face.glb``    -- the same as glTF binary (base-colour texture, sRGB as glTF defines);
+* ``scene.xml`` + ``scene_face.ply`` -- a Mitsuba 3 scene of the reconstruction (see
+  :func:`mitsuface.render.scene_export.write_fit_scene`);
+* ``texture.json`` -- format version, model id, resolution, colour spaces, whether the
+  photo was grey (luminance only, model chroma kept), the extraction settings and time.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ..model.morphable import MorphableModel
+from .extract import ExtractionSettings, TextureExtraction, blend_extractions, extract_texture
+
+__all__ = ["TEXTURE_FORMAT", "TEXTURE_VERSION", "extract_from_fit", "write_texture_files", "write_fit_texture",
+           "read_texture"]
+
+TEXTURE_FORMAT = "mitsuface-texture"
+TEXTURE_VERSION = 1
+
+
+def extract_from_fit(model: MorphableModel, images, params, landmarks, *, renderer: str = "pbr",
+                     settings: ExtractionSettings = ExtractionSettings()) -> TextureExtraction:
+    """Extract from each (photo, fitted parameters, landmarks) and blend by confidence."""
+    items = [extract_texture(model, img, p, landmarks=lm, renderer=renderer, settings=settings, seed=i)
+             for i, (img, p, lm) in enumerate(zip(images, params, landmarks))]
+    return blend_extractions(items, model, settings)
+
+
+def write_texture_files(model: MorphableModel, ex: TextureExtraction, params, folder, *, renderer: str = "pbr",
+                        settings: ExtractionSettings = ExtractionSettings()) -> dict[str, Path]:
+    """Write the files of the module docstring into ``folder``; returns name -> path."""
+    from ..io.image import write_exr, write_png
+    from ..io.mesh import save_mesh
+    from ..render.scene_export import write_fit_scene
+
+    folder = Path(folder)
+    out: dict[str, Path] = {}
+    out["albedo.exr"] = write_exr(folder / "albedo.exr", ex.albedo)
+    out["albedo.png"] = write_png(folder / "albedo.png", ex.albedo)
+    from ..io.image import srgb_decode
+
+    # confidence stored as is (PNG value = confidence): pre-decode so write_png's sRGB
+    # encoding gives back the linear number
+    conf_rgb = np.repeat(np.clip(ex.confidence, 0, 1)[..., None], 3, -1)
+    out["confidence.png"] = write_png(folder / "confidence.png", srgb_decode(conf_rgb).astype(np.float32))
+    out["lit.png"] = write_png(folder / "lit.png", np.clip(ex.lit, 0, 1))
+    c = params.coefficients
+    V = model.vertices(c)
+    out["face.obj"] = save_mesh(folder / "face.obj", V, model.triangles, texcoords=model.texcoords,
+                                face_texcoords=model.face_texcoords, texture=ex.albedo)
+    out["face.mtl"], out["face.png"] = folder / "face.mtl", folder / "face.png"
+    out["face.glb"] = save_mesh(folder / "face.glb", V, model.triangles, texcoords=model.texcoords,
+                                face_texcoords=model.face_texcoords, texture=ex.albedo)
+    out.update(write_fit_scene(model, params, folder, texture_file="albedo.exr", renderer=renderer))
+    meta = {"format": TEXTURE_FORMAT, "format_version": TEXTURE_VERSION, "model_id": model.id,
+            "resolution": int(ex.albedo.shape[0]),
+            "colour_spaces": {"albedo.exr": "linear Rec.709 RGB", "albedo.png": "sRGB", "face.png": "sRGB",
+                              "lit.png": "sRGB (the photo as seen, colour transform not undone)",
+                              "confidence.png": "confidence in [0, 1] stored as the 8-bit value (no transfer curve)"},
+            "grey_photo_luminance_only": bool(ex.grey), "renderer": renderer,
+            "settings": {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(settings).items()},
+            "extraction_seconds": round(float(ex.seconds), 3),
+            "confident_fraction": float((ex.confidence[ex.covered] > 0.5).mean())}
+    (folder / "texture.json").write_text(json.dumps(meta, indent=1))
+    out["texture.json"] = folder / "texture.json"
+    return out
+
+
+def read_texture(path, model: MorphableModel | None = None) -> np.ndarray:
+    """Read a linear albedo texture (``albedo.exr``, or a PNG taken as sRGB).
+
+    Raises:
+        InputFileError: missing, unreadable or not an (R, R, 3) image; a ``texture.json``
+            beside it naming another model.
+    """
+    from ..io.errors import InputFileError
+    from ..io.image import read_exr, read_image
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputFileError(path, "an albedo texture (EXR or PNG)", "no such file")
+    meta = path.parent / "texture.json"
+    if model is not None and meta.is_file():
+        try:
+            mid = json.loads(meta.read_text()).get("model_id")
+        except (ValueError, UnicodeDecodeError):
+            raise InputFileError(meta, "texture metadata JSON", "invalid JSON") from None
+        if mid and mid != model.id:
+            raise InputFileError(path, f"a texture of model {model.id}", f"a texture of model {mid}")
+    try:
+        if path.suffix.lower() == ".exr":
+            ch = read_exr(path)
+            tex = ch.get("rgb")
+            if tex is None:
+                raise ValueError(f"channels {sorted(ch)}")
+        else:
+            tex = read_image(path)
+    except InputFileError:
+        raise
+    except Exception as e:  # OpenEXR / PIL raise various errors for corrupt files
+        raise InputFileError(path, "a readable EXR/PNG texture", str(e)[:200]) from None
+    tex = np.asarray(tex, np.float32)
+    if tex.ndim != 3 or tex.shape[2] != 3 or tex.shape[0] != tex.shape[1] or not np.all(np.isfinite(tex)):
+        raise InputFileError(path, "a square RGB texture with finite values", f"shape {tex.shape}")
+    return tex
+
+
+def write_fit_texture(model: MorphableModel, pf, folder, *, renderer: str = "pbr",
+                      settings: ExtractionSettings = ExtractionSettings()) -> dict[str, Path]:
+    """Extract the texture of a :class:`mitsuface.fit.pipeline.PhotoFit` (all its photos,
+    blended) and write the files of the module docstring into ``folder``."""
+    ex = extract_from_fit(model, [ph.image for ph in pf.photos], pf.result.params,
+                          [ph.landmarks for ph in pf.photos], renderer=renderer, settings=settings)
+    return write_texture_files(model, ex, pf.result.params[0], folder, renderer=renderer, settings=settings)

@@ -1,0 +1,281 @@
+"""Texture albedo in the renderer and illumination-corrected texture extraction.
+
+Real parts throughout: the default model's UV layout, real Mitsuba renders (64^2-128^2),
+real files read back with trimesh and Mitsuba.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mitsuface.model.morphable import FaceCoefficients
+from mitsuface.params import Camera, Illumination, Pose, RenderParameters
+
+TEX_RES = 256
+
+
+@pytest.fixture(scope="module")
+def variant():
+    from mitsuface.render.variant import choose_variant
+
+    return choose_variant()
+
+
+@pytest.fixture(scope="module")
+def model():
+    from mitsuface.data import load_default_model
+
+    return load_default_model()
+
+
+def _params(model, yaw=0.3, size=128, focal=350.0):
+    rng = np.random.default_rng(0)
+    c = FaceCoefficients(rng.normal(size=model.shape.n_components).astype(np.float32) * 0.5,
+                         rng.normal(size=model.color.n_components).astype(np.float32),
+                         np.zeros(model.n_expressions, np.float32))
+    return RenderParameters(c, Pose(yaw, 0.05, 0.0, (0.0, 0.0, -900.0)), Camera(size, size, focal),
+                            Illumination((0.35, 0.35, 0.35), (2.2, 2.2, 2.2), 0.5, 0.3), model_id=model.id)
+
+
+def _detail(model, p, R=TEX_RES):
+    """The model's albedo times a smooth +-25 % checker: detail the colour model lacks."""
+    from mitsuface.texture.extract import model_albedo_texture
+
+    base = model_albedo_texture(model, p.coefficients, R)
+    yy, xx = np.mgrid[0:R, 0:R] / R
+    return base, np.clip(base * (1 + 0.25 * np.sin(xx * 60) * np.sin(yy * 45))[..., None], 0, 1).astype(np.float32)
+
+
+def test_uv_layout_has_no_overlaps_and_few_seams(model):
+    from mitsuface.texture.layout import layout_report
+
+    rep = layout_report(model, resolution=256)
+    assert rep["texels_covered_twice"] == 0
+    assert rep["flipped_triangles"] == 0 and rep["degenerate_triangles"] == 0
+    assert rep["seam_vertices"] < 0.05 * rep["model_vertices"] and rep["max_uvs_per_vertex"] == 2
+    assert 0.5 < rep["used_fraction"] <= 1.0
+
+
+@pytest.mark.parametrize("renderer", ["pbr", "phong"])
+def test_texture_albedo_renders_like_vertex_albedo(variant, model, renderer):
+    """The model's albedo baked into the UV layout renders as the per-vertex albedo does
+    (same seed; Phong is deterministic up to pixel jitter, PBR within its noise)."""
+    from mitsuface.render.albedo_source import TextureAlbedo
+    from mitsuface.render.face_renderer import FaceRenderer, RenderSettings
+    from mitsuface.texture.extract import model_albedo_texture
+
+    p = _params(model, size=64, focal=175.0)
+    tex = model_albedo_texture(model, p.coefficients, 512)
+    s = RenderSettings(renderer=renderer, spp=32)
+    a, aa = FaceRenderer(model, p.camera, s).render_numpy(p, seed=3)
+    b, ba = FaceRenderer(model, p.camera, s, albedo=TextureAlbedo(tex)).render_numpy(p, seed=3)
+    c, _ = FaceRenderer(model, p.camera, s).render_numpy(p, seed=4)
+    m = aa > 0.999
+    np.testing.assert_array_equal(aa, ba)
+    noise = np.abs(a - c)[m].mean()
+    assert np.abs(a - b)[m].mean() < max(2 * noise, 2e-3)
+    # a mean-level check that averages noise away: the texture source is not darker/brighter
+    assert abs(b[m].mean() / a[m].mean() - 1) < 0.01
+
+
+@pytest.mark.parametrize("renderer", ["pbr", "phong"])
+def test_texture_albedo_is_differentiable(variant, model, renderer):
+    """d mean(image) / d texture: AD against a central finite difference of a uniform
+    texel offset (same seed both sides)."""
+    import drjit as dr
+
+    from mitsuface.render.albedo_source import TextureAlbedo
+    from mitsuface.render.face_renderer import FaceRenderer, RenderSettings
+
+    p = _params(model, size=64, focal=175.0)
+    tex = np.full((64, 64, 3), 0.4, np.float32)
+    r = FaceRenderer(model, p.camera, RenderSettings(renderer=renderer, spp=8), albedo=TextureAlbedo(tex))
+    r.set_material(p)
+    v = r.variables(p)
+    dr.enable_grad(v["texture"])
+    img = r.render(v, seed=5)
+    loss = dr.mean(img.rgb[0] + img.rgb[1] + img.rgb[2])
+    dr.backward(loss)
+    ad = float(dr.sum(dr.grad(v["texture"])).numpy().item())
+    h = 0.05
+    vals = []
+    for sgn in (1, -1):
+        with dr.suspend_grad():
+            w = r.variables(p)
+            w["texture"] = w["texture"] + sgn * h
+            out = r.render(w, seed=5)
+            vals.append(float(dr.mean(out.rgb[0] + out.rgb[1] + out.rgb[2]).numpy().item()))
+    fd = (vals[0] - vals[1]) / (2 * h)
+    assert fd > 0
+    assert abs(ad - fd) / fd < 0.03
+
+
+@pytest.fixture(scope="module")
+def extraction_case(variant, model):
+    """A render with a known detailed albedo, extracted twice (two render seeds)."""
+    from mitsuface.render.albedo_source import TextureAlbedo
+    from mitsuface.render.face_renderer import FaceRenderer, RenderSettings
+    from mitsuface.texture.extract import ExtractionSettings, extract_texture
+
+    p = _params(model, yaw=0.7)
+    base, truth = _detail(model, p)
+    r = FaceRenderer(model, p.camera, RenderSettings(spp=128), albedo=TextureAlbedo(truth))
+    img1, _ = r.render_numpy(p, seed=1)
+    img2, _ = r.render_numpy(p, seed=2)
+    s = ExtractionSettings(resolution=TEX_RES, ambient_spp=32)
+    e1 = extract_texture(model, img1, p, settings=s, seed=7)
+    e2 = extract_texture(model, img2, p, settings=s, seed=8)
+    return p, base, truth, e1, e2
+
+
+def test_extraction_recovers_known_albedo(extraction_case):
+    """Where the confidence is high the extracted albedo is the truth within a tolerance
+    set from the noise: twice the seed-to-seed difference of two extractions plus the
+    resampling blur of a 128^2 render (measured here: the albedo error of the extracted
+    is ~1/8 of the model's)."""
+    p, base, truth, e1, e2 = extraction_case
+    hi = (e1.confidence > 0.8) & (e2.confidence > 0.8)
+    assert hi.sum() > 0.1 * e1.covered.sum()
+    noise = np.abs(e1.extracted - e2.extracted)[hi].mean()
+    err = np.abs(e1.extracted - truth)[hi].mean()
+    model_err = np.abs(base - truth)[hi].mean()
+    assert err < 2.0 * noise + 0.1 * model_err, (err, noise, model_err)
+    assert err < 0.25 * model_err
+    # and the final (blended) texture is at least as good there
+    assert np.abs(e1.albedo - truth)[hi].mean() < 0.3 * model_err
+
+
+def test_confidence_is_zero_where_the_camera_cannot_see(variant, model, extraction_case):
+    """Texels facing away from the camera, or hidden behind nearer surface (their depth
+    5 mm behind every depth of a numpy z-buffer around their pixel -- an independent check
+    of the Mitsuba ray queries) have confidence 0."""
+    from mitsuface.render.face_renderer import FaceRenderer, RenderSettings
+    from mitsuface.render.texture_queries import vertex_normals
+    from mitsuface.texture.maps import texel_map
+
+    p, base, truth, e1, e2 = extraction_case
+    tm = texel_map(model, TEX_RES)
+    V = p.pose.transform(model.vertices(p.coefficients))
+    ids = tm.ids
+    P = tm.interpolate(V, ids)
+    N = tm.interpolate(vertex_normals(V, model.triangles), ids)
+    away = np.einsum("ij,ij->i", N, -P) < 0
+    conf = e1.confidence.reshape(-1)[ids]
+    assert away.sum() > 1000
+    assert np.all(conf[away] == 0)
+    # an independent occlusion test: mitsuface's numpy z-buffer (model/preview.py)
+    from mitsuface.model.preview import rasterize
+    from mitsuface.params import project_points
+
+    W = p.camera.width_px
+    tri, bary = rasterize(project_points(V, p.camera), V[:, 2], model.triangles, W, W)
+    zbuf = np.where(tri >= 0, -(V[model.triangles[np.maximum(tri, 0)], 2] * bary).sum(-1), np.inf)
+    zmax = zbuf.copy()  # farthest visible depth in the 3x3 neighbourhood
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            zmax = np.maximum(zmax, np.roll(np.roll(zbuf, dy, 0), dx, 1))
+    xy = project_points(P, p.camera)
+    j = np.clip(xy[:, 0].astype(int), 0, W - 1)
+    i = np.clip(xy[:, 1].astype(int), 0, W - 1)
+    hidden = np.isfinite(zmax[i, j]) & (-P[:, 2] > zmax[i, j] + 5.0) & ~away  # 5 mm behind what is seen
+    assert hidden.sum() > 100
+    assert np.all(conf[hidden] == 0)
+
+
+def test_occluded_texels_fall_back_to_the_model(extraction_case):
+    """Texels the camera cannot see (confidence 0) get the model's albedo (times the tone
+    field, ~1 here because the photo's albedo agrees with the model's on average), not
+    the photo's detail and not a hole."""
+    p, base, truth, e1, e2 = extraction_case
+    unseen = (e1.confidence == 0) & e1.covered
+    assert unseen.sum() > 0.2 * e1.covered.sum()
+    assert np.abs(e1.albedo - base)[unseen].mean() < 0.01
+    assert np.abs(e1.albedo - truth)[unseen].mean() > 2 * np.abs(e1.albedo - base)[unseen].mean()
+    assert np.all(e1.albedo[e1.covered].max(-1) > 0)  # no black holes
+
+
+def test_multi_photo_blend_covers_both_sides(variant, model):
+    from mitsuface.render.albedo_source import TextureAlbedo
+    from mitsuface.render.face_renderer import FaceRenderer, RenderSettings
+    from mitsuface.texture.extract import ExtractionSettings, blend_extractions, extract_texture
+
+    s = ExtractionSettings(resolution=128, ambient_spp=8)
+    items = []
+    for yaw in (0.7, -0.7):
+        p = _params(model, yaw=yaw, size=64, focal=175.0)
+        base, truth = _detail(model, p, 128)
+        img, _ = FaceRenderer(model, p.camera, RenderSettings(spp=16), albedo=TextureAlbedo(truth)).render_numpy(p)
+        items.append(extract_texture(model, img, p, settings=s))
+    both = blend_extractions(items, model, s)
+    c0, c1, cb = ((e.confidence > 0.5).sum() for e in (*items, both))
+    assert cb > 1.3 * max(c0, c1)
+    assert np.all(both.confidence >= np.maximum(items[0].confidence, items[1].confidence) - 1e-6)
+
+
+@pytest.fixture(scope="module")
+def written(tmp_path_factory, variant, model, extraction_case):
+    from mitsuface.texture.outputs import write_texture_files
+
+    p, base, truth, e1, e2 = extraction_case
+    d = tmp_path_factory.mktemp("tex")
+    return d, write_texture_files(model, e1, p, d), p, e1
+
+
+def test_obj_and_glb_open_with_their_texture(written):
+    import trimesh
+
+    d, files, p, e1 = written
+    for name in ("face.obj", "face.glb"):
+        mesh = trimesh.load(d / name, force="mesh")
+        assert isinstance(mesh.visual, trimesh.visual.TextureVisuals)
+        mat = mesh.visual.material
+        img = getattr(mat, "image", None) or getattr(mat, "baseColorTexture", None)
+        assert img is not None and img.size == (TEX_RES, TEX_RES)
+        uv = mesh.visual.uv
+        assert uv is not None and uv.shape[0] == mesh.vertices.shape[0] and uv.min() >= 0 and uv.max() <= 1
+        # the texture is the albedo (sRGB 8 bit)
+        from mitsuface.io.image import srgb_decode
+
+        lin = srgb_decode(np.asarray(img.convert("RGB"), np.float32) / 255.0)
+        assert np.abs(lin - e1.albedo).mean() < 0.01
+
+
+def test_scene_xml_renders_to_the_fit(written, model):
+    """``mitsuba.load_file`` renders scene.xml like the face renderer with the same texture
+    (path tracer both): the 8x8-block means agree within their noise, no bias > 1 %."""
+    import mitsuba as mi
+
+    from mitsuface.render.albedo_source import TextureAlbedo
+    from mitsuface.render.face_renderer import FaceRenderer, RenderSettings
+
+    d, files, p, e1 = written
+    scene = mi.load_file(str(d / "scene.xml"), spp=64)
+    a = np.asarray(mi.render(scene, seed=2).numpy(), np.float32)
+    r = FaceRenderer(model, p.camera, RenderSettings(integrator="path", spp=64, pixel_filter="gaussian"),
+                     albedo=TextureAlbedo(e1.albedo))
+    b, ba = r.render_numpy(p, seed=3)
+    b2, _ = r.render_numpy(p, seed=4)
+    m = (a[..., 3] > 0.99) & (ba > 0.99)
+    assert abs(a[..., 3] - ba).mean() < 0.01
+    ratio = a[..., :3][m].sum() / b[m].sum()
+    assert abs(ratio - 1) < 0.01
+
+    def blocks(x):
+        return x.reshape(16, 8, 16, 8, 3).mean(axis=(1, 3))
+
+    mb = blocks(np.repeat(m[..., None], 3, -1).astype(np.float32)) > 0.999
+    noise_b = np.abs(blocks(b2) - blocks(b))[mb].mean()
+    assert np.abs(blocks(a[..., :3]) - blocks(b))[mb].mean() < 4 * noise_b + 2e-3
+
+
+def test_corrupt_texture_is_a_clear_error(tmp_path, model):
+    from mitsuface.io.errors import InputFileError
+    from mitsuface.texture.outputs import read_texture
+
+    bad = tmp_path / "albedo.exr"
+    bad.write_bytes(b"not an exr")
+    with pytest.raises(InputFileError) as e:
+        read_texture(bad, model)
+    assert "albedo.exr" in str(e.value)
+    with pytest.raises(InputFileError):
+        read_texture(tmp_path / "missing.exr", model)
