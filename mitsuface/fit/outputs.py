@@ -172,10 +172,6 @@ def write_fit_outputs(model: MorphableModel, pf: PhotoFit, out, *, renderer: str
             from ..texture.outputs import write_fit_texture
 
             write_fit_texture(model, pf, tmp, renderer=renderer)
-        if model.texcoords is not None:  # albedo/confidence/lit textures, textured OBJ and GLB, scene.xml
-            from ..texture.outputs import write_fit_texture
-
-            write_fit_texture(model, pf, tmp, renderer=renderer)
         for name, writer in (extra_files or {}).items():
             writer(tmp / name)
         names = sorted(e.name for e in tmp.iterdir())
