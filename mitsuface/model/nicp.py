@@ -37,6 +37,14 @@ class NicpSettings:
         tolerance_mm: stop a step when no vertex moved more than this.
         max_distance_mm: matches farther than this are rejected.
         max_normal_angle_deg: matches whose normals differ more are rejected.
+        template_to_scan_weight: weight of the paper's data term (each template vertex to
+            its closest scan point).
+        scan_to_template_weight: weight of the symmetric term (scan samples to their
+            closest points on the deformed template, a barycentric combination of three
+            vertices' transforms).  Template -> scan alone pulls template parts the scan
+            cannot see (under the chin and nose) onto wrong scan points and lets the
+            template slide; the symmetric term anchors it where the scan has data.
+        scan_samples: scan vertices (random, fixed seed) used by the symmetric term.
     """
 
     stiffness: tuple[float, ...] = (50.0, 20.0, 10.0, 5.0, 2.0, 1.0)
@@ -46,6 +54,9 @@ class NicpSettings:
     tolerance_mm: float = 0.05
     max_distance_mm: float = 10.0
     max_normal_angle_deg: float = 60.0
+    template_to_scan_weight: float = 1.0
+    scan_to_template_weight: float = 1.0
+    scan_samples: int = 8000
 
     def __post_init__(self) -> None:
         if len(self.stiffness) != len(self.landmark_weight) or not self.stiffness:
@@ -105,6 +116,9 @@ def nicp(template, triangles, target: SurfaceQuery, *, settings: NicpSettings = 
         DLtUL = DL.T @ UL
     tri = np.asarray(triangles, np.int64)
     cos_max = np.cos(np.deg2rad(s.max_normal_angle_deg))
+    rng = np.random.default_rng(0)
+    pick = rng.choice(target.vertices.shape[0], min(s.scan_samples, target.vertices.shape[0]), replace=False)
+    samples, sample_normals = target.vertices[pick], target.normals[pick]
     steps = len(s.stiffness)
     for si, (alpha, beta) in enumerate(zip(s.stiffness, s.landmark_weight)):
         for it in range(s.max_iterations):
@@ -113,16 +127,31 @@ def nicp(template, triangles, target: SurfaceQuery, *, settings: NicpSettings = 
             N = vertex_normals(V, tri)[act]
             ok = (~c.on_border) & (c.distance < s.max_distance_mm) & (np.sum(N * c.normal, axis=1) > cos_max)
             w = np.zeros(n)
-            w[np.nonzero(act)[0][ok]] = 1.0
+            w[np.nonzero(act)[0][ok]] = s.template_to_scan_weight / max(int(ok.sum()), 1)
             U = np.zeros((n, 3))
             U[act] = c.points
             Wd = sp.diags(w)
-            DtWD = (D.T @ Wd @ D).tocsc()
-            A = alpha ** 2 * MtM + DtWD
+            A = alpha ** 2 * MtM / n + (D.T @ Wd @ D)
             B = D.T @ (w[:, None] * U)
+            if s.scan_to_template_weight > 0:
+                tq = SurfaceQuery(V, tri)
+                cs = tq.query(samples)
+                oks = (~cs.on_border) & (cs.distance < s.max_distance_mm) & \
+                    (np.sum(cs.normal * sample_normals, axis=1) > cos_max)
+                k = int(oks.sum())
+                if k:
+                    tv = tri[cs.triangle[oks]]  # (k, 3)
+                    bw = cs.bary[oks]
+                    rr = np.repeat(np.arange(k), 12)
+                    cc = (tv[:, :, None] * 4 + np.arange(4)).reshape(-1)
+                    vv = (bw[:, :, None] * Vh[tv]).reshape(-1)
+                    Ds = sp.csr_matrix((vv, (rr, cc)), shape=(k, 4 * n))
+                    ws = s.scan_to_template_weight / k
+                    A = A + ws * (Ds.T @ Ds)
+                    B = B + ws * (Ds.T @ samples[oks])
             if use_lm and beta > 0:
-                A = A + beta ** 2 * DLtDL
-                B = B + beta ** 2 * DLtUL
+                A = A + beta ** 2 * DLtDL / n
+                B = B + beta ** 2 * DLtUL / n
             Xn = splu(A.tocsc()).solve(np.asarray(B))
             moved = float(np.max(np.linalg.norm(D @ Xn - V, axis=1)))
             X = Xn

@@ -57,16 +57,23 @@ class FitSettings:
         max_distance_mm: closest-point matches farther than this are rejected, at the end
             of the schedule (the first rounds accept up to 3x this).
         update_similarity: re-estimate the similarity from the matches each round.
+        scan_to_model: also match scan samples to the model surface (both directions;
+            model -> scan alone is biased where the scan cannot see the model's surface:
+            under the chin and nose, inside the eye sockets).
+        scan_samples: how many scan vertices (random, fixed seed) the scan -> model term uses.
     """
 
-    iterations: int = 8
+    iterations: int = 15
     n_shape: int | None = None
     expressions: bool = True
     sigma_mm: float = 1.0
     effective_points: float = 2000.0
     landmark_sigma_mm: float = 3.0
-    max_distance_mm: float = 8.0
+    max_distance_mm: float = 4.0
     update_similarity: bool = True
+    scan_to_model: bool = True
+    scan_samples: int = 6000
+    model_to_scan_weight: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -230,6 +237,12 @@ def fit_model_to_surface(model: MorphableModel, target: SurfaceQuery, similarity
     c = np.zeros(Bm.shape[2])
     sim = similarity
     tri = model.triangles
+    if s.scan_to_model:
+        rng = np.random.default_rng(0)
+        sv = target.vertices
+        pick = rng.choice(sv.shape[0], min(s.scan_samples, sv.shape[0]), replace=False)
+        samples = sv[pick]
+        sample_normals = target.normals[pick]
     for it in range(s.iterations):
         V = mean + Bm @ c
         Vs = sim.apply(V)
@@ -245,9 +258,26 @@ def fit_model_to_surface(model: MorphableModel, target: SurfaceQuery, similarity
         nR = sim.scale * nrm @ sim.rotation  # (k, 3): s R^T n
         A = np.einsum("kj,kjc->kc", nR, Bm[idx])
         b = np.einsum("kj,kj->k", nrm, q - sim.translation) - np.einsum("kj,kj->k", nR, mean[idx])
-        wd = (s.effective_points / max(len(idx), 1)) / s.sigma_mm ** 2
+        wd = s.model_to_scan_weight * (s.effective_points / max(len(idx), 1)) / s.sigma_mm ** 2
         H = wd * A.T @ A + np.diag(1.0 / pstd ** 2)
         g = wd * A.T @ b
+        if s.scan_to_model:
+            # scan -> model: each scan sample against its closest point on the current
+            # model surface (no hidden-surface bias: every scan point sees the model)
+            mq = SurfaceQuery(Vs, tri)
+            cm = mq.query(samples)
+            okm = (~cm.on_border) & (cm.distance < dmax) & (np.sum(cm.normal * sample_normals, axis=1) > 0.5)
+            tri_m = tri[cm.triangle[okm]]
+            w3 = cm.bary[okm]
+            nm = cm.normal[okm]
+            Bp = np.einsum("kj,kjdc->kdc", w3, Bm[tri_m])  # (k, 3, c) basis at the matched points
+            mp = np.einsum("kj,kjd->kd", w3, mean[tri_m])
+            nRm = sim.scale * nm @ sim.rotation
+            A2 = np.einsum("kj,kjc->kc", nRm, Bp)
+            b2 = np.einsum("kj,kj->k", nm, samples[okm] - sim.translation) - np.einsum("kj,kj->k", nRm, mp)
+            w2 = (s.effective_points / max(int(okm.sum()), 1)) / s.sigma_mm ** 2
+            H += w2 * A2.T @ A2
+            g += w2 * A2.T @ b2
         if lv is not None:
             L = np.asarray(scan_landmarks, np.float64)
             BL = Bm[lv]  # (68, 3, k)
