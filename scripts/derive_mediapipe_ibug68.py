@@ -203,7 +203,7 @@ def main(argv=None) -> int:
     ap.add_argument("--n", type=int, default=96, help="renders")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--max-yaw", type=float, default=30.0, help="degrees")
-    ap.add_argument("--k", type=int, nargs="+", default=[3, 4, 6, 8], help="neighbour counts to try")
+    ap.add_argument("--k", type=int, nargs="+", default=[3, 4, 6, 8, 12], help="neighbour counts to try")
     ap.add_argument("--cache", type=Path, default=None, help="npz of renders' points (reused if present)")
     ap.add_argument("--save-renders", type=Path, default=None, help="folder for the first renders (PNG)")
     ap.add_argument("--out", type=Path, default=ROOT / "mitsuface" / "data" / MAPPING_FILE)
