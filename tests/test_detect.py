@@ -239,6 +239,22 @@ def test_mediapipe_follows_an_in_plane_rotation(mp_detector):
     assert err[17:].mean() < 2.0, f"inner mean {err[17:].mean():.2f} px"
 
 
+def test_mediapipe_finds_a_small_face_in_a_large_picture(mp_detector):
+    """The demo photo shrunk to 160 px inside a 1024 x 768 noisy canvas: the whole picture
+    gives MediaPipe no face, the tile search does; the points match the shrunk .pts."""
+    from PIL import Image
+
+    with Image.open(data_path("astronaut.png")) as im:
+        small = np.asarray(im.convert("RGB").resize((160, 160), Image.LANCZOS))
+    rng = np.random.default_rng(1)
+    canvas = np.clip(rng.normal(120, 20, (768, 1024, 3)), 0, 255).astype(np.uint8)
+    canvas[420:580, 700:860] = small
+    expected = read_pts(data_path("astronaut.pts")) * (160 / 512) + np.array([700.0, 420.0])
+    pts = detect_landmarks(canvas, mp_detector)
+    err = np.linalg.norm(pts - expected, axis=1)
+    assert err.mean() < 1.5, f"mean {err.mean():.2f} px"
+
+
 def test_mediapipe_on_einstein_against_ground_truth(mp_detector):
     """The whole image gives MediaPipe no face (small grey face); the tile search finds
     Einstein and the seated man, the largest-face rule takes Einstein.  Measured: 3.63 px
