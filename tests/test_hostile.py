@@ -527,17 +527,18 @@ def test_rerun_replaces_the_result_as_a_set(ws, earlier_fit, tmp_path):
                  "novel_views_1.png", "report_1.png"):
         (out / name).write_bytes(b"stale result of an earlier two-photo fit")
     r = _cli("fit", ws / "photo.png", "--landmarks", ws / "photo.pts", "--schedule", ws / "tiny.toml",
-             "--renderer", "phong", "--spp", 1, "--quiet", "--out", out)
+             "--renderer", "phong", "--spp", 1, "--seed", 3, "--quiet", "--out", out)
     assert r.returncode == 0, r.stderr
     names = sorted(p.name for p in out.iterdir())
     assert not [n for n in names if "_1" in n], names
     assert "summary.json" in names and "params.json" in names
     assert sorted(p.name for p in tmp_path.iterdir()) == ["fit"]  # no temporary or old folder beside it
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["images"][0]["image"].endswith("photo.png")
-    # every file of the set is new (none carried over from the earlier result)
+    assert summary["images"][0]["image"].endswith("photo.png") and summary["seed"] == 3
+    # the set is the new fit's (another seed gives other parameters), none carried over
     old = _snapshot(earlier_fit)
-    assert all(_snapshot(out)[k] != old[k] for k in ("params.json", "fit.png", "summary.json"))
+    assert all(_snapshot(out)[k] != old[k] for k in ("params.json", "summary.json"))
+    assert set(names) == set(old), "the new set should hold exactly the files a one-photo fit writes"
 
 
 # ------------------------------------------------------------------ signals
