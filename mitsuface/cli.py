@@ -123,11 +123,41 @@ def cmd_caricature(args) -> int:
     return 0
 
 
+def _named_values(specs, flag: str) -> dict[str, float]:
+    out = {}
+    for spec in specs or []:
+        name, eq, s = spec.partition("=")
+        try:
+            out[name.strip()] = float(s) if eq else 1.0
+        except ValueError:
+            raise ValueError(f"{flag} {spec!r}: expected NAME=NUMBER") from None
+    return out
+
+
 def cmd_edit(args) -> int:
     from .model.synthesis import apply_attribute
 
     m = _model(args.model)
-    p = _load_coefficients(m, args.face)
+    if Path(args.face_or_fit).is_dir():  # FITDIR form: edit the textured reconstruction, into the photo
+        _variant(args)
+        from .texture.jobs import edit_fit
+        from .texture.reconstruction import load_fit_dir
+
+        fd = load_fit_dir(args.face_or_fit, m)
+        files = edit_fit(m, fd, args.out, attributes=_named_values(args.attribute, "--attribute"),
+                         expressions=_named_values(args.expression, "--expression"), sheet=args.sheet,
+                         spp=args.spp, name=args.name)
+        for f in files.values():
+            print(f)
+        return 0
+    from .validate import check_input_file
+
+    check_input_file("face", args.face_or_fit, "a render-parameter JSON file or a fit folder")
+    if not args.attribute:
+        raise ValueError("edit FACE.json needs at least one --attribute NAME=STRENGTH")
+    if args.expression:
+        raise ValueError("--expression needs the FITDIR form (edit FITDIR --expression smile=0.8)")
+    p = _load_coefficients(m, args.face_or_fit)
     c = p.coefficients
     for spec in args.attribute:
         name, _, s = spec.partition("=")
@@ -137,6 +167,38 @@ def cmd_edit(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     print(_save_face(m, c, out, args.name, args.format))
     p.replace(coefficients=c, model_id=m.id).save(out / f"{args.name}.json")
+    return 0
+
+
+def cmd_texture(args) -> int:
+    _variant(args)
+    from .texture.extract import ExtractionSettings
+    from .texture.outputs import redo_fit_texture
+
+    m = _model(args.model)
+    s = ExtractionSettings(resolution=args.texture_size, symmetric_fill=args.symmetric, ambient_spp=args.ambient_spp)
+    for f in redo_fit_texture(m, args.fit_dir, settings=s, image=args.image).values():
+        print(f)
+    return 0
+
+
+def cmd_relight(args) -> int:
+    _variant(args)
+    from .render.relight import Light
+    from .texture.jobs import parse_pose, relight_fit
+    from .texture.reconstruction import load_fit_dir
+
+    m = _model(args.model)
+    if args.env is not None and not Path(args.env).is_file():
+        from .io.errors import InputFileError
+
+        raise InputFileError(args.env, "an environment map (EXR)", "no such file")
+    fd = load_fit_dir(args.fit_dir, m)
+    lights = [Light.parse(s) for s in args.light] if args.light else None
+    poses = [parse_pose(s) for s in args.pose or []]
+    for f in relight_fit(m, fd, args.out, lights=lights, envmap=args.env, scene=args.scene, poses=poses,
+                         turntable=args.turntable, spp=args.spp).values():
+        print(f)
     return 0
 
 
@@ -323,15 +385,45 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_caricature)
 
-    p = sub.add_parser("edit", help="apply attributes: --attribute fullness=2 --attribute smile=1")
+    p = sub.add_parser("edit", help="apply attributes: --attribute fullness=2 --attribute smile=1 "
+                       "(to a coefficient JSON, or to a fit folder: rendered into the photo)")
     model_arg(p)
-    p.add_argument("face")
-    p.add_argument("--attribute", action="append", required=True)
+    p.add_argument("face_or_fit", metavar="FACE_OR_FITDIR",
+                   help="coefficient JSON, or a folder written by `mitsuface fit` (textured, into the photo)")
+    p.add_argument("--attribute", action="append", default=None)
+    p.add_argument("--expression", action="append", default=None,
+                   help="FITDIR form: BLENDSHAPE=W (e.g. jawOpen=0.5, mouthSmile=0.8) or smile/frown/mouth_open")
     p.add_argument("--no-keep-others", action="store_true")
     p.add_argument("--format", choices=("ply", "obj", "glb"), default="ply")
     p.add_argument("--name", default="edited")
+    p.add_argument("--sheet", action="store_true", help="FITDIR form: the paper's edit sequence as one picture")
+    p.add_argument("--spp", type=int, default=64, help="FITDIR form: samples per pixel")
+    p.add_argument("--variant", default="auto")
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_edit)
+
+    p = sub.add_parser("texture", help="extract the illumination-corrected texture of an earlier fit again")
+    model_arg(p)
+    p.add_argument("fit_dir", metavar="FITDIR")
+    p.add_argument("--texture-size", type=int, default=1024, help="texture side (texels)")
+    p.add_argument("--symmetric", action="store_true", help="fill unseen texels from their mirror image first")
+    p.add_argument("--ambient-spp", type=int, default=32)
+    p.add_argument("--image", default=None, help="the fitted photo, if not where summary.json says")
+    p.add_argument("--variant", default="auto")
+    p.set_defaults(func=cmd_texture)
+
+    p = sub.add_parser("relight", help="relight / re-pose a fit's textured reconstruction (path traced)")
+    model_arg(p)
+    p.add_argument("fit_dir", metavar="FITDIR")
+    p.add_argument("--out", required=True)
+    p.add_argument("--scene", default=None, help="a Mitsuba scene file with the $face hook (scenes/*.xml)")
+    p.add_argument("--env", default=None, help="a lat-long environment map (EXR)")
+    p.add_argument("--light", action="append", default=None, help="AZ,EL[,R,G,B] in degrees (repeatable; write --light=-40,10 for a negative azimuth)")
+    p.add_argument("--pose", action="append", default=None, help="yaw=DEG,pitch=DEG[,roll=DEG] (repeatable)")
+    p.add_argument("--turntable", type=int, default=0)
+    p.add_argument("--spp", type=int, default=64)
+    p.add_argument("--variant", default="auto")
+    p.set_defaults(func=cmd_relight)
 
     p = sub.add_parser("build-model", help="PCA model from a folder of meshes or cylindrical scans")
     p.add_argument("folder")

@@ -54,6 +54,7 @@ from ..model.morphable import MorphableModel
 from ..params import RenderParameters
 
 __all__ = ["render_in_scene", "load_face_scene", "write_face_ply", "add_eyeballs", "eyeball_mesh", "FACE_ID",
+           "mouth_cavity_mesh", "add_mouth_cavity",
            "SCENE_PARAMETERS"]
 
 FACE_ID = "face"
@@ -141,6 +142,72 @@ def add_eyeballs(model: MorphableModel, V_mm, T, C):
     return np.concatenate(Vs), np.concatenate(Ts), np.concatenate(Cs)
 
 
+MOUTH_INTERIOR = (0.035, 0.012, 0.012)
+"""Linear albedo of the mouth cavity (a dark, slightly red interior)."""
+
+
+def mouth_cavity_mesh(inner_lips_mm: np.ndarray, *, depth_mm: float | None = None, n_rings: int = 10,
+                      n_segments: int = 24):
+    """A dark half-ellipsoid bag behind the inner lip line, open towards the lips.
+
+    Args:
+        inner_lips_mm: (8, 3) iBUG-68 points 60-67 of the fitted face (model frame, with its
+            expression): the cavity's rim is an ellipse through the lip corners, its height
+            the lip opening (at least 2 mm, so a closed mouth still hides the seam), set
+            1 mm behind the lip line; it reaches ``depth_mm`` (default 0.9 x the mouth
+            width) into the head.
+    Returns:
+        ((n, 3) vertices mm, (F, 3) triangles facing inwards -- seen from the front one
+        looks into the bag --, (n, 3) linear colours).
+    """
+    L = np.asarray(inner_lips_mm, np.float64)
+    centre = L.mean(axis=0)
+    width = float(np.linalg.norm(L[0] - L[4]))
+    opening = float(np.linalg.norm(L[2] - L[6]))
+    a = 0.5 * width + 1.0
+    b = max(0.5 * opening + 1.0, 2.0)
+    depth = 0.9 * width if depth_mm is None else float(depth_mm)
+    x_axis = (L[4] - L[0]) / max(width, 1e-9)
+    z_axis = np.array([0.0, 0.0, 1.0]) - x_axis * x_axis[2]
+    z_axis /= np.linalg.norm(z_axis)
+    y_axis = np.cross(z_axis, x_axis)
+    th = 0.5 * np.pi * np.arange(0, n_rings + 1) / n_rings  # 0 at the rim, pi/2 at the back
+    ph = 2.0 * np.pi * np.arange(n_segments) / n_segments
+    T_, P_ = np.meshgrid(th[:-1], ph, indexing="ij")
+    rim = centre - 1.0 * z_axis
+    pts = (rim + (a * np.cos(T_) * np.cos(P_))[..., None] * x_axis + (b * np.cos(T_) * np.sin(P_))[..., None] * y_axis
+           - (depth * np.sin(T_))[..., None] * z_axis).reshape(-1, 3)
+    V = np.concatenate([pts, [rim - depth * z_axis]])
+    tris = []
+    m = n_segments
+    for i in range(n_rings - 1):
+        for j in range(m):
+            q, r = i * m + j, i * m + (j + 1) % m
+            tris += [[q, q + m, r], [r, q + m, r + m]]
+    tip, base = V.shape[0] - 1, (n_rings - 1) * m
+    for j in range(m):
+        tris.append([base + j, tip, base + (j + 1) % m])
+    T = np.asarray(tris, np.int64)
+    # orient so that the normals point into the bag (towards its axis), i.e. a camera in
+    # front of the face sees the inside
+    n = np.cross(V[T[:, 1]] - V[T[:, 0]], V[T[:, 2]] - V[T[:, 0]])
+    inward = (rim - 0.5 * depth * z_axis) - V[T].mean(axis=1)
+    if np.mean(np.einsum("ij,ij->i", n, inward) > 0) < 0.5:
+        T = T[:, ::-1]
+    return V, T, np.tile(np.asarray(MOUTH_INTERIOR), (V.shape[0], 1))
+
+
+def add_mouth_cavity(model: MorphableModel, V_mm, T, C):
+    """Append a dark mouth cavity behind the inner lips (iBUG-68 points 60-67), placed from
+    the fitted shape and expression (see :func:`mouth_cavity_mesh`).  Models without
+    iBUG-68 landmarks are returned unchanged."""
+    if not model.has_ibug68:
+        return V_mm, T, C
+    v, t, c = mouth_cavity_mesh(np.asarray(V_mm)[model.ibug68][60:68])
+    n = V_mm.shape[0]
+    return np.concatenate([V_mm, v]), np.concatenate([T, t + n]), np.concatenate([C, c])
+
+
 def _face_geometry(model: MorphableModel | None, face, eyes: bool = False):
     """(vertices mm, triangles, linear colours) of the face to place."""
     if isinstance(face, RenderParameters):
@@ -149,7 +216,12 @@ def _face_geometry(model: MorphableModel | None, face, eyes: bool = False):
         c = face.coefficients
         V, T, C = (np.asarray(model.vertices(c), np.float64), np.asarray(model.triangles),
                    np.asarray(model.colors(c), np.float64))
-        return add_eyeballs(model, V, T, C) if eyes else (V, T, C)
+        if not eyes:
+            return V, T, C
+        V, T, C = add_eyeballs(model, V, T, C)
+        n_face = model.n_vertices
+        Vm, Tm, Cm = add_mouth_cavity(model, V[:n_face], T[:0], C[:0])  # cavity of the face's own lips
+        return np.concatenate([V, Vm[n_face:]]), np.concatenate([T, Tm + V.shape[0] - n_face]), np.concatenate([C, Cm])
     from ..io.mesh import load_mesh
 
     mesh = load_mesh(face)  # raises InputFileError for a missing or bad file
@@ -225,7 +297,8 @@ def render_in_scene(model: MorphableModel | None, params, scene_path, *, spp: in
         seed: the sampler seed (view i uses ``seed + i``).
         eyes: add eyeballs (sclera, iris and pupil as vertex colours, part of the face's
             mesh) behind the eye openings of models with iBUG-68 landmarks, whose masks
-            (ICT, BFM) are open there; see :func:`add_eyeballs`.  Ignored for mesh files.
+            (ICT, BFM) are open there, and a dark mouth cavity behind the lips; see
+            :func:`add_eyeballs` and :func:`add_mouth_cavity`.  Ignored for mesh files.
     Returns:
         A list of (H, W, 3) float32 linear RGB images (1 or ``turntable`` of them).
     Raises:

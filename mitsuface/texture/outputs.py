@@ -127,3 +127,33 @@ def write_fit_texture(model: MorphableModel, pf, folder, *, renderer: str = "pbr
     ex = extract_from_fit(model, [ph.image for ph in pf.photos], pf.result.params,
                           [ph.landmarks for ph in pf.photos], renderer=renderer, settings=settings)
     return write_texture_files(model, ex, pf.result.params[0], folder, renderer=renderer, settings=settings)
+
+
+TEXTURE_FILES = ("albedo.exr", "albedo.png", "confidence.png", "lit.png", "face.obj", "face.mtl", "face.png",
+                 "face.glb", "scene.xml", "scene_face.ply", "texture.json")
+
+
+def redo_fit_texture(model: MorphableModel, fit_dir, *, settings: ExtractionSettings = ExtractionSettings(),
+                     image: str | None = None) -> dict[str, Path]:
+    """Extract the texture of an earlier fit again (other settings) and replace the fit
+    folder's texture files; the folder is replaced as a set (:func:`mitsuface.io.atomic.atomic_folder`),
+    so a failure leaves it as it was.
+
+    Raises:
+        InputFileError: not a fit folder, another model's parameters, the photo missing.
+    """
+    import shutil
+
+    from ..io.atomic import atomic_folder
+    from .reconstruction import load_fit_dir
+
+    fd = load_fit_dir(fit_dir, model, need_texture=False, need_photo=True, image=image)
+    lms = list(fd.landmarks)
+    ex = extract_from_fit(model, list(fd.photos), list(fd.params), lms, renderer=fd.renderer, settings=settings)
+    fit_dir = Path(fit_dir)
+    with atomic_folder(fit_dir) as tmp:
+        for f in fit_dir.iterdir():
+            if f.is_file() and f.name not in TEXTURE_FILES:
+                shutil.copy2(f, tmp / f.name)
+        written = write_texture_files(model, ex, fd.params[0], tmp, renderer=fd.renderer, settings=settings)
+    return {name: fit_dir / name for name in written}

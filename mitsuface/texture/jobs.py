@@ -1,0 +1,165 @@
+"""What ``mitsuface relight`` and ``mitsuface edit FITDIR`` do (the CLI only parses).
+
+Outputs go into a folder replaced as a set (:func:`mitsuface.io.atomic.atomic_folder`).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import numpy as np
+
+from ..model.morphable import MorphableModel
+from ..params import Pose
+from .reconstruction import EDIT_SHEET, FitDir, composite, edit_coefficients, ratio_transfer, soft_face_mask
+
+__all__ = ["parse_pose", "relight_fit", "edit_fit", "MAX_RENDER_PX"]
+
+MAX_RENDER_PX = 512
+"""Longer side of relit/edited renders at the photo's framing (the photo is resized)."""
+
+
+def parse_pose(spec: str) -> dict[str, float]:
+    """``"yaw=30,pitch=-10[,roll=0]"`` (degrees) -> dict."""
+    out = {}
+    for part in spec.split(","):
+        k, eq, v = part.partition("=")
+        k = k.strip()
+        if not eq or k not in ("yaw", "pitch", "roll"):
+            raise ValueError(f"--pose {spec!r}: expected yaw=DEG,pitch=DEG[,roll=DEG]")
+        try:
+            out[k] = float(v)
+        except ValueError:
+            raise ValueError(f"--pose {spec!r}: {v!r} is not a number") from None
+    return out
+
+
+def _posed(p, pose: dict[str, float]):
+    ps = p.pose
+    return p.replace(pose=Pose(math.radians(pose.get("yaw", math.degrees(ps.azimuth_rad))),
+                               math.radians(pose.get("pitch", math.degrees(ps.elevation_rad))),
+                               math.radians(pose.get("roll", math.degrees(ps.roll_rad))), ps.translation_mm))
+
+
+def _framing(p):
+    cam = p.camera
+    s = min(1.0, MAX_RENDER_PX / max(cam.width_px, cam.height_px))
+    return cam.scaled(max(1, int(round(cam.width_px * s))), max(1, int(round(cam.height_px * s)))), s
+
+
+def _photo_small(photo, cam):
+    from ..fit.optimize import resize_image
+
+    return resize_image(photo, cam.width_px, cam.height_px)
+
+
+def relight_fit(model: MorphableModel, fd: FitDir, out, *, lights=None, envmap=None, scene=None,
+                poses=(), turntable: int = 0, spp: int = 64, seed: int = 0) -> dict[str, Path]:
+    """Relit (and re-posed) renders of a fit's textured reconstruction; at the fitted pose
+    also the composite into the photo (ratio transfer inside a soft face mask).
+
+    Files: ``relit.png``/``relit.exr`` (fitted pose), ``composite.png`` (when the photo is
+    there), ``pose_NNN.png`` per ``--pose``, ``turntable.png`` + ``turn_NNN.png``,
+    ``scene.png`` / ``scene_turn_NNN.png`` for a scene file.
+    """
+    from ..io.atomic import atomic_folder
+    from ..io.image import write_exr, write_png
+    from ..render.relight import render_textured, render_textured_in_scene
+
+    p = fd.params[0]
+    cam, s = _framing(p)
+    tex = fd.texture
+    envkw = {"envmap": envmap} if envmap else {}
+    written = []
+    with atomic_folder(out) as tmp:
+        if scene is not None:
+            imgs = render_textured_in_scene(model, p.coefficients, tex, scene, material=p.material, spp=spp,
+                                            turntable=turntable, seed=seed)
+            for i, im in enumerate(imgs):
+                write_png(tmp / ("scene.png" if len(imgs) == 1 else f"scene_turn_{i:03d}.png"), im)
+        else:
+            rgb, alpha = render_textured(model, p, tex, lights=lights, camera=cam, spp=spp, seed=seed, **envkw)
+            write_exr(tmp / "relit.exr", rgb, {"alpha": alpha})
+            write_png(tmp / "relit.png", rgb * alpha[..., None])
+            if fd.photos[0] is not None:
+                photo = _photo_small(fd.photos[0], cam)
+                fitted, _ = render_textured(model, p, tex, camera=cam, spp=spp, seed=seed + 1)
+                lm = fd.landmarks[0] * s if fd.landmarks[0] is not None else None
+                mask = soft_face_mask(alpha, lm)
+                write_png(tmp / "composite.png", ratio_transfer(photo, rgb, fitted, mask))
+                write_png(tmp / "composite_direct.png", composite(photo, rgb, mask))
+            for i, pose in enumerate(poses):
+                r, a = render_textured(model, _posed(p, pose), tex, lights=lights, camera=cam, spp=spp,
+                                       seed=seed + 10 + i, **envkw)
+                write_png(tmp / f"pose_{i:03d}.png", r * a[..., None] + 0.18 * (1 - a[..., None]))
+            if turntable > 0:
+                views = []
+                for i in range(turntable):
+                    yaw = math.degrees(p.pose.azimuth_rad) + 360.0 * i / turntable
+                    r, a = render_textured(model, _posed(p, {"yaw": yaw, "pitch": 0.0, "roll": 0.0}), tex,
+                                           lights=lights, camera=cam, spp=spp, seed=seed + 100 + i, **envkw)
+                    v = r * a[..., None] + 0.18 * (1 - a[..., None])
+                    write_png(tmp / f"turn_{i:03d}.png", v)
+                    views.append(v)
+                cols = min(len(views), 6)
+                rows = (len(views) + cols - 1) // cols
+                h, w = views[0].shape[:2]
+                sheet = np.full((rows * h, cols * w, 3), 0.18, np.float32)
+                for i, v in enumerate(views):
+                    sheet[(i // cols) * h:(i // cols + 1) * h, (i % cols) * w:(i % cols + 1) * w] = v
+                write_png(tmp / "turntable.png", sheet)
+        written = sorted(f.name for f in tmp.iterdir())
+    return {n: Path(out) / n for n in written}
+
+
+def edit_fit(model: MorphableModel, fd: FitDir, out, *, attributes=None, expressions=None, sheet: bool = False,
+             spp: int = 64, seed: int = 0, name: str = "edited") -> dict[str, Path]:
+    """Edit a fit's reconstruction (the texture follows by correspondence) and render it
+    into the photo under the fitted light: ``NAME.png`` (composite), ``NAME_render.png``,
+    ``NAME.json`` (parameters), ``NAME.obj`` (+ mtl, png); ``--sheet``: ``sheet.png`` with
+    the paper's sequence (original, heavier, thinner, frowning, smiling) as composites."""
+    from ..io.atomic import atomic_folder
+    from ..io.image import write_png
+    from ..io.mesh import save_mesh
+    from ..render.relight import render_textured
+
+    p = fd.params[0]
+    cam, s = _framing(p)
+    photo = _photo_small(fd.photos[0], cam) if fd.photos[0] is not None else None
+    lm = fd.landmarks[0] * s if fd.landmarks[0] is not None else None
+
+    def into_photo(c, seed_):
+        q = p.replace(coefficients=c)
+        rgb, alpha = render_textured(model, q, fd.texture, camera=cam, spp=spp, seed=seed_)
+        if photo is None:
+            return rgb * alpha[..., None] + 0.18 * (1 - alpha[..., None]), rgb, alpha
+        return composite(photo, rgb, soft_face_mask(alpha, lm)), rgb, alpha
+
+    c = edit_coefficients(model, p.coefficients, attributes, expressions)
+    with atomic_folder(out) as tmp:
+        comp, rgb, alpha = into_photo(c, seed)
+        write_png(tmp / f"{name}.png", comp)
+        write_png(tmp / f"{name}_render.png", rgb * alpha[..., None])
+        p.replace(coefficients=c, model_id=model.id).save(tmp / f"{name}.json")
+        save_mesh(tmp / f"{name}.obj", model.vertices(c), model.triangles, texcoords=model.texcoords,
+                  face_texcoords=model.face_texcoords, texture=fd.texture)
+        if sheet:
+            tiles = []
+            for i, (label, at, ex) in enumerate(EDIT_SHEET):
+                cc = edit_coefficients(model, p.coefficients, at, ex)
+                tiles.append(_crop_face(into_photo(cc, seed + 1 + i)[0], lm))
+            write_png(tmp / "sheet.png", np.concatenate(tiles, axis=1))
+        written = sorted(f.name for f in tmp.iterdir())
+    return {n: Path(out) / n for n in written}
+
+
+def _crop_face(img, lm, size: int = 256):
+    """A square crop around the face (landmarks), resized to ``size``."""
+    from ..fit.optimize import resize_image
+    from ..fit.pipeline import _crop, face_crop
+
+    if lm is None:
+        return resize_image(img, size, size)
+    x0, y0, sz = face_crop(lm, img.shape[1], img.shape[0], scale=1.6)
+    return resize_image(_crop(img, x0, y0, sz)[0], size, size)

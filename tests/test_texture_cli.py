@@ -1,0 +1,97 @@
+"""Real CLI runs of ``texture``, ``relight`` and ``edit FITDIR`` on a small fit folder made
+from a render with known parameters (no fit: fast), and their bad-input errors."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from mitsuface.model.morphable import FaceCoefficients
+from mitsuface.params import Camera, Illumination, Pose, RenderParameters
+
+
+def run(*args, check=True):
+    r = subprocess.run([sys.executable, "-m", "mitsuface.cli", *map(str, args)], capture_output=True, text=True,
+                       timeout=600)
+    if check and r.returncode != 0:
+        raise AssertionError(f"mitsuface {' '.join(map(str, args))} failed ({r.returncode}):\n{r.stderr}")
+    return r
+
+
+@pytest.fixture(scope="module")
+def fit_dir(tmp_path_factory):
+    """params.json, summary.json, landmarks.pts and the photo (a 96^2 render) of a face."""
+    from mitsuface.data import load_default_model
+    from mitsuface.fit.outputs import fitted_landmarks_px
+    from mitsuface.io.image import write_png
+    from mitsuface.io.landmarks import write_pts
+    from mitsuface.render.face_renderer import FaceRenderer, RenderSettings
+    from mitsuface.render.variant import choose_variant
+
+    choose_variant()
+    m = load_default_model()
+    rng = np.random.default_rng(1)
+    c = FaceCoefficients(rng.normal(size=m.shape.n_components).astype(np.float32) * 0.5,
+                         rng.normal(size=m.color.n_components).astype(np.float32), np.zeros(m.n_expressions, np.float32))
+    p = RenderParameters(c, Pose(0.2, 0.0, 0.0, (0.0, 0.0, -900.0)), Camera(96, 96, 260.0),
+                         Illumination((0.4, 0.4, 0.4), (2.0, 2.0, 2.0), 0.4, 0.3), model_id=m.id)
+    d = tmp_path_factory.mktemp("fit")
+    img, alpha = FaceRenderer(m, p.camera, RenderSettings(spp=32)).render_numpy(p)
+    photo = d.parent / "photo.png"
+    write_png(photo, img * alpha[..., None] + 0.2 * (1 - alpha[..., None]))
+    p.save(d / "params.json")
+    write_pts(d / "landmarks.pts", fitted_landmarks_px(m, p))
+    (d / "summary.json").write_text(json.dumps({"renderer": "pbr", "images": [{"image": str(photo)}]}))
+    return d
+
+
+def test_texture_relight_edit(fit_dir, tmp_path):
+    run("texture", fit_dir, "--texture-size", 128, "--ambient-spp", 8)
+    for name in ("albedo.exr", "albedo.png", "confidence.png", "lit.png", "face.obj", "face.mtl", "face.png",
+                 "face.glb", "scene.xml", "texture.json", "params.json"):
+        assert (fit_dir / name).is_file(), name
+    meta = json.loads((fit_dir / "texture.json").read_text())
+    assert meta["resolution"] == 128 and meta["confident_fraction"] > 0.05
+    out = tmp_path / "relit"
+    run("relight", fit_dir, "--out", out, "--light", "60,20", "--light=-40,10,1,0.5,0.3",
+        "--pose", "yaw=30,pitch=5", "--turntable", 2, "--spp", 4)
+    for name in ("relit.png", "relit.exr", "composite.png", "pose_000.png", "turntable.png"):
+        assert (out / name).is_file(), name
+    from mitsuface.io.image import read_image
+
+    comp, relit = read_image(out / "composite.png"), read_image(out / "relit.png")
+    assert comp.shape == (96, 96, 3) and relit.max() > 0.05
+    ed = tmp_path / "edit"
+    run("edit", fit_dir, "--attribute", "fullness=1.5", "--expression", "jawOpen=0.5", "--out", ed,
+        "--spp", 4, "--sheet")
+    for name in ("edited.png", "edited.json", "edited.obj", "sheet.png"):
+        assert (ed / name).is_file(), name
+    e = json.loads((ed / "edited.json").read_text())
+    assert max(e["coefficients"]["expression"]) == pytest.approx(0.5)
+
+
+def test_bad_fit_dir_is_a_clear_error(tmp_path, fit_dir):
+    r = run("relight", tmp_path, "--out", tmp_path / "o", check=False)
+    assert r.returncode == 2 and "params.json" in r.stderr and not (tmp_path / "o").exists()
+    other = tmp_path / "other"
+    other.mkdir()
+    d = json.loads((fit_dir / "params.json").read_text())
+    d["model_id"] = "not-this-model"
+    (other / "params.json").write_text(json.dumps(d))
+    r = run("edit", other, "--attribute", "fullness=1", "--out", tmp_path / "o2", check=False)
+    assert r.returncode == 2 and "model" in r.stderr and not (tmp_path / "o2").exists()
+    bad = tmp_path / "badtex"
+    bad.mkdir()
+    (bad / "params.json").write_text((fit_dir / "params.json").read_text())
+    (bad / "albedo.exr").write_bytes(b"garbage")
+    r = run("relight", bad, "--out", tmp_path / "o3", check=False)
+    assert r.returncode == 2 and "albedo.exr" in r.stderr and not (tmp_path / "o3").exists()
+
+
+def test_edit_json_form_still_works(tmp_path):
+    run("sample", "-n", 1, "--out", tmp_path)
+    run("edit", tmp_path / "face_000.json", "--attribute", "fullness=2", "--out", tmp_path, "--name", "heavier")
+    assert (tmp_path / "heavier.ply").is_file() and (tmp_path / "heavier.json").is_file()
