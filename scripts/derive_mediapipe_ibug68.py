@@ -50,7 +50,7 @@ sys.path.insert(0, str(ROOT))
 
 from mitsuface.data import data_path, load_default_model  # noqa: E402
 from mitsuface.fit.detect import MP_BUNDLE, MediaPipeDetector  # noqa: E402
-from mitsuface.fit.mediapipe_ibug68 import MAPPING_FILE, N_MEDIAPIPE, LandmarkMapping  # noqa: E402
+from mitsuface.fit.mediapipe_ibug68 import MAPPING_FILE, LandmarkMapping  # noqa: E402
 
 EYE_L, EYE_R, INNER_LIPS = list(range(36, 42)), list(range(42, 48)), list(range(60, 68))
 
