@@ -257,6 +257,16 @@ def cmd_render(args) -> int:
     return 0
 
 
+_OPEN_LINE = [False]
+"""Whether the progress bar left a line on stderr without its newline."""
+
+
+def _end_progress_line() -> None:
+    if _OPEN_LINE[0]:
+        print(file=sys.stderr)
+        _OPEN_LINE[0] = False
+
+
 def _progress_printer():
     state = {"stage": None, "t": time.perf_counter()}
 
@@ -269,8 +279,10 @@ def _progress_printer():
         bar = "#" * int(30 * n / max(ev.iterations, 1))
         print(f"\r{ev.stage:>9s} [{bar:<30s}] {n:4d}/{ev.iterations}  E={ev.energy:10.2f}  {ev.elapsed_s:6.1f}s",
               end="", file=sys.stderr)
+        _OPEN_LINE[0] = True
         if n == ev.iterations:
             print(file=sys.stderr)
+            _OPEN_LINE[0] = False
             state["stage"] = None
 
     return cb
@@ -528,6 +540,7 @@ def _interrupted(signum: int) -> int:
     from .io.atomic import remove_temporaries
 
     remove_temporaries()
+    _end_progress_line()
     name = signal.Signals(signum).name
     print(f"mitsuface: stopped by {name}; temporary files removed, earlier results left as they were",
           file=sys.stderr)
@@ -564,6 +577,7 @@ def main(argv=None) -> int:
         from .fit.optimize import FitDivergedError
         from .render.variant import RenderBackendError
 
+        _end_progress_line()
         if debug:
             import traceback
 

@@ -549,30 +549,37 @@ def _start_fit(ws, out, schedule, env=None) -> subprocess.Popen:
                             env={**os.environ, **(env or {})})
 
 
-def _wait_for(proc: subprocess.Popen, marker: str, timeout: float = 300.0) -> str:
-    """Read stderr until ``marker`` appears; return what was read."""
-    seen: list[str] = []
-    found = threading.Event()
+class _Stderr:
+    """Reads a child's stderr in a thread; waits for a marker; gives all the text at the end."""
 
-    def reader():
-        buf = ""
+    def __init__(self, proc: subprocess.Popen) -> None:
+        self.buf = ""
+        self.changed = threading.Condition()
+        self.thread = threading.Thread(target=self._read, args=(proc,), daemon=True)
+        self.thread.start()
+
+    def _read(self, proc) -> None:
         while True:
-            ch = proc.stderr.read(1)
-            if not ch:
-                break
-            buf += ch.decode("utf-8", "replace")
-            if marker in buf:
-                found.set()
-        seen.append(buf)
-        found.set()
+            chunk = proc.stderr.read1(4096) if hasattr(proc.stderr, "read1") else proc.stderr.read(1)
+            with self.changed:
+                if chunk:
+                    self.buf += chunk.decode("utf-8", "replace")
+                self.changed.notify_all()
+            if not chunk:
+                return
 
-    threading.Thread(target=reader, daemon=True).start()
-    assert found.wait(timeout), f"{marker!r} did not appear within {timeout} s"
-    return marker
+    def wait_for(self, marker: str, timeout: float = 300.0) -> None:
+        with self.changed:
+            ok = self.changed.wait_for(lambda: marker in self.buf or not self.thread.is_alive(), timeout)
+        assert ok and marker in self.buf, f"{marker!r} did not appear within {timeout} s:\n{self.buf[-2000:]}"
+
+    def text(self) -> str:
+        self.thread.join(30)
+        return self.buf
 
 
 @pytest.mark.parametrize("when", ["fitting", "writing"])
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_interrupted_fit_keeps_the_earlier_result(ws, earlier_fit, tmp_path, sig, when):
     out = tmp_path / "fit"
     shutil.copytree(earlier_fit, out)
@@ -580,20 +587,23 @@ def test_interrupted_fit_keeps_the_earlier_result(ws, earlier_fit, tmp_path, sig
     if when == "fitting":
         (tmp_path / "long.toml").write_text(LONG_SCHEDULE)
         proc = _start_fit(ws, out, tmp_path / "long.toml")
-        _wait_for(proc, "coarse [")  # the progress bar of the first stage: it is fitting
+        err = _Stderr(proc)
+        err.wait_for("coarse [")  # the progress bar of the first stage: it is fitting
         time.sleep(1.0)
     else:
         proc = _start_fit(ws, out, ws / "tiny.toml", env={"MITSUFACE_TEST_PAUSE_BEFORE_SWAP": "120"})
-        _wait_for(proc, "test hook: pausing before replacing")  # every new file is written, not yet swapped
+        err = _Stderr(proc)
+        err.wait_for(f"test hook: pausing before replacing {out}\n")  # every new file is written, not yet swapped
     proc.send_signal(sig)
     try:
         proc.wait(timeout=120)
     finally:
         if proc.poll() is None:
             proc.kill()
-    err = proc.stderr.read().decode() if proc.stderr else ""
+    err = err.text()
     assert proc.returncode == 128 + sig, (proc.returncode, err)
     assert "Traceback" not in err
+    assert err.strip().splitlines()[-1].startswith(f"mitsuface: stopped by {sig.name}"), err[-500:]
     assert _snapshot(out) == before  # the earlier result, byte for byte
     leftovers = sorted(p.name for p in tmp_path.iterdir() if p.name not in ("fit", "long.toml"))
     assert leftovers == [], f"temporary files left: {leftovers}"

@@ -127,7 +127,8 @@ def _test_pause(path: Path) -> None:
     s = os.environ.get(PAUSE_ENV)
     if not s:
         return
-    print(f"mitsuface: test hook: pausing before replacing {path}", file=sys.stderr, flush=True)
+    sys.stderr.write(f"mitsuface: test hook: pausing before replacing {path}\n")  # one write: one whole line
+    sys.stderr.flush()
     time.sleep(float(s))
 
 
