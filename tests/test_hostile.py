@@ -166,6 +166,11 @@ def ws(tmp_path_factory) -> Path:
     Image.fromarray(src[::-1].copy()).save(w / "other_photo.png")  # a different photo
     (w / "a_folder.png").mkdir()
     (w / "empty.jpg").write_bytes(b"")
+    from mitsuface.io.image import write_exr
+
+    lin = np.full((64, 64, 3), 0.2, np.float32)
+    lin[10, 10] = np.nan
+    write_exr(w / "nan_pixel.exr", lin)
     # ---- landmarks
     gt = np.loadtxt(PTS, skiprows=3, max_rows=68)
     _write_pts(w / "few.pts", gt[:10] - 0.5)
@@ -197,6 +202,12 @@ def ws(tmp_path_factory) -> Path:
     dam[off:off + 64] = bytes(64)  # damaged compressed data
     (w / "damaged_data.npz").write_bytes(bytes(dam))
     (w / "truncated.npz").write_bytes(model[: len(model) // 3])
+    arrays = dict(np.load(default_model_path()))
+    arrays["shape/mean"] = arrays["shape/mean"] * np.nan
+    np.savez_compressed(w / "nan_mean.npz", **arrays)
+    arrays = dict(np.load(default_model_path()))
+    arrays["triangles"] = arrays["triangles"] + 10 ** 7
+    np.savez_compressed(w / "bad_triangles.npz", **arrays)
     shutil.copy(PHOTO, w / "photo_named.npz")
     (w / "bfm.mat").write_bytes(b"MATLAB 5.0 MAT-file, Platform: GLNXA64" + bytes(200))
     (w / "bfm.h5").write_bytes(b"\x89HDF\r\n\x1a\n" + bytes(600))
@@ -258,6 +269,10 @@ def _cases(w: Path) -> list[tuple[str, list, object]]:
         ("sample-model-damaged-data", ["sample", "--model", str(w / "damaged_data.npz"), "--out", out],
          "damaged_data.npz"),
         ("sample-model-truncated", ["sample", "--model", str(w / "truncated.npz"), "--out", out], "truncated.npz"),
+        ("sample-model-nan-mean", ["sample", "--model", str(w / "nan_mean.npz"), "--out", out],
+         ["nan_mean.npz", "shape/mean"]),
+        ("sample-model-bad-triangles", ["sample", "--model", str(w / "bad_triangles.npz"), "--out", out],
+         ["bad_triangles.npz", "triangle"]),
         # info
         ("info-missing", ["info", str(w / "missing.npz")], "missing.npz"),
         ("info-damaged", ["info", str(w / "damaged_header.npz")], "damaged_header.npz"),
@@ -330,6 +345,8 @@ def _cases(w: Path) -> list[tuple[str, list, object]]:
          ["grey.png", "--allow-grey"]),
         ("fit-image-rgba", ["fit", str(w / "rgba.png"), "--landmarks", pts, "--out", out], "rgba.png"),
         ("fit-image-tiny", ["fit", str(w / "tiny.png"), "--landmarks", pts, "--out", out], "tiny.png"),
+        ("fit-image-exr-nan", ["fit", str(w / "nan_pixel.exr"), "--landmarks", pts, "--out", out],
+         ["nan_pixel.exr", "NaN"]),
         ("fit-image-16bit", ["fit", str(w / "deep16.png"), "--landmarks", pts, "--out", out], "deep16.png"),
         # fit: landmarks
         ("fit-pts-missing", ["fit", photo, "--landmarks", str(w / "nope.pts"), "--out", out], "nope.pts"),
@@ -488,20 +505,32 @@ def test_full_and_read_only_disks_are_found_before_the_fit(ws, tmp_path):
 
 
 def test_unexpected_error_is_one_line_with_debug_hint(ws):
-    """A scene file Mitsuba cannot parse: one line (no traceback) unless --debug asks for it."""
+    """A fault inside the library (injected: the face sampler divides by zero) is one line with
+    a --debug hint, exit 1, nothing written; --debug shows the traceback."""
+    fault = ("import mitsuface.model.synthesis as s\n"
+             "def broken(*a, **k):\n    return 1 / 0\n"
+             "s.random_face = broken\n")
+    out = ws / "faulty_out"
+    r1, r2 = _batch([["sample", "-n", "1", "--out", str(out)], ["sample", "-n", "1", "--out", str(out), "--debug"]],
+                    prelude=fault)
+    assert r1["rc"] == 1 and "Traceback" not in r1["stderr"], r1["stderr"]
+    lines = [ln for ln in r1["stderr"].strip().splitlines() if ln.strip()]
+    assert lines == ["mitsuface: error: unexpected ZeroDivisionError: division by zero "
+                     "(rerun with --debug for the traceback)"], r1["stderr"]
+    assert r2["rc"] == 1 and "Traceback" in r2["stderr"] and "ZeroDivisionError" in r2["stderr"]
+    assert not any(out.glob("*.ply"))
+
+
+def test_scene_mitsuba_cannot_load_is_named(ws):
     bad = ws / "broken_scene.xml"
-    bad.write_text("<scene version='3.0.0'><shape type='nonexistent_plugin'/></scene>")
+    bad.write_text("<scene version='3.0.0'><shape type='ply' id='face'><string name='filename' value='$face'/>"
+                   "<bsdf type='no_such_bsdf'/></shape></scene>")
     F = ws / "earlier_faces" / "face_000.json"
     try:
-        argv = ["render", str(F), "--scene", str(bad), "--out", str(ws / "r.png"), "--spp", "1"]
-        r1, r2 = _batch([argv, argv + ["--debug"]])
+        (r,) = _batch([["render", str(F), "--scene", str(bad), "--out", str(ws / "r.png"), "--spp", "1"]])
     finally:
         bad.unlink()
-    assert r1["rc"] != 0 and "Traceback" not in r1["stderr"], r1["stderr"]
-    lines = [ln for ln in r1["stderr"].strip().splitlines() if ln.strip()]
-    assert len(lines) == 1 and lines[0].startswith("mitsuface: error:"), r1["stderr"]
-    assert "broken_scene.xml" in lines[0] or "--debug" in lines[0]
-    assert r2["rc"] == r1["rc"] and "Traceback" in r2["stderr"]
+    _assert_one_line_error(r, "broken_scene.xml")
     assert not (ws / "r.png").exists()
 
 

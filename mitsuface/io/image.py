@@ -159,6 +159,10 @@ def read_image(path, *, allow_grey: bool = False) -> np.ndarray:
         else:
             img = layers["rgb"]
         _check_size(path, *img.shape[:2])
+        bad = ~np.isfinite(img)
+        if bad.any():
+            raise InputFileError(path, "finite pixel values", f"{int(bad.any(axis=-1).sum())} pixels with NaN or "
+                                 "infinity")
         return np.ascontiguousarray(img, np.float32)
 
     from PIL import Image, UnidentifiedImageError

@@ -111,10 +111,18 @@ def _orthonormal(basis: np.ndarray) -> np.ndarray:
     return b
 
 
+def _finite(z, key: str) -> np.ndarray:
+    a = z[key]
+    if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
+        raise ValueError(f"entry {key!r} holds NaN or infinity ({int((~np.isfinite(a)).sum())} values)")
+    return a
+
+
 def _pca(z, prefix: str) -> PcaModel:
+    mean, basis, std = (_finite(z, f"{prefix}/{k}") for k in ("mean", "basis", "std"))
     tv = float(z[f"{prefix}/total_variance"])
-    return PcaModel(z[f"{prefix}/mean"].astype(np.float32), _orthonormal(z[f"{prefix}/basis"]),
-                    z[f"{prefix}/std"].astype(np.float32), None if np.isnan(tv) else tv)
+    return PcaModel(mean.astype(np.float32), _orthonormal(basis), std.astype(np.float32),
+                    None if np.isnan(tv) else tv)
 
 
 def load_model(path) -> MorphableModel:
@@ -161,7 +169,7 @@ def _read_archive(z, path: Path) -> MorphableModel:
         kind = str(z["expr/kind"])
         if kind == "blendshapes":
             expressions = Blendshapes(tuple(z["expr/names"].tolist()),
-                                      z["expr/deltas"].astype(np.float32), float(z["expr/prior_std"]))
+                                      _finite(z, "expr/deltas").astype(np.float32), float(z["expr/prior_std"]))
         elif kind == "pca":
             expressions = _pca(z, "expr")
         else:
