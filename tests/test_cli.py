@@ -141,3 +141,31 @@ def test_landmark_file_with_wrong_count(tmp_path):
     pts.write_text("version: 1\nn_points: 3\n{\n1 2\n3 4\n5 6\n}\n")
     with pytest.raises(InputFileError, match="few.pts"):
         load_photo(data_path("astronaut.png"), pts)
+
+
+def test_no_limits_lifts_a_limit_and_debug_goes_anywhere(tmp_path):
+    run("sample", "-n", 1, "--seed", 2, "--out", tmp_path)
+    face = tmp_path / "face_000.json"
+    r = run("caricature", face, "--factor", 25, "--out", tmp_path, check=False)
+    assert r.returncode == 2 and "--factor" in r.stderr and "--no-limits" in r.stderr
+    assert not (tmp_path / "caricature_+25.00.ply").exists()
+    run("caricature", face, "--factor", 25, "--no-limits", "--out", tmp_path)
+    assert (tmp_path / "caricature_+25.00.ply").exists()
+    assert json.loads(run("--debug", "info").stdout)["has_ibug68"]
+    assert json.loads(run("info", "--debug").stdout)["has_ibug68"]
+
+
+def test_render_deterministic_is_bitwise_repeatable(tmp_path):
+    run("sample", "-n", 1, "--seed", 4, "--out", tmp_path)
+    scene = Path(__file__).resolve().parents[1] / "scenes" / "studio.xml"
+    outs = []
+    for i in range(2):
+        out = tmp_path / f"r{i}.exr"
+        run("render", tmp_path / "face_000.json", "--scene", scene, "--out", out, "--spp", 2, "--width", 48,
+            "--height", 48, "--deterministic")
+        outs.append(out)
+    from mitsuface.io.image import read_exr
+
+    a, b = (read_exr(o)["rgb"] for o in outs)
+    assert a.shape == (48, 48, 3) and a.max() > 0
+    np.testing.assert_array_equal(a, b)
