@@ -296,7 +296,7 @@ def _run_fit(args, images, landmarks, out) -> int:
     from .validate import check_fit_inputs, check_schedule_limits
 
     # every input is read and checked before the variant is chosen and the fit starts
-    lms = check_fit_inputs(images, landmarks, no_limits=args.no_limits)
+    lms = check_fit_inputs(images, landmarks, no_limits=args.no_limits, detector=getattr(args, "detector", "auto"))
     schedule = load_schedule(args.schedule) if args.schedule else default_schedule(args.resolution)
     if args.iterations_scale != 1.0:
         schedule = schedule.scaled(args.iterations_scale)
@@ -584,6 +584,9 @@ def main(argv=None) -> int:
             traceback.print_exc()
         if isinstance(e, (InputFileError, ArgumentError, RenderBackendError)):
             print(f"mitsuface: error: {e}", file=sys.stderr)
+            return 2
+        if isinstance(e, ImportError) and "pip install" in str(e):  # an optional extra, found missing late
+            print(f"mitsuface: error: {_one_line(e)}", file=sys.stderr)
             return 2
         if isinstance(e, FitDivergedError):
             print(f"mitsuface: error: the fit diverged: {e}", file=sys.stderr)

@@ -32,7 +32,7 @@ from .io.errors import InputFileError
 __all__ = ["ArgumentError", "MissingExtraError", "Limits", "LIMITS", "SEED_LIMIT", "validate",
            "check_int", "check_float", "check_input_file", "check_output_folder", "check_output_file",
            "require_extra", "check_model_arg", "load_params", "check_fit_inputs", "check_schedule_limits",
-           "OUTPUT_KINDS", "FIT_OUTPUT_BYTES"]
+           "OUTPUT_KINDS", "FIT_OUTPUT_BYTES", "check_fit_dir"]
 
 
 class ArgumentError(ValueError):
@@ -92,7 +92,7 @@ SYSTEM_ROOTS = ("/proc", "/sys", "/dev")
 
 OUTPUT_KINDS = {
     "sample": "folder", "morph": "folder", "caricature": "folder", "edit": "folder",
-    "fit": "result-folder", "demo": "result-folder",
+    "fit": "result-folder", "demo": "result-folder", "relight": "result-folder",
     "build-model": "model-file", "render": "render",
 }
 """What ``--out`` is per command: a folder files are added to, a result folder replaced as
@@ -100,8 +100,9 @@ a set (``fit``), a model file, or a render (an image file, or a folder with --tu
 
 MODEL_EXTRAS = {"bfm2009": ("bfm", ("scipy",)), "bfm-h5": ("bfm", ("h5py",))}
 """Model kinds whose readers need an optional extra: kind -> (extra, modules)."""
-DETECTOR_PACKAGES = (("mediapipe",), ("dlib", "face_recognition_models"))
-"""Packages of the landmark detectors; ``--landmarks auto`` needs one complete set."""
+DETECTOR_PACKAGES = {"mediapipe": ("mediapipe",), "dlib": ("dlib", "face_recognition_models")}
+"""Packages of each landmark detector; ``--landmarks auto`` needs the chosen one's (``--detector
+auto``: any one complete set)."""
 
 
 # ------------------------------------------------------------------ numbers
@@ -219,12 +220,14 @@ def check_output_folder(arg: str, path, *, need_bytes: int = 0, replaced_as_set:
     if p.is_dir():
         _check_writable_folder(arg, p, need_bytes, p)
         if replaced_as_set:
+            from .io.atomic import is_replaceable_result
+
             _check_writable_folder(arg, Path(os.path.abspath(p)).parent, 0, p)
-            entries = sorted(e.name for e in p.iterdir())
-            if entries and "params.json" not in entries:
+            if not is_replaceable_result(p):
+                entries = sorted(e.name for e in p.iterdir())
                 shown = ", ".join(entries[:4]) + (", ..." if len(entries) > 4 else "")
-                raise ArgumentError(arg, "a new folder, an empty one, or an earlier fit's result folder (with "
-                                         "params.json), which is replaced as a whole",
+                raise ArgumentError(arg, "a new folder, an empty one, or an earlier mitsuface result folder, "
+                                         "which is replaced as a whole",
                                     f"{p} holding other files ({shown})")
             if Path(os.path.abspath(p)) == Path.cwd() or Path(os.path.abspath(p)) in Path.cwd().parents:
                 raise ArgumentError(arg, "a result folder that is not the current folder or above it", str(p))
@@ -282,8 +285,9 @@ def check_model_arg(arg: str, path) -> None:
         require_extra(arg, f"reading the Basel Face Model file {p.name}", extra, modules)
 
 
-def _require_detector(arg: str) -> None:
-    if any(all(not _missing(m) for m in pkgs) for pkgs in DETECTOR_PACKAGES):
+def _require_detector(arg: str, detector: str = "auto") -> None:
+    chosen = DETECTOR_PACKAGES if detector == "auto" else {detector: DETECTOR_PACKAGES.get(detector, ())}
+    if any(all(not _missing(m) for m in pkgs) for pkgs in chosen.values()):
         return
     hint = "pip install 'mitsuface[detect]'"
     try:
@@ -292,8 +296,9 @@ def _require_detector(arg: str) -> None:
         hint = getattr(detect, "INSTALL_HINT", hint)
     except ImportError:
         pass
-    names = " or ".join("+".join(pkgs) for pkgs in DETECTOR_PACKAGES)
-    raise MissingExtraError(arg, "automatic landmarks (--landmarks auto)", [names], hint)
+    names = " or ".join("+".join(pkgs) for pkgs in chosen.values())
+    what = "automatic landmarks (--landmarks auto" + ("" if detector == "auto" else f" --detector {detector}") + ")"
+    raise MissingExtraError(arg, what, [names], hint)
 
 
 # ------------------------------------------------------------------ content
@@ -377,7 +382,8 @@ def _digest(path) -> str:
     return h.hexdigest()
 
 
-def check_fit_inputs(images: Sequence, landmarks: Sequence | None, *, no_limits: bool = False) -> list[str]:
+def check_fit_inputs(images: Sequence, landmarks: Sequence | None, *, no_limits: bool = False,
+                     detector: str = "auto") -> list[str]:
     """Photos and ``--landmarks`` of one fit: counts, files, and no .pts reused for different photos.
 
     Returns:
@@ -394,7 +400,7 @@ def check_fit_inputs(images: Sequence, landmarks: Sequence | None, *, no_limits:
         if lm != "auto":
             check_input_file("--landmarks", lm, "an iBUG .pts landmark file")
     if "auto" in lms:
-        _require_detector("--landmarks")
+        _require_detector("--landmarks", detector)
     if len(lms) == 1:
         lms = lms * len(images)
     # one landmark file (or identical contents) for two different photos: a silent wrong fit
@@ -440,6 +446,31 @@ def _has(args, name: str) -> bool:
     return getattr(args, name, None) is not None
 
 
+def check_fit_dir(arg: str, path) -> Path:
+    """A folder written by ``mitsuface fit`` (it holds ``params.json``)."""
+    p = Path(path)
+    what = "a fit result folder (written by mitsuface fit, with params.json)"
+    if not p.exists():
+        raise InputFileError(p, what, f"no such folder (given as {arg})")
+    if not p.is_dir():
+        raise InputFileError(p, what, f"a file (given as {arg})")
+    if not (p / "params.json").is_file():
+        raise InputFileError(p, what, "a folder without params.json")
+    return p
+
+
+def _check_named_values(arg: str, specs, no_limits: bool) -> None:
+    for spec in specs:
+        name, eq, s = str(spec).partition("=")
+        if not name.strip():
+            raise ArgumentError(arg, "NAME=VALUE, e.g. smile=1", repr(spec))
+        try:
+            value = float(s) if eq else 1.0
+        except ValueError:
+            raise ArgumentError(arg, "NAME=VALUE with a number, e.g. smile=1", repr(spec)) from None
+        check_float(f"{arg} {name}", value, soft_abs_max=LIMITS.magnitude, no_limits=no_limits)
+
+
 def validate(args) -> None:
     """Check a parsed command line before any work starts (see the module docstring).
 
@@ -481,16 +512,13 @@ def validate(args) -> None:
         check_int("--components", args.components, 1)
     if _has(args, "variance"):
         check_float("--variance", args.variance, 0.0, 1.0, lo_open=True)
-    if _has(args, "attribute"):
-        for spec in args.attribute:
-            name, eq, s = spec.partition("=")
-            if not name.strip():
-                raise ArgumentError("--attribute", "NAME=STRENGTH, e.g. smile=1", repr(spec))
-            try:
-                strength = float(s) if eq else 1.0
-            except ValueError:
-                raise ArgumentError("--attribute", "NAME=STRENGTH with a number, e.g. smile=1", repr(spec)) from None
-            check_float(f"--attribute {name}", strength, soft_abs_max=LIMITS.magnitude, no_limits=nl)
+    for name in ("attribute", "expression"):
+        if isinstance(getattr(args, name, None), list):
+            _check_named_values(f"--{name}", getattr(args, name), nl)
+    if _has(args, "texture_size"):
+        check_int("--texture-size", args.texture_size, 16, soft_max=LIMITS.render_side_px, no_limits=nl)
+    if _has(args, "ambient_spp"):
+        check_int("--ambient-spp", args.ambient_spp, 1, soft_max=LIMITS.spp, no_limits=nl)
     if _has(args, "name") and cmd in ("edit",):
         n = str(args.name)
         if not n or n in (".", "..") or "/" in n or "\\" in n or "\0" in n:
@@ -505,6 +533,16 @@ def validate(args) -> None:
     for name in ("a", "b", "face"):
         if _has(args, name):
             check_input_file(name, getattr(args, name), "a render-parameter JSON file")
+    if _has(args, "face_or_fit"):
+        if Path(args.face_or_fit).is_dir():
+            check_fit_dir("FACE_OR_FITDIR", args.face_or_fit)
+        else:
+            check_input_file("FACE_OR_FITDIR", args.face_or_fit, "a render-parameter JSON file or a fit folder")
+    if _has(args, "fit_dir"):
+        check_fit_dir("FITDIR", args.fit_dir)
+    for name, what in (("env", "an environment map (EXR)"), ("image", "the fitted photo (PNG, JPEG or EXR)")):
+        if _has(args, name) and cmd != "fit":
+            check_input_file(f"--{name}", getattr(args, name), what)
     if _has(args, "scene"):
         check_input_file("--scene", args.scene, "a Mitsuba scene file (.xml)")
     if _has(args, "params"):
@@ -516,9 +554,11 @@ def validate(args) -> None:
         if not f.is_dir():
             raise InputFileError(f, "a folder of meshes or scans", "no such folder" if not f.exists() else "a file")
     if cmd == "fit":
-        check_fit_inputs(args.images, args.landmarks, no_limits=nl)
+        check_fit_inputs(args.images, args.landmarks, no_limits=nl, detector=getattr(args, "detector", "auto") or "auto")
     # outputs
     kind = OUTPUT_KINDS.get(cmd)
+    if cmd == "edit" and _has(args, "face_or_fit") and Path(args.face_or_fit).is_dir():
+        kind = "result-folder"  # the FITDIR form writes its pictures as one set
     out = getattr(args, "out", None)
     if cmd == "convert-model":
         check_output_file("output", args.output, (".npz",), need_bytes=1_000_000)
@@ -528,7 +568,7 @@ def validate(args) -> None:
         n = getattr(args, "n", None) or getattr(args, "steps", None) or len(getattr(args, "factor", None) or [1])
         check_output_folder("--out", out, need_bytes=int(n) * FACE_FILE_BYTES)
     elif kind == "result-folder":
-        n_img = len(getattr(args, "images", None) or [1])
+        n_img = len(getattr(args, "images", None) or [1]) * max(1, int(getattr(args, "turntable", 0) or 0) // 8)
         check_output_folder("--out", out, need_bytes=n_img * FIT_OUTPUT_BYTES, replaced_as_set=True)
     elif kind == "model-file":
         check_output_file("--out", out, (".npz",), need_bytes=1_000_000)

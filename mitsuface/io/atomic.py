@@ -30,9 +30,23 @@ import time
 from pathlib import Path
 from typing import Iterator
 
-__all__ = ["atomic_output", "atomic_folder", "remove_temporaries", "live_temporaries", "PAUSE_ENV"]
+__all__ = ["atomic_output", "atomic_folder", "remove_temporaries", "live_temporaries", "PAUSE_ENV",
+           "RESULT_MARKER", "is_replaceable_result"]
 
 PAUSE_ENV = "MITSUFACE_TEST_PAUSE_BEFORE_SWAP"
+RESULT_MARKER = ".mitsuface-result"
+"""A small file :func:`atomic_folder` puts in every folder it writes: the folder is a result
+set that the next run into it may replace as a whole (a folder without it, holding other
+files, is refused by the command line's checks)."""
+
+
+def is_replaceable_result(path) -> bool:
+    """Whether folder ``path`` may be replaced as a set: empty, marked, or an earlier fit."""
+    p = Path(path)
+    if not p.is_dir():
+        return False
+    names = {e.name for e in p.iterdir()}
+    return not names or RESULT_MARKER in names or "params.json" in names
 
 _LIVE: set[Path] = set()
 """Temporary files and folders currently in use by the atomic writers."""
@@ -153,6 +167,8 @@ def atomic_folder(path) -> Iterator[Path]:
     old: Path | None = None
     try:
         yield tmp
+        (tmp / RESULT_MARKER).write_text("a result folder written by mitsuface: the next run into it replaces "
+                                         "it as a whole\n")
         _test_pause(path)
         os.chmod(tmp, 0o777 & ~_umask())
         with _signals_blocked():
