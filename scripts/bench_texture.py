@@ -359,6 +359,128 @@ def time_extraction(model, args):
     return {"extract_1024_s_median": float(np.median(times)), "times": times}
 
 
+# --------------------------------------------------------------------------- the real scan
+def scan_in_model_frame(model, scan_dir):
+    """The james scan moved into the model frame (mm) by the similarity that maps its 68
+    landmarks onto the model's mean landmarks; its (T, 2) UVs, triangles split per UV."""
+    from mitsuface.io.scan import load_scan, load_scan_landmarks
+    from mitsuface.model.rigid import umeyama
+
+    scan = load_scan(Path(scan_dir) / "james.obj")
+    L = load_scan_landmarks(Path(scan_dir) / "james.ljson")
+    target = model.shape.mean.reshape(-1, 3)[model.ibug68]
+    sim = umeyama(L, target)
+    V = sim.apply(scan.vertices)
+    T, FT = np.asarray(scan.triangles, np.int64), np.asarray(scan.face_texcoords, np.int64)
+    pairs, inv = np.unique(np.stack([T.reshape(-1), FT.reshape(-1)], 1), axis=0, return_inverse=True)
+    return {"V": V[pairs[:, 0]], "UV": scan.texcoords[pairs[:, 1]], "T": inv.reshape(-1, 3),
+            "texture": scan.texture, "landmarks": sim.apply(L)}
+
+
+def render_scan(sc, pose, cam, il, ct_gains, spp, seed, *, lights=None, envmap=None):
+    """Path-trace the scan (its texture, principled BSDF as the face renderer's)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    from mitsuface.params import light_direction
+    from mitsuface.render.relight import _sensor
+
+    R = pose.rotation
+    W = (sc["V"] @ R.T + np.asarray(pose.translation_mm)) * 1e-3
+    bsdf = {"type": "principled", "roughness": 0.45, "specular": 0.35,
+            "base_color": {"type": "bitmap", "bitmap": mi.Bitmap(np.clip(sc["texture"], 0, 1).astype(np.float32)),
+                           "raw": True}}
+    mesh = mi.Mesh("scan", W.shape[0], sc["T"].shape[0], props_with_bsdf(bsdf), has_vertex_normals=True,
+                   has_vertex_texcoords=True)
+    p = mi.traverse(mesh)
+    p["vertex_positions"] = mi.Float(W.astype(np.float32).reshape(-1))
+    p["faces"] = mi.UInt32(sc["T"].astype(np.uint32).reshape(-1))
+    uv = np.stack([sc["UV"][:, 0], 1 - sc["UV"][:, 1]], 1)
+    p["vertex_texcoords"] = mi.Float(uv.astype(np.float32).reshape(-1))
+    p.update()  # vertex normals recomputed from the positions
+    d = {"type": "scene", "integrator": {"type": "path", "max_depth": 4, "hide_emitters": True},
+         "sensor": _sensor(cam, spp), "scan": mesh}
+    g = np.asarray(ct_gains)
+    if lights is None:
+        from mitsuface.render.relight import Light
+
+        lights = [Light(math.degrees(il.light_azimuth_rad), math.degrees(il.light_elevation_rad), il.directed_rgb)]
+    for i, L in enumerate(lights):
+        l = light_direction(math.radians(L.azimuth_deg), math.radians(L.elevation_deg))
+        d[f"light_{i}"] = {"type": "directional", "direction": (-l).tolist(),
+                           "irradiance": {"type": "rgb", "value": (np.asarray(L.irradiance_rgb) * g).tolist()}}
+    if envmap is not None:
+        d["env"] = {"type": "envmap", "filename": envmap}
+    else:
+        d["ambient"] = {"type": "constant", "radiance": {"type": "rgb", "value": (np.asarray(il.ambient_rgb) * g).tolist()}}
+    with dr.suspend_grad():
+        img = np.asarray(mi.render(mi.load_dict(d), spp=int(spp), seed=int(seed)).numpy(), np.float32)
+    return img[..., :3], img[..., 3]
+
+
+def props_with_bsdf(bsdf):
+    import mitsuba as mi
+
+    props = mi.Properties()
+    props["bsdf"] = mi.load_dict(bsdf)
+    return props
+
+
+def run_scan(model, args):
+    """The real scan: rendered, fitted, textured; relit PSNR of model albedo vs extracted."""
+    from mitsuface.fit.landmark_fit import default_camera_for_image
+    from mitsuface.fit.pipeline import Photo, face_region_mask
+    from mitsuface.params import ColorTransform, Illumination, Pose, project_points
+    from mitsuface.render.relight import render_textured
+
+    sc = scan_in_model_frame(model, ROOT.parent / "shared" / "data" / "scans" / "james")
+    cam = default_camera_for_image(args.size, args.size)
+    d2r = math.pi / 180
+    pose = Pose(0.25, 0.05, 0.0, (0.0, 0.0, -460.0))
+    il = Illumination((0.3, 0.3, 0.3), (2.4, 2.4, 2.4), -30 * d2r, 20 * d2r)
+    g = (1.0, 1.0, 1.0)
+    rgb, alpha = render_scan(sc, pose, cam, il, g, args.spp, 1)
+    img = rgb * alpha[..., None] + 0.2 * (1 - alpha[..., None])
+    lm = project_points(pose.transform(sc["landmarks"]), cam)
+    ph = Photo(img.astype(np.float32), lm, "james")
+    pf, t_fit = fit_one(model, [ph], "pbr", args, 5)
+    fitted = pf.result.params[0]
+    textures, full, t_ex = method_textures(model, [ph], [fitted], "pbr", args)
+    ecam = cam.scaled(args.eval_size)
+    from mitsuface.params import RenderParameters
+
+    truth_stub = RenderParameters(fitted.coefficients, pose, cam, il, model_id=model.id)
+    res = {m: {} for m in textures}
+    ct, cf = conditions(truth_stub), conditions(fitted)
+    for k, (pose_t, kw) in ct.items():
+        pt = pose if pose_t is None else pose_t
+        gt, ga = render_scan(sc, pt, ecam, il, g, args.eval_spp, 21, lights=kw.get("lights"), envmap=kw.get("envmap"))
+        lmk = project_points(pt.transform(sc["landmarks"]), ecam)
+        region = face_region_mask(lmk, ecam.width_px, ecam.height_px) > 0.5
+        f = fitted if cf[k][0] is None else fitted.replace(pose=cf[k][0])
+        for m, tex in textures.items():
+            rr, ra = render_textured(model, f.replace(camera=ecam), tex, camera=ecam, spp=args.eval_spp, seed=22,
+                                     extras=False, **kw)
+            mask = region & (ga > 0.999) & (ra > 0.999)
+            gg = (gt[mask] * rr[mask]).sum(0) / np.maximum((rr[mask] ** 2).sum(0), 1e-12)
+            res[m][k] = {"psnr": psnr(gt, rr, mask), "psnr_aligned": psnr(gt, rr * gg, mask),
+                         "ssim": ssim_lum(gt, rr, mask)}
+    if args.save_dir:
+        from mitsuface.io.image import write_png
+
+        Path(args.save_dir).mkdir(parents=True, exist_ok=True)
+        write_png(Path(args.save_dir) / "scan_photo.png", img)
+        write_png(Path(args.save_dir) / "scan_textures.png", np.concatenate([textures[m] for m in METHODS], 1))
+    print("\n## real scan (james)")
+    print("| method | " + " | ".join(f"PSNR {k}" for k in CONDITIONS) + " | mean | mean gain-aligned |")
+    print("|---" * (3 + len(CONDITIONS)) + "|")
+    for m in METHODS:
+        v = [res[m][k]["psnr"] for k in CONDITIONS]
+        va = [res[m][k]["psnr_aligned"] for k in CONDITIONS]
+        print(f"| {m} | " + " | ".join(f"{x:.2f}" for x in v) + f" | {np.mean(v):.2f} | {np.mean(va):.2f} |")
+    return {"fit_s": t_fit, "extract_s": t_ex, "relit": res}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=16)
@@ -375,6 +497,8 @@ def main(argv=None):
     ap.add_argument("--renderers", nargs="+", default=["pbr", "phong"])
     ap.add_argument("--two-photo", type=int, default=4, help="faces also fitted from two photos (PBR)")
     ap.add_argument("--quick", action="store_true", help="small sizes (smoke test)")
+    ap.add_argument("--scan", action="store_true", help="also the real scan ../shared/data/scans/james")
+    ap.add_argument("--no-timing", action="store_true")
     ap.add_argument("--json", default=None)
     ap.add_argument("--save-dir", default=None, help="write texture strips of the first faces here")
     args = ap.parse_args(argv)
@@ -412,9 +536,12 @@ def main(argv=None):
         print_table(f"pbr, two photos ({len(two)} faces)", report["tables"]["pbr_two_photo"])
         print_table(f"pbr, one photo, the same {len(two)} faces", report["tables"]["pbr_one_photo_same_faces"])
         rows["pbr_two"] = two
-    report["timing"] = time_extraction(model, args)
-    print(f"\nextraction at 1024^2: {report['timing']['extract_1024_s_median']:.2f} s median "
-          f"({', '.join(f'{t:.2f}' for t in report['timing']['times'])})")
+    if args.scan:
+        report["scan"] = run_scan(model, args)
+    if not args.no_timing:
+        report["timing"] = time_extraction(model, args)
+        print(f"\nextraction at 1024^2: {report['timing']['extract_1024_s_median']:.2f} s median "
+              f"({', '.join(f'{t:.2f}' for t in report['timing']['times'])})")
     report["rows"] = rows
     report["seconds"] = round(time.perf_counter() - t_start, 1)
     if args.json:

@@ -38,18 +38,20 @@ class Light:
 
     azimuth_deg: float
     elevation_deg: float
-    irradiance_rgb: tuple[float, float, float] = (2.0, 2.0, 2.0)
+    irradiance_rgb: tuple[float, float, float] | None = (2.0, 2.0, 2.0)
 
     @staticmethod
-    def parse(spec: str, default_rgb=(2.0, 2.0, 2.0)) -> "Light":
-        """``"AZ,EL"`` or ``"AZ,EL,R,G,B"`` (degrees; irradiance)."""
+    def parse(spec: str, default_rgb=None) -> "Light":
+        """``"AZ,EL"`` or ``"AZ,EL,R,G,B"`` (degrees; irradiance; without RGB: ``default_rgb``,
+        None = let the caller choose, e.g. the fitted light's intensity)."""
         try:
             v = [float(x) for x in spec.split(",")]
         except ValueError:
             raise ValueError(f"--light {spec!r}: expected AZ,EL[,R,G,B] numbers") from None
         if len(v) not in (2, 5) or not all(math.isfinite(x) for x in v):
             raise ValueError(f"--light {spec!r}: expected AZ,EL or AZ,EL,R,G,B")
-        return Light(v[0], v[1], tuple(v[2:5]) if len(v) == 5 else tuple(default_rgb))
+        rgb = tuple(v[2:5]) if len(v) == 5 else (None if default_rgb is None else tuple(default_rgb))
+        return Light(v[0], v[1], rgb)
 
 
 @dataclass(frozen=True, eq=False)
@@ -170,6 +172,8 @@ def render_textured(model: MorphableModel, params: RenderParameters, texture: np
     if lights is None:
         lights = [Light(math.degrees(il.light_azimuth_rad), math.degrees(il.light_elevation_rad), il.directed_rgb)]
     for i, L in enumerate(lights):
+        if L.irradiance_rgb is None:
+            L = Light(L.azimuth_deg, L.elevation_deg, tuple(il.directed_rgb))
         l = light_direction(math.radians(L.azimuth_deg), math.radians(L.elevation_deg))
         d[f"light_{i}"] = {"type": "directional", "direction": (-l).tolist(),
                            "irradiance": {"type": "rgb", "value": (np.asarray(L.irradiance_rgb) * g).tolist()}}

@@ -54,14 +54,30 @@ def _photo_small(photo, cam):
     return resize_image(photo, cam.width_px, cam.height_px)
 
 
+def _view_camera(model, p, size: int = 256):
+    """A centred camera framing the face (its height ~85 % of the image) at the fitted distance."""
+    extent = float(np.ptp(model.vertices(p.coefficients)[:, 1]))
+    f = 0.85 * size * abs(p.pose.translation_mm[2]) / max(extent, 1.0)
+    from ..params import Camera
+
+    return Camera(size, size, f)
+
+
+def _centred(p):
+    return p.replace(pose=dataclasses.replace(p.pose, translation_mm=(0.0, 0.0, p.pose.translation_mm[2])))
+
+
 def relight_fit(model: MorphableModel, fd: FitDir, out, *, lights=None, envmap=None, scene=None,
                 poses=(), turntable: int = 0, spp: int = 64, seed: int = 0) -> dict[str, Path]:
     """Relit (and re-posed) renders of a fit's textured reconstruction; at the fitted pose
     also the composite into the photo (ratio transfer inside a soft face mask).
 
-    Files: ``relit.png``/``relit.exr`` (fitted pose), ``composite.png`` (when the photo is
-    there), ``pose_NNN.png`` per ``--pose``, ``turntable.png`` + ``turn_NNN.png``,
-    ``scene.png`` / ``scene_turn_NNN.png`` for a scene file.
+    Files: ``relit.png``/``relit.exr`` (fitted pose and framing), ``composite.png`` (when
+    the photo is there; ``composite_direct.png``: the render itself pasted in),
+    ``pose_NNN.png`` per ``--pose`` and ``turntable.png`` + ``turn_NNN.png`` (centred,
+    framed on the face, yaw swept over -75..+75 degrees: the model is a mask, open at the
+    back), ``scene.png`` / ``scene_turn_NNN.png`` for a scene file.  Lights given without
+    RGB get the fitted directed light's mean irradiance, white.
     """
     from ..io.atomic import atomic_folder
     from ..io.image import write_exr, write_png
@@ -71,6 +87,13 @@ def relight_fit(model: MorphableModel, fd: FitDir, out, *, lights=None, envmap=N
     cam, s = _framing(p)
     tex = fd.texture
     envkw = {"envmap": envmap} if envmap else {}
+    if lights:
+        from ..render.relight import Light
+
+        e = float(np.mean(p.illumination.directed_rgb))
+        lights = [L if L.irradiance_rgb is not None else Light(L.azimuth_deg, L.elevation_deg, (e, e, e))
+                  for L in lights]
+    vcam = _view_camera(model, p)
     written = []
     with atomic_folder(out) as tmp:
         if scene is not None:
@@ -90,15 +113,15 @@ def relight_fit(model: MorphableModel, fd: FitDir, out, *, lights=None, envmap=N
                 write_png(tmp / "composite.png", ratio_transfer(photo, rgb, fitted, mask))
                 write_png(tmp / "composite_direct.png", composite(photo, rgb, mask))
             for i, pose in enumerate(poses):
-                r, a = render_textured(model, _posed(p, pose), tex, lights=lights, camera=cam, spp=spp,
+                r, a = render_textured(model, _centred(_posed(p, pose)), tex, lights=lights, camera=vcam, spp=spp,
                                        seed=seed + 10 + i, **envkw)
                 write_png(tmp / f"pose_{i:03d}.png", r * a[..., None] + 0.18 * (1 - a[..., None]))
             if turntable > 0:
                 views = []
                 for i in range(turntable):
-                    yaw = math.degrees(p.pose.azimuth_rad) + 360.0 * i / turntable
-                    r, a = render_textured(model, _posed(p, {"yaw": yaw, "pitch": 0.0, "roll": 0.0}), tex,
-                                           lights=lights, camera=cam, spp=spp, seed=seed + 100 + i, **envkw)
+                    yaw = -75.0 + 150.0 * i / max(turntable - 1, 1) if turntable > 1 else 0.0
+                    r, a = render_textured(model, _centred(_posed(p, {"yaw": yaw, "pitch": 0.0, "roll": 0.0})), tex,
+                                           lights=lights, camera=vcam, spp=spp, seed=seed + 100 + i, **envkw)
                     v = r * a[..., None] + 0.18 * (1 - a[..., None])
                     write_png(tmp / f"turn_{i:03d}.png", v)
                     views.append(v)
