@@ -63,7 +63,7 @@ def test_texture_relight_edit(fit_dir, tmp_path):
     from mitsuface.io.image import read_image
 
     comp, relit = read_image(out / "composite.png"), read_image(out / "relit.png")
-    assert comp.shape == (96, 96, 3) and relit.max() > 0.05
+    assert comp.shape == relit.shape and comp.shape[0] >= 64 and relit.max() > 0.05
     ed = tmp_path / "edit"
     run("edit", fit_dir, "--attribute", "fullness=1.5", "--expression", "jawOpen=0.5", "--out", ed,
         "--spp", 4, "--sheet")

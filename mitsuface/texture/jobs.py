@@ -48,6 +48,36 @@ def _framing(p):
     return cam.scaled(max(1, int(round(cam.width_px * s))), max(1, int(round(cam.height_px * s)))), s
 
 
+def _face_view(p, photo, lm):
+    """The photo's square crop around the face (``face_crop``) at up to MAX_RENDER_PX:
+    (camera of the crop, photo crop or None, landmarks in the crop or None)."""
+    from ..fit.optimize import resize_image
+    from ..fit.pipeline import _crop, face_crop
+    from ..params import Camera
+
+    cam = p.camera
+    if lm is None:
+        c, s = _framing(p)
+        return c, (None if photo is None else resize_image(photo, c.width_px, c.height_px)), None
+    x0, y0, size = face_crop(lm, cam.width_px, cam.height_px)
+    n = int(min(MAX_RENDER_PX, size))
+    k = n / size
+    cx, cy = cam.principal_point
+    vcam = Camera(n, n, cam.focal_px * k, ((cx - x0) * k, (cy - y0) * k))
+    crop = None if photo is None else resize_image(_crop(photo, x0, y0, size)[0], n, n)
+    return vcam, crop, (np.asarray(lm, np.float64) - np.array([x0, y0])) * k
+
+
+def _as_photo(rgb, p):
+    """The render as the camera saw the fit: the colour transform's offsets and contrast
+    (its gains are already in the lights of :func:`render_textured`), so a face put into a
+    grey photo is grey."""
+    from ..params import ColorTransform, apply_color_transform
+
+    ct = p.color_transform
+    return apply_color_transform(rgb, ColorTransform((1.0, 1.0, 1.0), ct.offsets, ct.contrast))
+
+
 def _photo_small(photo, cam):
     from ..fit.optimize import resize_image
 
@@ -72,7 +102,8 @@ def relight_fit(model: MorphableModel, fd: FitDir, out, *, lights=None, envmap=N
     """Relit (and re-posed) renders of a fit's textured reconstruction; at the fitted pose
     also the composite into the photo (ratio transfer inside a soft face mask).
 
-    Files: ``relit.png``/``relit.exr`` (fitted pose and framing), ``composite.png`` (when
+    Files: ``relit.png``/``relit.exr`` (fitted pose, framed as the photo's square crop
+    around the face, up to MAX_RENDER_PX), ``composite.png`` (when
     the photo is there; ``composite_direct.png``: the render itself pasted in),
     ``pose_NNN.png`` per ``--pose`` and ``turntable.png`` + ``turn_NNN.png`` (centred,
     framed on the face, yaw swept over -75..+75 degrees: the model is a mask, open at the
@@ -84,7 +115,7 @@ def relight_fit(model: MorphableModel, fd: FitDir, out, *, lights=None, envmap=N
     from ..render.relight import render_textured, render_textured_in_scene
 
     p = fd.params[0]
-    cam, s = _framing(p)
+    cam, photo, lm = _face_view(p, fd.photos[0], fd.landmarks[0])
     tex = fd.texture
     envkw = {"envmap": envmap} if envmap else {}
     if lights:
@@ -105,13 +136,11 @@ def relight_fit(model: MorphableModel, fd: FitDir, out, *, lights=None, envmap=N
             rgb, alpha = render_textured(model, p, tex, lights=lights, camera=cam, spp=spp, seed=seed, **envkw)
             write_exr(tmp / "relit.exr", rgb, {"alpha": alpha})
             write_png(tmp / "relit.png", rgb * alpha[..., None])
-            if fd.photos[0] is not None:
-                photo = _photo_small(fd.photos[0], cam)
+            if photo is not None:
                 fitted, _ = render_textured(model, p, tex, camera=cam, spp=spp, seed=seed + 1)
-                lm = fd.landmarks[0] * s if fd.landmarks[0] is not None else None
                 mask = soft_face_mask(alpha, lm)
-                write_png(tmp / "composite.png", ratio_transfer(photo, rgb, fitted, mask))
-                write_png(tmp / "composite_direct.png", composite(photo, rgb, mask))
+                write_png(tmp / "composite.png", ratio_transfer(photo, _as_photo(rgb, p), _as_photo(fitted, p), mask))
+                write_png(tmp / "composite_direct.png", composite(photo, _as_photo(rgb, p), mask))
             for i, pose in enumerate(poses):
                 r, a = render_textured(model, _centred(_posed(p, pose)), tex, lights=lights, camera=vcam, spp=spp,
                                        seed=seed + 10 + i, **envkw)
@@ -148,16 +177,14 @@ def edit_fit(model: MorphableModel, fd: FitDir, out, *, attributes=None, express
     from ..render.relight import render_textured
 
     p = fd.params[0]
-    cam, s = _framing(p)
-    photo = _photo_small(fd.photos[0], cam) if fd.photos[0] is not None else None
-    lm = fd.landmarks[0] * s if fd.landmarks[0] is not None else None
+    cam, photo, lm = _face_view(p, fd.photos[0], fd.landmarks[0])
 
     def into_photo(c, seed_):
         q = p.replace(coefficients=c)
         rgb, alpha = render_textured(model, q, fd.texture, camera=cam, spp=spp, seed=seed_)
         if photo is None:
             return rgb * alpha[..., None] + 0.18 * (1 - alpha[..., None]), rgb, alpha
-        return composite(photo, rgb, soft_face_mask(alpha, lm)), rgb, alpha
+        return composite(photo, _as_photo(rgb, p), soft_face_mask(alpha, lm)), rgb, alpha
 
     c = edit_coefficients(model, p.coefficients, attributes, expressions)
     with atomic_folder(out) as tmp:
@@ -171,18 +198,14 @@ def edit_fit(model: MorphableModel, fd: FitDir, out, *, attributes=None, express
             tiles = []
             for i, (label, at, ex) in enumerate(EDIT_SHEET):
                 cc = edit_coefficients(model, p.coefficients, at, ex)
-                tiles.append(_crop_face(into_photo(cc, seed + 1 + i)[0], lm))
+                tiles.append(_resized(into_photo(cc, seed + 1 + i)[0]))
             write_png(tmp / "sheet.png", np.concatenate(tiles, axis=1))
         written = sorted(f.name for f in tmp.iterdir())
     return {n: Path(out) / n for n in written}
 
 
-def _crop_face(img, lm, size: int = 256):
-    """A square crop around the face (landmarks), resized to ``size``."""
+def _resized(img, size: int = 320):
     from ..fit.optimize import resize_image
-    from ..fit.pipeline import _crop, face_crop
 
-    if lm is None:
-        return resize_image(img, size, size)
-    x0, y0, sz = face_crop(lm, img.shape[1], img.shape[0], scale=1.6)
-    return resize_image(_crop(img, x0, y0, sz)[0], size, size)
+    h, w = img.shape[:2]
+    return resize_image(img, size, max(1, int(round(size * h / w))))
