@@ -644,7 +644,7 @@ def test_deterministic_fits_are_bitwise_identical(ws, tmp_path):
     for i in range(2):
         out = tmp_path / f"det{i}"
         r = _cli("fit", ws / "photo.png", "--landmarks", ws / "photo.pts", "--schedule", ws / "tiny.toml",
-                 "--renderer", "pbr", "--spp", 1, "--seed", 7, "--deterministic", "--quiet", "--out", out)
+                 "--renderer", "pbr", "--spp", 1, "--seed", 2 ** 31 - 1, "--deterministic", "--quiet", "--out", out)
         assert r.returncode == 0, r.stderr
         outs.append(out)
     a, b = ((o / "params.json").read_bytes() for o in outs)
