@@ -279,3 +279,26 @@ def test_corrupt_texture_is_a_clear_error(tmp_path, model):
     assert "albedo.exr" in str(e.value)
     with pytest.raises(InputFileError):
         read_texture(tmp_path / "missing.exr", model)
+
+
+def test_mouth_cavity_follows_the_fitted_lips(model):
+    """The cavity sits behind the inner lip line of the face it is added to and opens with
+    the jaw; it is dark."""
+    from mitsuface.render.scene_file import MOUTH_INTERIOR, add_mouth_cavity
+
+    def cavity(jaw):
+        e = np.zeros(model.n_expressions, np.float32)
+        e[list(model.expressions.names).index("jawOpen")] = jaw
+        c = FaceCoefficients(np.zeros(model.shape.n_components, np.float32),
+                             np.zeros(model.color.n_components, np.float32), e)
+        V = model.vertices(c)
+        Vx, Tx, Cx = add_mouth_cavity(model, V, model.triangles, model.colors(c))
+        return V[model.ibug68][60:68], Vx[model.n_vertices:], Cx[model.n_vertices:]
+
+    lips0, cav0, col0 = cavity(0.0)
+    lips1, cav1, col1 = cavity(0.8)
+    for lips, cav in ((lips0, cav0), (lips1, cav1)):
+        assert np.all(cav[:, 2] < lips[:, 2].max())  # behind the lips
+        assert np.linalg.norm(cav[:, :2].mean(0) - lips[:, :2].mean(0)) < 6.0  # centred on the mouth (mm)
+    assert np.ptp(cav1[:, 1]) > np.ptp(cav0[:, 1]) + 3.0  # opens with the jaw
+    assert np.allclose(col0, MOUTH_INTERIOR) and max(MOUTH_INTERIOR) < 0.05
