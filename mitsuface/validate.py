@@ -553,6 +553,13 @@ def validate(args) -> None:
         f = Path(args.folder)
         if not f.is_dir():
             raise InputFileError(f, "a folder of meshes or scans", "no such folder" if not f.exists() else "a file")
+        from .model.build import EXEMPLAR_SUFFIXES
+
+        found = sorted(q.name for q in f.iterdir() if q.is_file() and q.suffix.lower() in EXEMPLAR_SUFFIXES
+                       and not q.name.startswith("."))
+        if len(found) < 2:
+            raise InputFileError(f, f"at least 2 exemplar files ({', '.join(EXEMPLAR_SUFFIXES)}) to build a PCA "
+                                    "model from", f"{len(found)}" + (f" ({found[0]})" if found else ""))
     if cmd == "fit":
         check_fit_inputs(args.images, args.landmarks, no_limits=nl, detector=getattr(args, "detector", "auto") or "auto")
     # outputs

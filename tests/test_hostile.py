@@ -216,6 +216,11 @@ def ws(tmp_path_factory) -> Path:
     (w / "not_a_result").mkdir()
     (w / "not_a_result" / "holiday.jpg").write_bytes(b"precious")
     (w / "scans").mkdir()
+    (w / "one_scan").mkdir()
+    shutil.copy(w / "earlier_faces" / "face_000.ply", w / "one_scan" / "face_000.ply")
+    (w / "two_scans").mkdir()
+    for k in (0, 1):
+        shutil.copy(w / "earlier_faces" / f"face_00{k}.ply", w / "two_scans" / f"face_00{k}.ply")
     (w / "existing_dir.png").mkdir()
     (w / "scene.xml").write_text((Path(__file__).resolve().parents[1] / "scenes" / "studio.xml").read_text()
                                  if (Path(__file__).resolve().parents[1] / "scenes" / "studio.xml").exists()
@@ -332,7 +337,10 @@ def _cases(w: Path) -> list[tuple[str, list, object]]:
          "--components"),
         ("build-variance-above-one", ["build-model", str(w / "scans"), "--variance", "1.5", "--out",
                                       str(w / "m.npz")], "--variance"),
-        ("build-out-txt", ["build-model", str(w / "scans"), "--out", str(w / "m.txt")], ["--out", "m.txt"]),
+        ("build-empty-folder", ["build-model", str(w / "scans"), "--out", str(w / "m.npz")], ["scans", "found 0"]),
+        ("build-one-exemplar", ["build-model", str(w / "one_scan"), "--out", str(w / "m.npz")],
+         ["one_scan", "found 1"]),
+        ("build-out-txt", ["build-model", str(w / "two_scans"), "--out", str(w / "m.txt")], ["--out", "m.txt"]),
         ("convert-input-missing", ["convert-model", str(w / "bfm_absent.mat"), str(w / "c.npz")], "bfm_absent.mat"),
         ("convert-output-txt", ["convert-model", str(default_model_path()), str(w / "c.txt")], ["output", "c.txt"]),
         ("convert-damaged", ["convert-model", str(w / "damaged_data.npz"), str(w / "c.npz")], "damaged_data.npz"),
