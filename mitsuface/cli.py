@@ -334,7 +334,11 @@ def _fit_summary(model, pf, seconds: float) -> dict:
             "landmark_only_fit_rms_px": float(lf.rms_px),
         })
     last = pf.result.history[-1] if pf.result.history else None
-    return {"seconds": round(seconds, 2), "renderer": pf.result.renderer,
+    stages = [{"name": e.stage.name, "start_energy": e.start_energy, "best_energy": e.best_energy,
+               "backtracks": e.backtracks} for e in pf.result.stages]
+    return {"format": "mitsuface-fit-summary", "version": 1, "model_id": model.id,
+            "schedule": pf.result.schedule.to_dict(), "stages": stages,
+            "seconds": round(seconds, 2), "renderer": pf.result.renderer,
             "stage_seconds": {k: round(v, 2) for k, v in pf.result.stage_times_s.items()},
             "final_energy": None if last is None else last.energy,
             "final_terms": None if last is None else last.terms, "images": per_image}
@@ -525,6 +529,8 @@ _SIGNAL_SEEN: list[int] = []
 
 def _on_signal(signum, frame) -> None:
     _SIGNAL_SEEN.append(signum)
+    for sig in (signal.SIGINT, signal.SIGTERM):  # let the clean-up run to its end
+        signal.signal(sig, signal.SIG_IGN)
     raise Interrupted(signum)
 
 
@@ -542,8 +548,7 @@ def _interrupted(signum: int) -> int:
     remove_temporaries()
     _end_progress_line()
     name = signal.Signals(signum).name
-    print(f"mitsuface: stopped by {name}; temporary files removed, earlier results left as they were",
-          file=sys.stderr)
+    print(f"mitsuface: stopped by {name}; temporary files removed, no partial result left", file=sys.stderr)
     return 128 + signum
 
 

@@ -184,10 +184,18 @@ def atomic_folder(path) -> Iterator[Path]:
             else:
                 os.rename(tmp, path)
         if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
+            _remove(old)
     finally:
         for p in (tmp, old):
             if p is not None:
-                if p.exists() and p != path:
-                    shutil.rmtree(p, ignore_errors=True)
+                if p != path:
+                    _remove(p)
                 _LIVE.discard(p)
+
+
+def _remove(p: Path) -> None:
+    """Remove a folder (or the symlink that was swapped out in its place)."""
+    if p.is_symlink() or p.is_file():
+        p.unlink(missing_ok=True)
+    elif p.exists():
+        shutil.rmtree(p, ignore_errors=True)
