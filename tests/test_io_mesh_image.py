@@ -291,3 +291,65 @@ def test_pts_errors(tmp_path):
     line = write_pts(tmp_path / "line.pts", np.stack([i, 2 * i + 1], axis=1))
     with pytest.raises(InputFileError, match="line.pts.*one line"):
         read_pts(line)
+
+
+# ---------------------------------------------------------------- EXIF orientation
+@pytest.mark.parametrize("orientation", [1, 3, 6, 8, 2, 5])
+def test_exif_orientation_is_applied(tmp_path, orientation):
+    """Pixels stored as a phone stores them + the tag = the upright picture, as a viewer shows it."""
+    from PIL import ImageOps
+
+    from mitsuface.io.image import exif_orientation
+
+    rng = np.random.default_rng(orientation)
+    upright = rng.integers(0, 256, (40, 56, 3), dtype=np.uint8)  # not square: a rotation changes the shape
+    # the stored pixels: the upright image transformed by the inverse of what the tag asks a viewer to do
+    inverse = {1: None, 2: Image.Transpose.FLIP_LEFT_RIGHT, 3: Image.Transpose.ROTATE_180,
+               5: Image.Transpose.TRANSPOSE, 6: Image.Transpose.ROTATE_90, 8: Image.Transpose.ROTATE_270}[orientation]
+    im = Image.fromarray(upright)
+    stored = im if inverse is None else im.transpose(inverse)
+    exif = Image.Exif()
+    exif[0x0112] = orientation
+    p = tmp_path / f"o{orientation}.png"
+    stored.save(p, exif=exif)
+    assert np.array_equal(np.asarray(ImageOps.exif_transpose(Image.open(p))), upright)  # what a viewer shows
+    assert exif_orientation(p) == orientation
+    Image.fromarray(upright).save(tmp_path / "upright.png")
+    np.testing.assert_array_equal(read_image(p), read_image(tmp_path / "upright.png"))
+
+
+# ---------------------------------------------------------------- result folders
+def test_atomic_folder_replaces_as_a_set(tmp_path):
+    from mitsuface.io.atomic import RESULT_MARKER, atomic_folder, is_replaceable_result, live_temporaries
+
+    out = tmp_path / "res"
+    with atomic_folder(out) as t:
+        for name in ("a.txt", "b_1.txt"):
+            (t / name).write_text("first")
+    assert sorted(q.name for q in out.iterdir()) == [RESULT_MARKER, "a.txt", "b_1.txt"]
+    assert is_replaceable_result(out)
+    with atomic_folder(out) as t:
+        (t / "a.txt").write_text("second")
+    assert sorted(q.name for q in out.iterdir()) == [RESULT_MARKER, "a.txt"]  # no stale b_1.txt
+    assert (out / "a.txt").read_text() == "second"
+    with pytest.raises(RuntimeError):
+        with atomic_folder(out) as t:
+            (t / "a.txt").write_text("third, half written")
+            raise RuntimeError("writer failed")
+    assert (out / "a.txt").read_text() == "second"
+    assert sorted(q.name for q in tmp_path.iterdir()) == ["res"] and live_temporaries() == []
+    (tmp_path / "photos").mkdir()
+    (tmp_path / "photos" / "holiday.jpg").write_bytes(b"x")
+    assert not is_replaceable_result(tmp_path / "photos")
+    (tmp_path / "plain").write_text("x")
+    with pytest.raises(NotADirectoryError):
+        with atomic_folder(tmp_path / "plain"):
+            pass
+
+
+def test_exr_with_nan_pixels_is_refused(tmp_path):
+    img = np.full((40, 40, 3), 0.3, np.float32)
+    img[3, 4, 1] = np.inf
+    p = write_exr(tmp_path / "inf.exr", img)
+    with pytest.raises(InputFileError, match="inf.exr.*NaN or infinity"):
+        read_image(p)
