@@ -141,9 +141,13 @@ def _test_pause(path: Path) -> None:
     s = os.environ.get(PAUSE_ENV)
     if not s:
         return
+    try:
+        seconds = float(s)
+    except ValueError:
+        raise ValueError(f"environment variable {PAUSE_ENV}: expected seconds (a number), found {s!r}") from None
     sys.stderr.write(f"mitsuface: test hook: pausing before replacing {path}\n")  # one write: one whole line
     sys.stderr.flush()
-    time.sleep(float(s))
+    time.sleep(seconds)
 
 
 @contextlib.contextmanager
