@@ -87,7 +87,7 @@ MIN_FIT_RESOLUTION_PX = 32
 FACE_FILE_BYTES = 600_000
 """Room one face needs on disk (PLY ~370 kB + JSON; OBJ/GLB are larger), a generous estimate."""
 FIT_OUTPUT_BYTES = 40_000_000
-"""Room a one-photo fit's output folder needs, a generous estimate (measured ~10 MB)."""
+"""Room a one-photo fit's output folder needs, a generous estimate (measured: 17 MB with the textures)."""
 SYSTEM_ROOTS = ("/proc", "/sys", "/dev")
 
 OUTPUT_KINDS = {
