@@ -71,8 +71,8 @@ class ExtractionSettings:
     """
 
     resolution: int = 1024
-    ambient_spp: int = 32
-    ambient_max_px: int = 512
+    ambient_spp: int = 16
+    ambient_max_px: int = 256
     view_cos: tuple[float, float] = (0.15, 0.45)
     border_fraction: float = 0.05
     shading_fraction: tuple[float, float] = (0.08, 0.3)
@@ -101,7 +101,7 @@ class TextureExtraction:
         confidence: per texel, in [0, 1].
         lit: the photo as seen by each texel (linear, colour transform not undone; 0 where
             the camera does not see it): the raw lit texture.
-        model_albedo: the colour model's albedo on the layout.
+        model_albedo: the colour model's albedo on the layout (0 outside it).
         covered: texels inside the UV layout.
         grey: only the luminance came from the photo (grey input, model chroma kept).
         seconds: time of the extraction.
@@ -247,7 +247,7 @@ def extract_texture(model: MorphableModel, image: np.ndarray, params: RenderPara
                     s, seen_full.reshape(R, R), model.shape.mean.reshape(-1, 3))
     return TextureExtraction(albedo.astype(np.float32), extracted.reshape(R, R, 3).astype(np.float32),
                              conf_full.reshape(R, R).astype(np.float32), lit_tex.reshape(R, R, 3).astype(np.float32),
-                             fill_empty_texels(Mtex.reshape(R, R, 3), tm.covered), tm.covered, bool(grey),
+                             Mtex.reshape(R, R, 3).astype(np.float32), tm.covered, bool(grey),
                              time.perf_counter() - t0)
 
 
@@ -262,15 +262,14 @@ def _face_size_px(alpha: np.ndarray, landmarks, scale: float) -> float:
 def _clipped(img, xy, lo, hi):
     """A texel's photo sample touches a clipped pixel (any of its 4 bilinear taps)."""
     H, W = img.shape[:2]
-    fx = np.clip(xy[:, 0] - 0.5, 0, W - 1)
-    fy = np.clip(xy[:, 1] - 0.5, 0, H - 1)
-    x0, y0 = np.floor(fx).astype(np.int64), np.floor(fy).astype(np.int64)
-    out = np.zeros(xy.shape[0], bool)
-    for dy in (0, 1):
-        for dx in (0, 1):
-            p = img[np.minimum(y0 + dy, H - 1), np.minimum(x0 + dx, W - 1)]
-            out |= (p.max(axis=1) >= hi) | (p.max(axis=1) <= lo)
-    return out
+    mx = img.max(axis=2)
+    c = (mx >= hi) | (mx <= lo)
+    d = c.copy()  # d[y, x]: any of c[y:y+2, x:x+2]
+    d[:, :-1] |= c[:, 1:]
+    d[:-1, :] |= d[1:, :].copy()
+    x0 = np.floor(np.clip(xy[:, 0] - 0.5, 0, W - 1)).astype(np.int64)
+    y0 = np.floor(np.clip(xy[:, 1] - 0.5, 0, H - 1)).astype(np.int64)
+    return d[y0, x0]
 
 
 def _tone_field(rho, conf, M, covered, tone_res):

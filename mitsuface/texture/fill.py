@@ -51,20 +51,18 @@ def downsample_weighted(x: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.nd
 
 
 def upsample(x: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    """Bilinear upsampling to ``shape`` (texel centres aligned)."""
+    """Bilinear upsampling to ``shape`` (texel centres aligned), separable (rows, then columns)."""
     H, W = shape
     h, w = x.shape[:2]
     ys = np.clip((np.arange(H) + 0.5) * h / H - 0.5, 0, h - 1)
     xs = np.clip((np.arange(W) + 0.5) * w / W - 0.5, 0, w - 1)
     y0, x0 = np.floor(ys).astype(int), np.floor(xs).astype(int)
     y1, x1 = np.minimum(y0 + 1, h - 1), np.minimum(x0 + 1, w - 1)
-    fy, fx = (ys - y0), (xs - x0)
     ext = (1,) * (x.ndim - 2)
-    fy = fy.reshape((H, 1) + ext)
-    fx = fx.reshape((1, W) + ext)
-    top = x[y0][:, x0] * (1 - fx) + x[y0][:, x1] * fx
-    bot = x[y1][:, x0] * (1 - fx) + x[y1][:, x1] * fx
-    return top * (1 - fy) + bot * fy
+    fy = (ys - y0).astype(x.dtype).reshape((H, 1) + ext)
+    fx = (xs - x0).astype(x.dtype).reshape((1, W) + ext)
+    rows = x[y0] * (1 - fy) + x[y1] * fy  # (H, w, ...)
+    return rows[:, x0] * (1 - fx) + rows[:, x1] * fx
 
 
 def push_pull(x: np.ndarray, w: np.ndarray, *, min_size: int = 2, coarsest: int | None = None) -> np.ndarray:
