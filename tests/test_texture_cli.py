@@ -58,7 +58,7 @@ def test_texture_relight_edit(fit_dir, tmp_path):
     out = tmp_path / "relit"
     run("relight", fit_dir, "--out", out, "--light", "60,20", "--light=-40,10,1,0.5,0.3",
         "--pose", "yaw=30,pitch=5", "--turntable", 2, "--spp", 4)
-    for name in ("relit.png", "relit.exr", "composite.png", "pose_000.png", "turntable.png"):
+    for name in ("params.json", "relit.png", "relit.exr", "composite.png", "pose_000.png", "turntable.png"):
         assert (out / name).is_file(), name
     from mitsuface.io.image import read_image
 
@@ -67,8 +67,11 @@ def test_texture_relight_edit(fit_dir, tmp_path):
     ed = tmp_path / "edit"
     run("edit", fit_dir, "--attribute", "fullness=1.5", "--expression", "jawOpen=0.5", "--out", ed,
         "--spp", 4, "--sheet")
-    for name in ("edited.png", "edited.json", "edited.obj", "sheet.png"):
+    for name in ("edited.png", "edited.json", "edited_mesh.obj", "sheet.png"):
         assert (ed / name).is_file(), name
+    from mitsuface.io.image import read_image
+
+    assert read_image(ed / "edited.png").shape == comp.shape  # the composite, not the mesh's texture
     e = json.loads((ed / "edited.json").read_text())
     assert max(e["coefficients"]["expression"]) == pytest.approx(0.5)
 
@@ -76,6 +79,10 @@ def test_texture_relight_edit(fit_dir, tmp_path):
 def test_bad_fit_dir_is_a_clear_error(tmp_path, fit_dir):
     r = run("relight", tmp_path, "--out", tmp_path / "o", check=False)
     assert r.returncode == 2 and "params.json" in r.stderr and not (tmp_path / "o").exists()
+    out = tmp_path / "twice"  # a relight result folder is replaced as a set on a rerun
+    run("relight", fit_dir, "--out", out, "--spp", 2)
+    run("relight", fit_dir, "--out", out, "--spp", 2)
+    assert (out / "relit.png").is_file()
     other = tmp_path / "other"
     other.mkdir()
     d = json.loads((fit_dir / "params.json").read_text())

@@ -102,7 +102,7 @@ def relight_fit(model: MorphableModel, fd: FitDir, out, *, lights=None, envmap=N
     """Relit (and re-posed) renders of a fit's textured reconstruction; at the fitted pose
     also the composite into the photo (ratio transfer inside a soft face mask).
 
-    Files: ``relit.png``/``relit.exr`` (fitted pose, framed as the photo's square crop
+    Files: ``params.json`` (the fit's parameters), ``relit.png``/``relit.exr`` (fitted pose, framed as the photo's square crop
     around the face, up to MAX_RENDER_PX), ``composite.png`` (when
     the photo is there; ``composite_direct.png``: the render itself pasted in),
     ``pose_NNN.png`` per ``--pose`` and ``turntable.png`` + ``turn_NNN.png`` (centred,
@@ -127,6 +127,7 @@ def relight_fit(model: MorphableModel, fd: FitDir, out, *, lights=None, envmap=N
     vcam = _view_camera(model, p)
     written = []
     with atomic_folder(out) as tmp:
+        p.save(tmp / "params.json")  # the parameters relit (also marks the folder as a mitsuface result)
         if scene is not None:
             imgs = render_textured_in_scene(model, p.coefficients, tex, scene, material=p.material, spp=spp,
                                             turntable=turntable, seed=seed)
@@ -169,9 +170,9 @@ def edit_fit(model: MorphableModel, fd: FitDir, out, *, attributes=None, express
              spp: int = 64, seed: int = 0, name: str = "edited") -> dict[str, Path]:
     """Edit a fit's reconstruction (the texture follows by correspondence) and render it
     into the photo under the fitted light: ``NAME.png`` (composite), ``NAME_render.png``,
-    ``NAME.json`` (parameters), ``NAME.obj`` (+ mtl, png); ``--sheet``: ``sheet.png`` with
+    ``NAME.json`` (parameters), ``NAME_mesh.obj`` (+ ``.mtl``, texture ``.png``); files are
+    added to ``out`` as the JSON form of ``edit`` does; ``--sheet``: ``sheet.png`` with
     the paper's sequence (original, heavier, thinner, frowning, smiling) as composites."""
-    from ..io.atomic import atomic_folder
     from ..io.image import write_png
     from ..io.mesh import save_mesh
     from ..render.relight import render_textured
@@ -187,21 +188,25 @@ def edit_fit(model: MorphableModel, fd: FitDir, out, *, attributes=None, express
         return composite(photo, _as_photo(rgb, p), soft_face_mask(alpha, lm)), rgb, alpha
 
     c = edit_coefficients(model, p.coefficients, attributes, expressions)
-    with atomic_folder(out) as tmp:
-        comp, rgb, alpha = into_photo(c, seed)
-        write_png(tmp / f"{name}.png", comp)
-        write_png(tmp / f"{name}_render.png", rgb * alpha[..., None])
-        p.replace(coefficients=c, model_id=model.id).save(tmp / f"{name}.json")
-        save_mesh(tmp / f"{name}.obj", model.vertices(c), model.triangles, texcoords=model.texcoords,
-                  face_texcoords=model.face_texcoords, texture=fd.texture)
-        if sheet:
-            tiles = []
-            for i, (label, at, ex) in enumerate(EDIT_SHEET):
-                cc = edit_coefficients(model, p.coefficients, at, ex)
-                tiles.append(_resized(into_photo(cc, seed + 1 + i)[0]))
-            write_png(tmp / "sheet.png", np.concatenate(tiles, axis=1))
-        written = sorted(f.name for f in tmp.iterdir())
-    return {n: Path(out) / n for n in written}
+    tmp = Path(out)  # like the JSON form of edit, files are added to the folder (each written atomically)
+    tmp.mkdir(parents=True, exist_ok=True)
+    names = []
+    comp, rgb, alpha = into_photo(c, seed)
+    write_png(tmp / f"{name}.png", comp)
+    write_png(tmp / f"{name}_render.png", rgb * alpha[..., None])
+    p.replace(coefficients=c, model_id=model.id).save(tmp / f"{name}.json")
+    save_mesh(tmp / f"{name}_mesh.obj", model.vertices(c), model.triangles, texcoords=model.texcoords,
+              face_texcoords=model.face_texcoords, texture=fd.texture)
+    if sheet:
+        tiles = []
+        for i, (label, at, ex) in enumerate(EDIT_SHEET):
+            cc = edit_coefficients(model, p.coefficients, at, ex)
+            tiles.append(_resized(into_photo(cc, seed + 1 + i)[0]))
+        write_png(tmp / "sheet.png", np.concatenate(tiles, axis=1))
+        names.append("sheet.png")
+    names += [f"{name}.png", f"{name}_render.png", f"{name}.json", f"{name}_mesh.obj", f"{name}_mesh.mtl",
+              f"{name}_mesh.png"]
+    return {n: tmp / n for n in sorted(names)}
 
 
 def _resized(img, size: int = 320):
