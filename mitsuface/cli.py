@@ -579,8 +579,10 @@ def main(argv=None) -> int:
             return _interrupted(_SIGNAL_SEEN[-1])
         if isinstance(e, SystemExit):
             raise
-        from .fit.optimize import FitDivergedError
         from .render.variant import RenderBackendError
+
+        optimize = sys.modules.get(f"{__package__}.fit.optimize")  # not imported: not a fit error (and no Dr.Jit)
+        FitDivergedError = getattr(optimize, "FitDivergedError", ()) if optimize else ()
 
         _end_progress_line()
         if debug:
@@ -593,7 +595,7 @@ def main(argv=None) -> int:
         if isinstance(e, ImportError) and "pip install" in str(e):  # an optional extra, found missing late
             print(f"mitsuface: error: {_one_line(e)}", file=sys.stderr)
             return 2
-        if isinstance(e, FitDivergedError):
+        if FitDivergedError and isinstance(e, FitDivergedError):
             print(f"mitsuface: error: the fit diverged: {e}", file=sys.stderr)
             return 3
         if isinstance(e, OSError) and (e.filename or e.strerror):

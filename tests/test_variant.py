@@ -93,7 +93,12 @@ def test_missing_llvm_path_is_reported():
 
 
 def test_cli_reports_backend_error(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "mitsuface.cli", "render", "x.json", "--scene", "s.xml",
+    """Valid inputs (they are checked first), then the missing LLVM is reported with the install hint."""
+    from mitsuface.params import RenderParameters
+
+    face = RenderParameters().save(tmp_path / "x.json")
+    scene = Path(__file__).resolve().parents[1] / "scenes" / "studio.xml"
+    r = subprocess.run([sys.executable, "-m", "mitsuface.cli", "render", str(face), "--scene", str(scene),
                         "--out", str(tmp_path / "o.png")], capture_output=True, text=True, timeout=120,
                        env={**os.environ, "DRJIT_LIBLLVM_PATH": "/nonexistent/libLLVM-19.so",
                             "MITSUFACE_NO_CUDA": "1"})
