@@ -516,7 +516,7 @@ def main(argv=None):
     report = {"commit": commit, "args": vars(args), "tables": {}}
     t_start = time.perf_counter()
     rows = {}
-    for ren in args.renderers:
+    for ren in (args.renderers if args.n > 0 else []):
         rows[ren] = []
         for i in range(args.n):
             r = run_face(model, i, args, ren)
@@ -526,7 +526,7 @@ def main(argv=None):
                   f"model {np.mean([r['relit']['model'][k]['psnr'] for k in CONDITIONS]):.2f} dB", flush=True)
         report["tables"][ren] = summarise(rows[ren])
         print_table(f"{ren} fits, one photo ({args.n} faces)", report["tables"][ren])
-    if args.two_photo > 0 and "pbr" in rows:
+    if args.two_photo > 0 and "pbr" in rows and rows["pbr"]:
         two = []
         for i in range(min(args.two_photo, args.n)):
             two.append(run_face(model, i, args, "pbr", two_photo=True))
