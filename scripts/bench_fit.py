@@ -43,10 +43,10 @@ Usage::
 KEY a :class:`~mitsuface.fit.schedule.Stage` field, ``weights.FIELD``,
 ``weights.sigma_rho.VAR``, ``lr.VAR``, or ``free+`` / ``free-`` with comma-separated
 variables to add to / remove from ``free``; several ``--set`` allowed).  ``--drop STAGE``
-removes a stage.  ``--per-stage`` makes ``fit_photos`` run its schedule one stage at a time (same
-result: ``fit`` restarts its iteration seeds at every stage) to report the errors
-after every stage.  ``--rho-anchor`` (a diagnostic, implies ``--per-stage``)
-makes the rho prior pull towards the fit's initial values rather than each stage's start.
+removes a stage.  ``--per-stage`` reports the errors after every stage (from the fit's
+``on_stage_end`` callback).  Every face also records each stage's start and best energy
+and how often its guarded step backtracked (``stage_energy``); the summary counts the
+stages whose energy rose more than 10 % above their start anywhere.
 """
 from __future__ import annotations
 
@@ -246,96 +246,8 @@ def make_schedule(args):
 
 
 # ------------------------------------------------------------------------------- fit
-_RHO_WIDTH = {"ambient": 3, "directed": 3, "gains": 3, "offsets": 3, "contrast": 1}
-
-
-class _RhoAnchor:
-    """Diagnostic: make ``optimize.fit``'s rho prior pull towards the *fit's initial* values
-    instead of each stage's starting values (``fit`` passes no variable name to
-    ``rho_prior``, so the variable is recognised by its (sigma, width), checked unique)."""
-
-    def __init__(self, stage, p0):
-        import mitsuba as mi
-
-        self.lookup = {}
-        ct, il = p0.color_transform, p0.illumination
-        values = {"ambient": il.ambient_rgb, "directed": il.directed_rgb, "gains": ct.gains,
-                  "offsets": ct.offsets, "contrast": (ct.contrast,)}
-        for key, sigma in stage.weights.sigma_rho.items():
-            if key not in values:
-                continue
-            k = (float(sigma), _RHO_WIDTH[key])
-            if k in self.lookup:
-                raise SystemExit(f"--rho-anchor: two rho variables share sigma {sigma} and width {k[1]}")
-            self.lookup[k] = mi.Float(list(values[key]))
-
-    def __enter__(self):
-        import drjit as dr
-        import mitsuface.fit.optimize as opt
-
-        self._orig = opt.rho_prior
-        lookup, orig = self.lookup, self._orig
-
-        def rho_prior(x, mean, sigma):
-            anchor = lookup.get((float(sigma), dr.width(x)))
-            return orig(x, mean if anchor is None else anchor, sigma)
-
-        opt.rho_prior = rho_prior
-        return self
-
-    def __exit__(self, *exc):
-        import mitsuface.fit.optimize as opt
-
-        opt.rho_prior = self._orig
-
-
-class _StageByStage:
-    """Context: ``fit_photos`` runs its schedule one stage at a time.
-
-    ``mitsuface.fit.pipeline.fit`` is replaced by a wrapper that calls the real
-    :func:`~mitsuface.fit.optimize.fit` once per stage, passing the state on, and calls
-    ``on_stage(name, params, target)`` after each (``params``/``target`` in the frame the
-    pipeline fits in, e.g. its face crop).  ``fit`` restarts its iteration seeds at every
-    stage, so the result equals one call over the whole schedule; whatever the pipeline
-    does around ``fit`` (initialisation, cropping, masks) is unchanged.
-    """
-
-    def __init__(self, on_stage, rho_anchor: bool = False):
-        self.on_stage, self.rho_anchor = on_stage, rho_anchor
-
-    def __enter__(self):
-        import contextlib
-
-        import mitsuface.fit.pipeline as pipeline
-        from mitsuface.fit.optimize import FitResult
-        from mitsuface.fit.schedule import Schedule
-
-        self._orig = real_fit = pipeline.fit
-        outer = self
-
-        def staged(model, targets, initial, schedule, **kw):
-            state, results = list(initial), []
-            for st in schedule.stages:
-                with (_RhoAnchor(st, initial[0]) if outer.rho_anchor else contextlib.nullcontext()):
-                    res = real_fit(model, targets, state, Schedule((st,)), **kw)
-                state = list(res.params)
-                results.append(res)
-                outer.on_stage(st.name, state[0], targets[0])
-            return FitResult(tuple(state), tuple(e for r in results for e in r.history),
-                             {k: v for r in results for k, v in r.stage_times_s.items()},
-                             sum(r.total_time_s for r in results), schedule, results[-1].renderer)
-
-        pipeline.fit = staged
-        return self
-
-    def __exit__(self, *exc):
-        import mitsuface.fit.pipeline as pipeline
-
-        pipeline.fit = self._orig
-
-
 def run_face(model, renders: Renders, index: int, face_seed: int, renderer: str, schedule, per_stage: bool,
-             dump: Path | None = None, rho_anchor: bool = False, final_spp: int | None = None):
+             dump: Path | None = None, final_spp: int | None = None):
     from mitsuface.fit.pipeline import Photo, fit_photos
 
     truth, noise = sample_truth(model, face_seed)
@@ -348,23 +260,29 @@ def run_face(model, renders: Renders, index: int, face_seed: int, renderer: str,
     truth_C = model.colors(truth.coefficients).astype(np.float64)
 
     stage_shape = {}
-    t0 = time.perf_counter()
-    if per_stage or rho_anchor:
-        def on_stage(name, p, tgt):
-            e = vertex_errors(model, p.coefficients, truth_V)
-            # p and tgt are in the pipeline's frame (its crop): compare with the noise-free
-            # landmarks in that frame
-            lm_frame = np.asarray(tgt.landmarks, np.float64) - noise
-            stage_shape[name] = {"shape_mm": float(e.mean()), "shape_face_mm": float(e[face_vertices(model)].mean()),
-                                 "landmarks_px": float(np.linalg.norm(project_landmarks(model, p) - lm_frame,
-                                                                      axis=1).mean()),
-                                 "color": float(np.mean(np.abs(model.colors(p.coefficients).astype(np.float64)
-                                                               - truth_C)))}
+    stage_energy = {}
 
-        with _StageByStage(on_stage, rho_anchor):
-            pf = fit_photos(model, [photo], renderer=renderer, schedule=schedule, seed=face_seed)
-    else:
-        pf = fit_photos(model, [photo], renderer=renderer, schedule=schedule, seed=face_seed)
+    def on_stage(end):
+        stage_energy[end.stage.name] = {"start": end.start_energy, "best": end.best_energy,
+                                        "backtracks": end.backtracks}
+        if not per_stage:
+            return
+        p = end.params[0]
+        e = vertex_errors(model, p.coefficients, truth_V)
+        # p is in the pipeline's frame (its face crop): compare with the noise-free
+        # landmarks in that frame
+        x0, y0 = crop_offset
+        lm_frame = lm_true - np.array([x0, y0], np.float64)
+        stage_shape[end.stage.name] = {
+            "shape_mm": float(e.mean()), "shape_face_mm": float(e[face_vertices(model)].mean()),
+            "landmarks_px": float(np.linalg.norm(project_landmarks(model, p) - lm_frame, axis=1).mean()),
+            "color": float(np.mean(np.abs(model.colors(p.coefficients).astype(np.float64) - truth_C)))}
+
+    from mitsuface.fit.pipeline import face_crop
+
+    crop_offset = face_crop(photo.landmarks, image.shape[1], image.shape[0])[:2]
+    t0 = time.perf_counter()
+    pf = fit_photos(model, [photo], renderer=renderer, schedule=schedule, seed=face_seed, on_stage_end=on_stage)
     t_fit = time.perf_counter() - t0
 
     init, fitted = pf.initial[0], pf.result.params[0]
@@ -384,6 +302,13 @@ def run_face(model, renders: Renders, index: int, face_seed: int, renderer: str,
         rec[f"color_{name}_scaled"] = float(np.mean(np.abs(C * g - truth_C)))
     if stage_shape:
         rec["shape_after_stage_mm"] = stage_shape
+    for ev in pf.result.history:
+        d = stage_energy.setdefault(ev.stage, {})
+        d["max"] = max(d.get("max", -math.inf), ev.energy)
+    for d in stage_energy.values():
+        d["rose_10pct"] = bool(d["max"] > 1.1 * d["start"])
+        d["ended_higher"] = bool(d["best"] > d["start"])
+    rec["stage_energy"] = stage_energy
     rec["landmarks_init_px"] = float(np.linalg.norm(project_landmarks(model, init) - lm_true, axis=1).mean())
     rec["landmarks_fit_px"] = float(np.linalg.norm(project_landmarks(model, fitted) - lm_true, axis=1).mean())
     rec["landmarks_input_noise_px"] = float(np.linalg.norm(noise, axis=1).mean())
@@ -443,6 +368,9 @@ def summarise(records: list[dict]) -> dict:
             s[k] = _stats([r.get(k) for r in records])
     for name in ("mean", "init", "fit"):
         s[f"shape_{name}_face_mm"] = _stats([r[f"shape_{name}_mm"]["face_mean"] for r in records])
+    s["stages_rose_10pct"] = int(sum(d["rose_10pct"] for r in records for d in r["stage_energy"].values()))
+    s["stages_ended_higher"] = int(sum(d["ended_higher"] for r in records for d in r["stage_energy"].values()))
+    s["stages_total"] = int(sum(len(r["stage_energy"]) for r in records))
     stages = {}
     for r in records:
         for k, v in r.get("shape_after_stage_mm", {}).items():
@@ -475,6 +403,8 @@ def print_summary(renderer: str, s: dict) -> None:
         return f"{fmt.format(d['median'])} / {fmt.format(d['p90'])}"
 
     print(f"== {renderer}: {s['n']} faces (median / p90 over faces)")
+    print(f"  stages: {s['stages_ended_higher']} of {s['stages_total']} ended above their start energy; "
+          f"{s['stages_rose_10pct']} rose more than 10 % above it anywhere")
     print(f"  shape error, mean per vertex (mm):  mean face {ms('shape_mean_mm')}  landmark-only {ms('shape_init_mm')}"
           f"  fitted {ms('shape_fit_mm')}  (fit < landmark-only on {s['shape_fit_better_than_init']}/{s['n']})")
     print(f"  shape error, p90 over vertices (mm): mean face {ms('shape_mean_vertex_p90_mm')}  landmark-only "
@@ -533,9 +463,6 @@ def main(argv=None) -> int:
     ap.add_argument("--set", action="append", metavar="STAGE.KEY=VALUE", help="edit the schedule (repeatable)")
     ap.add_argument("--drop", action="append", metavar="STAGE", help="remove a stage (repeatable)")
     ap.add_argument("--per-stage", action="store_true", help="run stage by stage, report shape error per stage")
-    ap.add_argument("--rho-anchor", action="store_true",
-                    help="diagnostic: rho priors around the fit's initial values, not each stage's start "
-                         "(implies --per-stage)")
     ap.add_argument("--spp", type=int, default=TARGET_SPP, help="samples per pixel of target and final renders")
     ap.add_argument("--dump", type=Path, default=None,
                     help="write per-face PNGs (target | landmark-only | fitted | 4x |error|) here")
@@ -566,7 +493,7 @@ def main(argv=None) -> int:
           flush=True)
     payload = {"config": {"n": n, "seed": args.seed, "first": args.first, "renderers": renderers,
                           "quick": args.quick, "spp": args.spp, "final_spp": args.final_spp or args.spp,
-                          "rho_anchor": args.rho_anchor, "image_size": IMAGE_SIZE,
+                          "image_size": IMAGE_SIZE,
                           "landmark_noise_px": LANDMARK_NOISE_PX, "variant": variant, "model": model.id,
                           "cpus": os.cpu_count(), "host": platform.node(), "argv": sys.argv[1:],
                           "schedule": schedule_dict(schedule)},
@@ -578,7 +505,7 @@ def main(argv=None) -> int:
             face_seed = 1000 * args.seed + i
             try:
                 rec = run_face(model, renders, i, face_seed, renderer, schedule, args.per_stage, args.dump,
-                               args.rho_anchor, args.final_spp)
+                               args.final_spp)
             except Exception as e:  # keep going: a failed fit is a result too
                 print(f"[{renderer}] face {i:2d} seed {face_seed} FAILED: {type(e).__name__}: {e}", flush=True)
                 payload.setdefault("failures", []).append({"renderer": renderer, "index": i,

@@ -46,9 +46,11 @@ def _shape_error(model, a, b):
 
 
 # few parameters: pose, then shape with the pose; colour and light known
-SCHEDULE = Schedule((Stage("pose", 25, 48, 2, free=("rotation", "translation")),
+# plain Adam steps (no warm-up or decay): these tests measure recovery and identity
+# sharing in 65 iterations, not the default step-size schedule
+SCHEDULE = Schedule((Stage("pose", 25, 48, 2, free=("rotation", "translation"), warmup=0, final_lr=1.0),
                      Stage("shape", 40, 48, 2, free=("shape", "rotation", "translation"), landmarks=False,
-                           learning_rates={"shape": 0.08}),))
+                           learning_rates={"shape": 0.08}, warmup=0, final_lr=1.0),))
 
 
 def test_recovery_reduces_shape_and_image_error(variant, tiny_model):
@@ -131,7 +133,7 @@ def test_schedule_toml_roundtrip_and_errors(tmp_path):
     import tomllib
 
     dd = d.to_dict()
-    assert dd["stage"][0]["name"] == "coarse" and isinstance(dd["stage"][0]["weights"]["sigma_rho"], dict)
+    assert dd["stage"][0]["name"] == "light" and isinstance(dd["stage"][0]["weights"]["sigma_rho"], dict)
     lines = []
     for st in dd["stage"]:
         lines.append("[[stage]]")

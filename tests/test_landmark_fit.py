@@ -4,6 +4,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
+
+from mitsuface.model.expressions import ExpressionPrior
 import pytest
 
 from mitsuface.fit.landmark_fit import (DEFAULT_FOCAL_FACTOR, EXPRESSION_BOUNDS, LandmarkFit,
@@ -179,7 +181,10 @@ def test_fit_landmarks_recovers_pose_and_shape(tiny_model, yaw_deg):
         expression=np.array([0.4, 0.0, 0.2], np.float32))
     true = Pose(math.radians(yaw_deg), math.radians(-5), math.radians(4), (-20.0, 10.0, -850.0))
     x = _image_points(m, true_c, true, CAM, rng)
-    fit = fit_landmarks(m, x, CAM, contour=False)
+    # the truth has a 0.4 expression: fit with a prior that admits it (the default prior,
+    # tuned on real photos, keeps faces near neutral) and the 2 px noise of the points
+    fit = fit_landmarks(m, x, CAM, contour=False, landmark_sigma_mm=2.5, jaw_sigma_factor=1.0,
+                        expression_prior=ExpressionPrior(std=0.5, symmetry=0.0, sparsity=0.0))
     assert isinstance(fit, LandmarkFit)
     assert np.max(np.abs(_angles_deg(fit.pose) - _angles_deg(true))) < 2.0
     t, t0 = np.array(fit.pose.translation_mm), np.array(true.translation_mm)
@@ -256,8 +261,9 @@ def test_contour_correspondence_follows_the_occluding_outline(ellipsoid, yaw_deg
     assert moved[:17].max() > 10.0                   # the outline is far from the fixed vertices
     x = x + rng.normal(0.0, 1.0, x.shape)
     # a weak shape prior: the comparison is about correspondence, not about prior bias
-    with_c = fit_landmarks(model, x, cam, contour=True, shape_prior_weight=0.1)
-    without = fit_landmarks(model, x, cam, contour=False, shape_prior_weight=0.1)
+    # the jaw landmarks at full weight: what is tested is where their correspondences go
+    with_c = fit_landmarks(model, x, cam, contour=True, shape_prior_weight=0.1, jaw_sigma_factor=1.0)
+    without = fit_landmarks(model, x, cam, contour=False, shape_prior_weight=0.1, jaw_sigma_factor=1.0)
     err_with = abs(math.degrees(with_c.pose.azimuth_rad) - yaw_deg)
     err_without = abs(math.degrees(without.pose.azimuth_rad) - yaw_deg)
     V_true = model.vertices(true_c)

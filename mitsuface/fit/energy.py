@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import drjit as dr
 
-__all__ = ["image_error", "landmark_error", "sum_of_squares", "rho_prior"]
+__all__ = ["image_error", "robust_image_error", "landmark_error", "sum_of_squares", "rho_prior"]
 
 
 def image_error(rgb, target, weight):
@@ -24,6 +24,22 @@ def image_error(rgb, target, weight):
     d = rgb - target
     sq = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
     return dr.sum(weight * sq) / dr.maximum(dr.sum(weight), 1.0)
+
+
+def robust_image_error(rgb, target, weight, scale: float):
+    """Mean Cauchy error over the weighted pixels (a robust E_I per pixel).
+
+    ρ(r) = c² log(1 + |I_p − T_p|² / c²): |I_p − T_p|² for residuals well below ``scale``
+    (= c, linear RGB units), growing only logarithmically beyond it, so that pixels the
+    model cannot explain (occluders, hair, highlights) pull on the fit with bounded force.
+
+    Returns:
+        Float: Σ_p w_p ρ(r_p) / Σ_p w_p.
+    """
+    d = rgb - target
+    sq = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+    c2 = float(scale) ** 2
+    return dr.sum(weight * dr.log(1.0 + sq / c2)) * c2 / dr.maximum(dr.sum(weight), 1.0)
 
 
 def landmark_error(u, v, target_u, target_v, weights):

@@ -63,7 +63,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..model.expressions import Blendshapes
+from ..model.expressions import EXPRESSION_BOUNDS, Blendshapes, ExpressionPrior
 from ..model.morphable import FaceCoefficients, MorphableModel
 from ..params import Camera, Pose, project_points
 
@@ -86,14 +86,22 @@ DEFAULT_N_SHAPE = 40
 """Shape coefficients fitted by default (fewer if the model has fewer): 68 landmarks
 constrain only the coarse shape."""
 DEFAULT_ITERATIONS = 8
-LANDMARK_SIGMA_MM = 2.5
-"""Assumed landmark noise, millimetres on the face (~3 px for a 60 mm inter-ocular
-distance imaged at 80 px): scales the data term against the priors."""
+LANDMARK_SIGMA_MM = 4.0
+"""Assumed landmark noise, millimetres on the face (~5 px for a 60 mm inter-ocular
+distance imaged at 80 px): scales the data term against the priors.  It covers the
+detector's or annotator's noise *and* the difference between their landmark definitions
+and the model's landmark vertices: on the real scan (``scripts/bench_real.py``) even the
+best fit leaves 5-7 px rms (4-6 mm) at 512 px, and with 2.5 mm the fit followed that
+mismatch (NoW error 1.32-1.39 mm, worse than the mean face's 1.02 mm)."""
 DEFAULT_SHAPE_PRIOR_WEIGHT = 1.0
 DEFAULT_EXPRESSION_PRIOR_WEIGHT = 1.0
-EXPRESSION_BOUNDS = (0.0, 1.0)
-"""Bounds of blendshape weights (0 neutral, 1 the full expression; negative weights
-are not expressions).  Expression PCA coefficients (std units) are unbounded."""
+JAW_SIGMA_FACTOR = 4.0
+"""Noise of the 17 jaw-contour landmarks relative to the inner ones.  Annotators and
+detectors place the jaw line least consistently (it is an outline, not a feature point),
+and a model's jaw landmark vertices follow one annotation convention: measured on the real
+scan (``scripts/bench_real.py``), jaw landmarks at full weight made the landmark-only fit
+shrink the face and pull it 50-90 mm (8-14 %) towards the camera; at 1/3 of the weight
+(factor 1.7) still 35-40 mm, at factor 3 about 10 mm."""
 CONTOUR_BAND_FRACTION = 0.35
 """Width of the contour candidate band inside the jaw line, as a fraction of the face
 width (distance between iBUG landmarks 0 and 16): ~50 mm on the default model, enough
@@ -489,8 +497,10 @@ def _joint_refine(x, w, M, B, coef, R, t, camera: Camera, prior, lo, hi, sigma_m
                   fit_focal=False, steps=SHAPE_GN_STEPS):
     """Damped Gauss-Newton steps on pose and coefficients together.
 
-    Minimises ``sum_l w_l |x_l - proj(R (M_l + B_l c) + t)|^2 / sigma_l^2 + sum_k prior_k c_k^2``
-    with sigma_l = ``sigma_mm`` at landmark l's depth, in pixels, and lo <= c <= hi.
+    Minimises ``sum_l w_l |x_l - proj(R (M_l + B_l c) + t)|^2 / sigma_l^2 + c'Qc + q'c``
+    with sigma_l = ``sigma_mm`` at landmark l's depth, in pixels, and lo <= c <= hi;
+    ``prior`` is the pair (Q, q) (the shape prior on the diagonal, the expression prior
+    of :class:`~mitsuface.model.expressions.ExpressionPrior`).
     Each step solves the regularised linear least squares of the projection linearised
     at the current face (the shape step of eos) with the pose's columns added, so that
     couplings such as yaw against face width are resolved in a few steps.
@@ -507,6 +517,7 @@ def _joint_refine(x, w, M, B, coef, R, t, camera: Camera, prior, lo, hi, sigma_m
     k = coef.shape[0]
     n_pose = 7 if fit_focal else 6
     f = camera.focal_px
+    Q, q = prior
 
     def evaluate(R, t, f, coef):
         Xm = M + B @ coef
@@ -516,7 +527,7 @@ def _joint_refine(x, w, M, B, coef, R, t, camera: Camera, prior, lo, hi, sigma_m
             return None
         wl = w / (sigma_mm * f / (-P[:, 2])) ** 2
         e = x - proj
-        cost = float(np.sum(wl * np.sum(e * e, axis=1)) + np.sum(prior * coef * coef))
+        cost = float(np.sum(wl * np.sum(e * e, axis=1)) + coef @ Q @ coef + q @ coef)
         return P, proj, J, wl, e, cost
 
     state = evaluate(R, t, f, coef)
@@ -525,7 +536,8 @@ def _joint_refine(x, w, M, B, coef, R, t, camera: Camera, prior, lo, hi, sigma_m
     lam = 1e-4
     lo_all = np.concatenate([np.full(n_pose, -np.inf), lo])
     hi_all = np.concatenate([np.full(n_pose, np.inf), hi])
-    reg = np.concatenate([np.zeros(n_pose), prior])
+    reg = np.zeros((n_pose + k, n_pose + k))
+    reg[n_pose:, n_pose:] = Q
     for _ in range(steps):
         P, proj, J, wl, e, cost = state
         cols = [-np.einsum("lij,ljk->lik", J, _skew(P - t)), J]
@@ -535,8 +547,8 @@ def _joint_refine(x, w, M, B, coef, R, t, camera: Camera, prior, lo, hi, sigma_m
         G = np.concatenate(cols, axis=2)                                   # (L, 2, n_pose + k)
         H = np.einsum("l,lia,lib->ab", wl, G, G)
         g = np.einsum("l,lia,li->a", wl, G, e)
-        g[n_pose:] -= prior * coef
-        H = H + np.diag(reg)
+        g[n_pose:] -= Q @ coef + 0.5 * q
+        H = H + reg
         for _try in range(8):
             Hd = H + lam * np.diag(np.diag(H) + 1e-9)
             cur = np.concatenate([np.zeros(n_pose), coef])
@@ -591,7 +603,9 @@ def fit_landmarks(model: MorphableModel, image_points, camera: Camera, *,
                   contour: bool = True,
                   fit_focal: bool = False,
                   landmark_weights=None,
-                  landmark_sigma_mm: float = LANDMARK_SIGMA_MM) -> LandmarkFit:
+                  landmark_sigma_mm: float = LANDMARK_SIGMA_MM,
+                  jaw_sigma_factor: float = JAW_SIGMA_FACTOR,
+                  expression_prior: ExpressionPrior | None = None) -> LandmarkFit:
     """Fit pose, shape and expression to 68 iBUG landmarks (see the module docstring).
 
     Args:
@@ -610,6 +624,11 @@ def fit_landmarks(model: MorphableModel, image_points, camera: Camera, *,
         landmark_weights: optional (68,) non-negative weights (e.g. 0 for a landmark
             known to be wrong).
         landmark_sigma_mm: assumed landmark noise on the face, mm.
+        jaw_sigma_factor: the jaw-contour landmarks' noise in units of ``landmark_sigma_mm``
+            (their weight is its inverse square).
+        expression_prior: the prior of blendshape weights (default
+            :class:`~mitsuface.model.expressions.ExpressionPrior()`), times
+            ``expression_prior_weight``.
     Returns:
         A :class:`LandmarkFit`.
     """
@@ -625,6 +644,10 @@ def fit_landmarks(model: MorphableModel, image_points, camera: Camera, *,
     w_user = np.ones(N_LANDMARKS) if landmark_weights is None else np.asarray(landmark_weights, np.float64)
     if w_user.shape != (N_LANDMARKS,) or np.any(~np.isfinite(w_user)) or np.any(w_user < 0):
         raise ValueError("landmark_weights must be 68 finite numbers >= 0")
+    if not jaw_sigma_factor > 0:
+        raise ValueError(f"jaw_sigma_factor must be > 0, got {jaw_sigma_factor}")
+    w_user = w_user.copy()
+    w_user[list(JAW_LANDMARKS)] /= jaw_sigma_factor ** 2
 
     n = model.n_vertices
     Bs = model.shape.scaled_basis[:, :ns].astype(np.float64).reshape(n, 3, ns)
@@ -632,11 +655,18 @@ def fit_landmarks(model: MorphableModel, image_points, camera: Camera, *,
           if ne else np.zeros((n, 3, 0)))
     mean = model.shape.mean.astype(np.float64).reshape(n, 3)
     blend = isinstance(model.expressions, Blendshapes)
-    prior = np.concatenate([np.full(ns, float(shape_prior_weight)),
-                            np.full(ne, float(expression_prior_weight)
-                                    / (model.expressions.prior_std ** 2 if blend else 1.0))])
-    lo = np.concatenate([np.full(ns, -np.inf), np.full(ne, EXPRESSION_BOUNDS[0] if blend else -np.inf)])
-    hi = np.concatenate([np.full(ns, np.inf), np.full(ne, EXPRESSION_BOUNDS[1] if blend else np.inf)])
+    ep = expression_prior or ExpressionPrior()
+    Q = np.zeros((ns + ne, ns + ne))
+    q = np.zeros(ns + ne)
+    Q[:ns, :ns] = np.eye(ns) * float(shape_prior_weight)
+    if blend:
+        Qe, qe = ep.quadratic(model.expressions.names[:ne])
+        Q[ns:, ns:], q[ns:] = Qe * float(expression_prior_weight), qe * float(expression_prior_weight)
+    else:
+        Q[ns:, ns:] = np.eye(ne) * float(expression_prior_weight)
+    prior = (Q, q)
+    lo = np.concatenate([np.full(ns, -np.inf), np.full(ne, ep.bounds[0] if blend else -np.inf)])
+    hi = np.concatenate([np.full(ns, np.inf), np.full(ne, ep.bounds[1] if blend else np.inf)])
     coef = np.zeros(ns + ne)
 
     ids0 = model.ibug68.astype(np.int64)

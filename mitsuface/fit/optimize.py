@@ -1,55 +1,83 @@
 """The one optimisation loop: analysis by synthesis over a schedule of stages.
 
 Fits one morphable face to one or several images of the same person.  Shape and colour
-coefficients are shared by all images; pose, focal length, illumination, colour transform
-and expression belong to each image (paper section 4, "multiple images").  Each
-iteration renders every image once (one primal render), evaluates
+coefficients are shared by all images (:class:`IdentityVariables`); pose, focal length,
+illumination, colour transform and expression belong to each image
+(:class:`ImageVariables`; paper section 4, "multiple images").  Each iteration renders
+every image once (one primal render), evaluates (:func:`assemble_energy`)
 
-    E = n_eff/σ_I² · E_I + Σ α² + Σ β² + Σ γ²/σ_γ² + Σ (ρ − ρ̄)²/σ_ρ² + E_F/σ_F²
+    E = n_eff/σ_I² · E_I + Σ α² + Σ β² + E_γ + Σ (ρ − ρ̄)²/σ_ρ² + E_F/σ_F²
 
-and takes one Adam step on the free variables of the stage.  Nothing is printed or
-written here: ``callback(event)`` receives every iteration's energies.
+with E_I a robust (Cauchy) mean error over the face's pixels, σ_I estimated from the
+residual at each stage's start (:class:`~mitsuface.fit.schedule.EnergyWeights`), E_γ the
+:class:`~mitsuface.model.expressions.ExpressionPrior`, and takes one guarded Adam step
+on the free variables of the stage (:func:`_guarded_step`).  Nothing is printed or
+written here: ``callback(event)`` receives every iteration's energies and
+``on_stage_end(StageEnd)`` every stage's result.
 
 Guards: every energy is checked for NaN/infinity (the step is undone, the learning rates
-halved, and after three failures in a stage :class:`FitDivergedError` is raised); every
-variable is clamped to :data:`BOUNDS` after each step; the lowest-energy state of each
-stage is kept.
+halved, and after three failures in a stage :class:`FitDivergedError` is raised); the
+learning rates ramp up over ``Stage.warmup`` iterations and decay to ``Stage.final_lr``
+at the stage's end; optionally, an energy more than ``Stage.rise_tolerance`` above the
+stage's best restores the best state and halves the learning rates; every variable is clamped to :data:`BOUNDS` after each step; the
+lowest-energy state of each stage is kept, so no stage ends above its start.
 """
 from __future__ import annotations
 
 import dataclasses
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable, Sequence
 
 import drjit as dr
 import numpy as np
 
+from ..model.expressions import Blendshapes, symmetric_pairs
 from ..model.morphable import MorphableModel
 from ..params import Camera, RenderParameters
-from .energy import image_error, landmark_error, rho_prior, sum_of_squares
+from .energy import landmark_error, rho_prior, robust_image_error, sum_of_squares
 from .schedule import Schedule, Stage
 
-__all__ = ["FitTarget", "FitEvent", "FitResult", "FitDivergedError", "fit", "BOUNDS",
-           "resize_image", "stage_camera"]
+__all__ = ["FitTarget", "FitEvent", "StageEnd", "FitResult", "FitDivergedError", "fit", "BOUNDS",
+           "IdentityVariables", "ImageVariables", "FitVariables", "assemble_energy", "stage_energy",
+           "resize_image", "stage_camera", "mix_seed", "occlusion_mask"]
 
 BOUNDS = {
-    "shape": (-4.0, 4.0), "color": (-4.0, 4.0), "expression": (-0.3, 1.3),
+    "shape": (-4.0, 4.0), "color": (-4.0, 4.0), "expression": (0.0, 1.0),
     "rotation": (-1.4, 1.4), "translation": (-5000.0, 5000.0), "ambient": (0.0, 20.0),
     "directed": (0.0, 50.0), "light": (-1.5, 1.5), "gains": (0.05, 10.0),
     "offsets": (-0.5, 0.5), "contrast": (0.0, 2.0),
 }
-"""Box constraints applied after every step (focal: 0.2x..5x its starting value)."""
+"""Box constraints applied after every step (focal: 0.2x..5x its starting value).  The
+expression bounds are replaced by the stage's expression prior bounds for blendshapes
+(the same as the landmark fit's) and lifted for an expression PCA."""
 
 RHO_KEYS = ("ambient", "directed", "gains", "offsets", "contrast")
-SHARED_KEYS = ("shape", "color")
+IDENTITY_KEYS = ("shape", "color")
+IMAGE_KEYS = ("expression", "rotation", "translation", "focal", "ambient", "directed", "light",
+              "gains", "offsets", "contrast")
+MAX_NAN_RETRIES = 3
 
 
 class FitDivergedError(RuntimeError):
     """The energy became NaN or infinite repeatedly."""
 
 
+def mix_seed(seed: int, stage_index: int = 0) -> int:
+    """A 32-bit sampler seed base for a fit seed (any int) and a stage.
+
+    The render of iteration ``it`` of image ``ti`` uses ``mix_seed(...) + it * n + ti``; the
+    base leaves room for 2**24 renders below 2**32 whatever the user's seed.
+    """
+    x = (int(seed) * 0x9E3779B1 + int(stage_index) * 0x85EBCA77) & 0xFFFFFFFF
+    x ^= x >> 15
+    x = (x * 0x2C1B3C6D) & 0xFFFFFFFF
+    x ^= x >> 12
+    return x & 0xFEFFFFFF
+
+
+# ------------------------------------------------------------------ values
 @dataclass(frozen=True, eq=False)
 class FitTarget:
     """One input image.
@@ -83,6 +111,25 @@ class FitEvent:
 
 
 @dataclass(frozen=True)
+class StageEnd:
+    """A finished stage, passed to ``on_stage_end``.
+
+    Attributes:
+        params: the stage's result per image (in the frame of the targets given to :func:`fit`).
+        start_energy, best_energy: the stage's first and kept (lowest) energy.
+        backtracks: how often the guarded step restored the best state.
+    """
+
+    stage: Stage
+    stage_index: int
+    params: tuple[RenderParameters, ...]
+    start_energy: float
+    best_energy: float
+    backtracks: int
+    time_s: float
+
+
+@dataclass(frozen=True)
 class FitResult:
     """Fitted parameters (one per image) and the energy history."""
 
@@ -92,8 +139,75 @@ class FitResult:
     total_time_s: float
     schedule: Schedule
     renderer: str
+    stages: tuple[StageEnd, ...] = ()
 
 
+@dataclass(frozen=True)
+class IdentityVariables:
+    """The variables all images share: shape and colour coefficients (std units;
+    (S * k,) when per segment).  Fields are ``mi.Float``."""
+
+    shape: object
+    color: object
+
+
+@dataclass(frozen=True)
+class ImageVariables:
+    """The variables of one image (see :mod:`mitsuface.render.variables` for sizes and units)."""
+
+    expression: object
+    rotation: object
+    translation: object
+    focal: object
+    ambient: object
+    directed: object
+    light: object
+    gains: object
+    offsets: object
+    contrast: object
+
+
+@dataclass(frozen=True)
+class FitVariables:
+    """All latent variables of a fit: the shared identity plus one part per image."""
+
+    identity: IdentityVariables
+    images: tuple[ImageVariables, ...]
+
+    @staticmethod
+    def from_renderer_dicts(dicts: Sequence[dict]) -> "FitVariables":
+        """From the renderers' variable dicts (the identity is taken from the first)."""
+        ident = IdentityVariables(**{k: dicts[0][k] for k in IDENTITY_KEYS})
+        return FitVariables(ident, tuple(ImageVariables(**{k: d[k] for k in IMAGE_KEYS}) for d in dicts))
+
+    def renderer_dict(self, i: int) -> dict:
+        """The flat dict of Dr.Jit arrays :class:`~mitsuface.render.face_renderer.FaceRenderer` takes."""
+        return {**{k: getattr(self.identity, k) for k in IDENTITY_KEYS},
+                **{k: getattr(self.images[i], k) for k in IMAGE_KEYS}}
+
+    def flat(self, free: Sequence[str]) -> dict[str, object]:
+        """The free entries by optimiser name (``shape``, ``color``, ``<i>.<key>``)."""
+        out = {}
+        for key in free:
+            if key in IDENTITY_KEYS:
+                out[key] = getattr(self.identity, key)
+            else:
+                for i, im in enumerate(self.images):
+                    out[f"{i}.{key}"] = getattr(im, key)
+        return out
+
+    def with_flat(self, flat: dict[str, object]) -> "FitVariables":
+        """A copy with the named entries replaced (inverse of :meth:`flat`)."""
+        ident = dataclasses.replace(self.identity, **{k: v for k, v in flat.items() if k in IDENTITY_KEYS})
+        images = []
+        for i, im in enumerate(self.images):
+            prefix = f"{i}."
+            images.append(dataclasses.replace(im, **{k[len(prefix):]: v for k, v in flat.items()
+                                                      if k.startswith(prefix)}))
+        return FitVariables(ident, tuple(images))
+
+
+# ------------------------------------------------------------------ helpers
 def stage_camera(camera: Camera, resolution: int) -> Camera:
     """The image camera at a stage's resolution (longer side = resolution px)."""
     s = resolution / max(camera.width_px, camera.height_px)
@@ -121,24 +235,303 @@ def _active_mask(k_total: int, k_active: int | None, n_segments: int):
     return np.tile(m, max(n_segments, 1))
 
 
-@dataclass
+@dataclass(frozen=True, eq=False)
 class _View:
-    """Per-image state of one stage (internal)."""
+    """Per-image constants of one stage (internal)."""
 
     renderer: object
     target: object
     valid: object
-    lm_u: object
-    lm_v: object
-    lm_w: object
+    landmarks: tuple | None   # (u, v, weights) Dr.Jit arrays at the stage's resolution
     base: RenderParameters
     start: dict
-    variables: dict
+    sigma_image: float
+    sigma_landmark_px: float
 
 
+@dataclass(frozen=True, eq=False)
+class _ExpressionEnergy:
+    """The expression prior in Dr.Jit: e'Qe + q'e with Q, q of the ExpressionPrior."""
+
+    inv_var: float
+    symmetry: float
+    left: object
+    right: object
+    linear: float
+    weight: float
+
+    def __call__(self, e):
+        total = sum_of_squares(e) * self.inv_var
+        if self.left is not None:
+            d = dr.gather(type(e), e, self.left) - dr.gather(type(e), e, self.right)
+            total += sum_of_squares(d) * (self.symmetry * self.inv_var)
+        if self.linear:
+            total += dr.sum(e) * self.linear
+        return total * self.weight
+
+
+def _expression_energy(model: MorphableModel, k: int, stage: Stage, UInt) -> _ExpressionEnergy:
+    w = stage.weights
+    if not isinstance(model.expressions, Blendshapes):
+        return _ExpressionEnergy(1.0, 0.0, None, None, 0.0, w.expression_prior)
+    ep = w.expression
+    pairs = symmetric_pairs(model.expressions.names[:k])
+    left = right = None
+    if len(pairs) and ep.symmetry > 0:
+        left, right = UInt(pairs[:, 0].astype(np.uint32)), UInt(pairs[:, 1].astype(np.uint32))
+    return _ExpressionEnergy(1.0 / ep.std ** 2, ep.symmetry, left, right, ep.sparsity / ep.std,
+                             w.expression_prior)
+
+
+def _bounds(key: str, model: MorphableModel, stage: Stage) -> tuple[float, float]:
+    if key == "expression":
+        if isinstance(model.expressions, Blendshapes):
+            return stage.weights.expression.bounds
+        return (-math.inf, math.inf)
+    return BOUNDS[key]
+
+
+def _robust_sigma(rgb: np.ndarray, target: np.ndarray, weight: np.ndarray, floor: float) -> float:
+    """The noise level of the face's residual (RGB norm / sqrt(3), per channel), >= floor.
+
+    The smaller of the median-based (1.4826 x median |r|) and the lower-quartile-based
+    (q25 |r| / 0.319) Gaussian estimates: an occluder or unexplained texture over up to
+    three quarters of the face raises the median but not the lower quartile.
+    """
+    r = np.linalg.norm(rgb - target, axis=1) / math.sqrt(3.0)
+    m = weight > 0.5
+    if m.sum() < 10:
+        return floor
+    return max(floor, min(1.4826 * float(np.median(r[m])), float(np.percentile(r[m], 25)) / 0.319))
+
+
+def occlusion_mask(rgb: np.ndarray, target: np.ndarray, sigma: float, threshold: float,
+                   weight: np.ndarray | None = None) -> np.ndarray:
+    """(N,) float32: 0 where the current fit misses the pixel by more than ``threshold`` σ.
+
+    The occlusion (outlier) labelling of the Basel group's occlusion-aware fitting,
+    reduced to a per-stage decision: a pixel whose RGB residual norm / sqrt(3) under the
+    stage's starting state exceeds ``threshold`` x σ_I (the noise level of the
+    well-explained pixels, see :func:`_robust_sigma`) is taken for something the face
+    model cannot be (an occluder, hair, glasses, a deep shadow the light model lacks)
+    and leaves E_I for that stage.  If that would drop more than half of the face's
+    pixels the threshold is raised to keep the better-explained half.
+    """
+    r = np.linalg.norm(np.asarray(rgb) - np.asarray(target), axis=1) / math.sqrt(3.0)
+    face = np.ones(r.shape, bool) if weight is None else np.asarray(weight) > 0.5
+    if face.sum() < 10:
+        return np.ones(r.shape, np.float32)
+    keep = r <= threshold * max(sigma, 1e-6)
+    if keep[face].mean() < 0.5:
+        keep = r <= float(np.median(r[face]))
+    return keep.astype(np.float32)
+
+
+# ------------------------------------------------------------------ energy
+def assemble_energy(model: MorphableModel, views: Sequence[_View], x: FitVariables, stage: Stage,
+                    masks: dict, expr_energy: _ExpressionEnergy, seed_base: int, iteration: int):
+    """The energy of one iteration (one render per image) and its named terms.
+
+    Returns:
+        (total, terms): Dr.Jit Floats of width 1; ``terms`` by name (``image0``,
+        ``landmarks0``, ``expression_prior0``, ``rho_<key>0``, ``shape_prior``, ``color_prior``).
+    """
+    w = stage.weights
+    terms: dict[str, object] = {}
+    n_seg = views[0].renderer.n_segments
+    for ti, vw in enumerate(views):
+        v = x.renderer_dict(ti)
+        for key in ("shape", "color", "expression"):
+            # inactive components keep their values and receive no gradient
+            val = v[key]
+            v[key] = dr.detach(val) + (val - dr.detach(val)) * masks[key]
+        img = vw.renderer.render(v, seed=seed_base + iteration * len(views) + ti, spp_grad=stage.spp_grad)
+        weight = img.interior * vw.valid
+        c = w.robust_scale * vw.sigma_image
+        terms[f"image{ti}"] = robust_image_error(img.rgb, vw.target, weight, c) * (w.image_pixels / vw.sigma_image ** 2)
+        if vw.landmarks is not None:
+            lu, lv, lw = vw.landmarks
+            u, vv = vw.renderer.projected_vertices(v, model.ibug68)
+            terms[f"landmarks{ti}"] = landmark_error(u, vv, lu, lv, lw) / (vw.sigma_landmark_px ** 2)
+        if "expression" in stage.free:
+            terms[f"expression_prior{ti}"] = expr_energy(v["expression"])
+        for key in RHO_KEYS:
+            if key in stage.free and key in w.sigma_rho:
+                terms[f"rho_{key}{ti}"] = rho_prior(v[key], vw.start[key], w.sigma_rho[key])
+    # per-segment coefficients: the prior is averaged over the segments, so that equal
+    # coefficients in every segment cost what the global face costs
+    seg_norm = 1.0 / max(n_seg, 1)
+    terms["shape_prior"] = sum_of_squares(x.identity.shape * masks["shape"]) * (w.shape_prior * seg_norm)
+    terms["color_prior"] = sum_of_squares(x.identity.color * masks["color"]) * (w.color_prior * seg_norm)
+    total = None
+    for t in terms.values():
+        total = t if total is None else total + t
+    return total, terms
+
+
+# ------------------------------------------------------------------ one stage
+def _prepare_views(model, targets, state, stage, renderers, renderer_name):
+    from ..render.face_renderer import FaceRenderer, RenderSettings
+
+    views, dicts = [], []
+    for ti, (tgt, p) in enumerate(zip(targets, state)):
+        cam = stage_camera(tgt.camera, stage.resolution)
+        key = (ti, cam.width_px, cam.height_px, stage.spp, stage.segmented)
+        if key not in renderers:
+            renderers[key] = FaceRenderer(model, cam, RenderSettings(
+                renderer=renderer_name, integrator="direct", spp=stage.spp, segmented=stage.segmented))
+        r = renderers[key]
+        r.set_material(p)
+        img = resize_image(tgt.image, cam.width_px, cam.height_px)
+        valid = (np.ones(img.shape[:2], np.float32) if tgt.valid is None
+                 else resize_image(tgt.valid.astype(np.float32), cam.width_px, cam.height_px))
+        v = r.variables(p)
+        Float = type(v["shape"])
+        s = cam.width_px / tgt.camera.width_px
+        w = stage.weights
+        depth = max(abs(float(p.pose.translation_mm[2])), 1.0)
+        sigma_lm = (w.sigma_landmark_px * s if w.sigma_landmark_px is not None
+                    else w.sigma_landmark_mm * p.camera.focal_px * s / depth)
+        lms = None
+        if tgt.landmarks is not None and stage.landmarks and model.has_ibug68:
+            lm = np.asarray(tgt.landmarks, np.float64) * s
+            lw = np.ones(68, np.float32)
+            lw[:17] = w.jaw_landmark_weight
+            lms = (Float(lm[:, 0]), Float(lm[:, 1]), Float(lw))
+        target_px = r.image_to_pixels(img)
+        sigma_i = w.sigma_image
+        if w.adaptive_sigma or w.occlusion_threshold:
+            with dr.suspend_grad():
+                out = r.render(v, seed=mix_seed(ti, 7919), spp=max(stage.spp, 4))
+                rgb = out.numpy_rgb().reshape(-1, 3)
+                wgt = out.interior.numpy() * valid.reshape(-1)
+            if w.adaptive_sigma:
+                sigma_i = _robust_sigma(rgb, img.reshape(-1, 3), wgt, w.sigma_image)
+            if w.occlusion_threshold:
+                valid = valid * occlusion_mask(rgb, img.reshape(-1, 3), sigma_i, w.occlusion_threshold,
+                                               wgt).reshape(valid.shape)
+        valid_px = r.mask_to_pixels(valid)
+        start = {k: Float(np.array(v[k].numpy())) for k in v}
+        views.append(_View(r, target_px, valid_px, lms, p, start, sigma_i, sigma_lm))
+        dicts.append({k: Float(np.array(v[k].numpy())) for k in v})
+    return views, FitVariables.from_renderer_dicts(dicts)
+
+
+def _lr_factor(stage: Stage, it: int) -> float:
+    """Linear warm-up over ``stage.warmup`` iterations, then half a cosine down to ``stage.final_lr``."""
+    if stage.warmup and it < stage.warmup:
+        return (it + 1) / stage.warmup
+    span = max(stage.iterations - 1 - stage.warmup, 1)
+    t = min(max(it - stage.warmup, 0) / span, 1.0)
+    return stage.final_lr + (1.0 - stage.final_lr) * 0.5 * (1.0 + math.cos(math.pi * t))
+
+
+def _stage_terms(model, views, stage: Stage, Float):
+    """The stage's active-component masks and its expression prior (Dr.Jit)."""
+    n_seg = views[0].renderer.n_segments
+    sizes = views[0].renderer.dm.sizes
+    masks = {"shape": Float(_active_mask(sizes["shape"], stage.n_shape, n_seg)),
+             "color": Float(_active_mask(sizes["color"], stage.n_color, n_seg)),
+             "expression": Float(_active_mask(sizes["expression"], stage.n_expression, 0))}
+    return masks, _expression_energy(model, sizes["expression"], stage, dr.uint32_array_t(Float))
+
+
+def _run_stage(model, views, x0: FitVariables, stage: Stage, si: int, seed: int, callback, t_start,
+               history) -> tuple[FitVariables, float, float, int]:
+    """Adam over the stage's free variables with warm-up, backtracking and keep-the-best."""
+    Float = type(x0.identity.shape)
+    masks, expr_energy = _stage_terms(model, views, stage, Float)
+    bounds = {}
+    for name in x0.flat(stage.free):
+        key = name.split(".")[-1]
+        if key == "focal":
+            f0 = float(x0.images[int(name.split(".")[0])].focal.numpy()[0])
+            bounds[name] = (0.2 * f0, 5.0 * f0)
+        else:
+            bounds[name] = _bounds(key, model, stage)
+
+    opt = dr.opt.Adam(lr=1.0)
+    lr0 = {}
+    for name, val in x0.flat(stage.free).items():
+        opt[name] = val
+        lr0[name] = stage.learning_rate(name.split(".")[-1])
+    seed_base = mix_seed(seed, si)
+    best_e, best = math.inf, None
+    start_e = None
+    failures = backtracks = 0
+    lr_scale = 1.0
+
+    def variables():
+        return x0.with_flat({k: opt[k] for k in opt.keys()})
+
+    def restore(state):
+        for k, val in state.items():
+            opt[k] = Float(val)
+        opt.reset()
+
+    for it in range(stage.iterations):
+        opt.set_learning_rate({k: lr0[k] * lr_scale * _lr_factor(stage, it) for k in opt.keys()})
+        total, terms = assemble_energy(model, views, variables(), stage, masks, expr_energy, seed_base, it)
+        dr.backward(total)
+        grads = [dr.grad(opt[k]) for k in opt.keys()]
+        dr.eval(total, *terms.values(), *grads)  # one launch, then cheap reads
+        energy = float(total.numpy()[0])
+        finite = math.isfinite(energy) and all(np.all(np.isfinite(g.numpy())) for g in grads)
+        if not finite:
+            failures += 1
+            if failures >= MAX_NAN_RETRIES or best is None:
+                raise FitDivergedError(f"stage {stage.name!r}, iteration {it}: the energy is {energy} "
+                                       "(NaN/inf) after retries; try smaller learning rates")
+            restore(best)
+            lr_scale *= 0.5
+            continue
+        if start_e is None:
+            start_e = energy
+        history.append(FitEvent(stage.name, si, it, stage.iterations, energy,
+                                {k: float(t.numpy()[0]) for k, t in terms.items()}, time.perf_counter() - t_start))
+        if callback is not None:
+            callback(history[-1])
+        if energy < best_e:
+            best_e, best = energy, {k: np.array(opt[k].numpy()) for k in opt.keys()}
+        elif stage.rise_tolerance is not None and energy > best_e * (1.0 + stage.rise_tolerance):
+            restore(best)
+            lr_scale *= 0.5
+            backtracks += 1
+            continue
+        opt.step()
+        for k in opt.keys():
+            lo, hi = bounds[k]
+            if math.isfinite(lo) or math.isfinite(hi):
+                opt[k] = dr.clip(opt[k], lo, hi)
+    if best is not None:
+        restore(best)
+    x = x0.with_flat({k: dr.detach(opt[k]) for k in opt.keys()})
+    return x, (start_e if start_e is not None else math.nan), best_e, backtracks
+
+
+def stage_energy(model: MorphableModel, targets: Sequence[FitTarget], params: Sequence[RenderParameters],
+                 stage: Stage, *, renderer: str = "pbr", seed: int = 0):
+    """The energy a stage minimises, as a function, for inspection and gradient checks.
+
+    Returns:
+        (x0, energy): the stage's starting :class:`FitVariables` for ``params`` and
+        ``energy(x, iteration=0) -> (total, terms)`` (Dr.Jit Floats; differentiable in
+        every entry of ``x``), exactly as :func:`fit` evaluates it in that stage.
+    """
+    views, x0 = _prepare_views(model, targets, tuple(params), stage, {}, renderer)
+    masks, expr_energy = _stage_terms(model, views, stage, type(x0.identity.shape))
+
+    def energy(x: FitVariables, iteration: int = 0):
+        return assemble_energy(model, views, x, stage, masks, expr_energy, mix_seed(seed, 0), iteration)
+
+    return x0, energy
+
+
+# ------------------------------------------------------------------ the loop
 def fit(model: MorphableModel, targets: Sequence[FitTarget], initial: Sequence[RenderParameters],
         schedule: Schedule, *, renderer: str = "pbr", seed: int = 0,
-        callback: Callable[[FitEvent], None] | None = None) -> FitResult:
+        callback: Callable[[FitEvent], None] | None = None,
+        on_stage_end: Callable[[StageEnd], None] | None = None) -> FitResult:
     """Fit the model to the images.
 
     Args:
@@ -147,15 +540,14 @@ def fit(model: MorphableModel, targets: Sequence[FitTarget], initial: Sequence[R
         initial: starting parameters per image (e.g. from the landmark fit).
         schedule: the stages.
         renderer: ``"pbr"`` or ``"phong"``.
-        seed: base seed of the Monte Carlo renders.
+        seed: seed of the Monte Carlo renders (any integer; mixed by :func:`mix_seed`).
         callback: receives a :class:`FitEvent` per iteration.
+        on_stage_end: receives a :class:`StageEnd` after each stage.
     Returns:
         A :class:`FitResult`.
     Raises:
         FitDivergedError: the energy stayed NaN/inf after retries.
     """
-    from ..render.face_renderer import FaceRenderer, RenderSettings
-
     if len(targets) != len(initial) or not targets:
         raise ValueError(f"{len(targets)} images but {len(initial)} initial parameter sets")
     seen_segmented = False
@@ -166,158 +558,21 @@ def fit(model: MorphableModel, targets: Sequence[FitTarget], initial: Sequence[R
     if seen_segmented and model.segments is None:
         raise ValueError("the schedule has a segmented stage but the model has no segments")
 
-    state = [p.replace(model_id=model.id) for p in initial]
+    state = tuple(p.replace(model_id=model.id) for p in initial)
     history: list[FitEvent] = []
+    ends: list[StageEnd] = []
     stage_times: dict[str, float] = {}
     t_start = time.perf_counter()
-    renderers: dict[tuple, FaceRenderer] = {}
-    iteration_seed = seed * 100003
-
+    renderers: dict[tuple, object] = {}
     for si, stage in enumerate(schedule.stages):
         t_stage = time.perf_counter()
-        views: list[_View] = []
-        for ti, (tgt, p) in enumerate(zip(targets, state)):
-            cam = stage_camera(tgt.camera, stage.resolution)
-            key = (ti, cam.width_px, cam.height_px, stage.spp, stage.segmented)
-            if key not in renderers:
-                renderers[key] = FaceRenderer(model, cam, RenderSettings(
-                    renderer=renderer, integrator="direct", spp=stage.spp, segmented=stage.segmented))
-            r = renderers[key]
-            r.set_material(p)
-            # the renderer's camera has the image's starting focal; p carries the current one
-            img = resize_image(tgt.image, cam.width_px, cam.height_px)
-            valid = (np.ones(img.shape[:2], np.float32) if tgt.valid is None
-                     else resize_image(tgt.valid.astype(np.float32), cam.width_px, cam.height_px))
-            s = cam.width_px / tgt.camera.width_px
-            v = r.variables(p)
-            Float = type(v["shape"])
-            if tgt.landmarks is not None and stage.landmarks and model.has_ibug68:
-                lm = np.asarray(tgt.landmarks, np.float64) * s
-                w = np.ones(68, np.float32)
-                w[:17] = stage.weights.jaw_landmark_weight
-                lm_u, lm_v, lm_w = Float(lm[:, 0]), Float(lm[:, 1]), Float(w)
-            else:
-                lm_u = lm_v = lm_w = None
-            start = {k: Float(v[k].numpy()) for k in v}
-            views.append(_View(r, r.image_to_pixels(img), r.mask_to_pixels(valid), lm_u, lm_v, lm_w,
-                               p, start, v))
-        Float = type(views[0].variables["shape"])
-        n_seg = views[0].renderer.n_segments
-        sizes = views[0].renderer.dm.sizes
-        masks = {"shape": Float(_active_mask(sizes["shape"], stage.n_shape, n_seg)),
-                 "color": Float(_active_mask(sizes["color"], stage.n_color, n_seg)),
-                 "expression": Float(_active_mask(sizes["expression"], stage.n_expression, 0))}
-        focal_bounds = [(0.2 * float(vw.start["focal"].numpy()[0]), 5.0 * float(vw.start["focal"].numpy()[0]))
-                        for vw in views]
-
-        opt = dr.opt.Adam(lr=1.0)
-        for key in stage.free:
-            if key in SHARED_KEYS:
-                opt[key] = views[0].variables[key]
-                opt.set_learning_rate({key: stage.learning_rate(key)})
-            else:
-                for ti, vw in enumerate(views):
-                    opt[f"{ti}/{key}"] = vw.variables[key]
-                    opt.set_learning_rate({f"{ti}/{key}": stage.learning_rate(key)})
-        lr0 = {k: stage.learning_rate(k.split("/")[-1]) for k in opt.keys()}
-
-        def current(ti: int) -> dict:
-            vw = views[ti]
-            out = {}
-            for key, val in vw.variables.items():
-                name = key if key in SHARED_KEYS else f"{ti}/{key}"
-                out[key] = opt[name] if name in opt else val
-            for key in ("shape", "color", "expression"):
-                # inactive components keep their values and receive no gradient
-                x = out[key]
-                out[key] = dr.detach(x) + (x - dr.detach(x)) * masks[key]
-            return out
-
-        best = (math.inf, None)
-        failures = 0
-        w = stage.weights
-        w_image = w.image_pixels / (w.sigma_image ** 2)
-        for it in range(stage.iterations):
-            total = Float(0.0)
-            terms: dict[str, object] = {}
-            for ti, vw in enumerate(views):
-                v = current(ti)
-                img = vw.renderer.render(v, seed=iteration_seed + it * len(views) + ti, spp_grad=stage.spp_grad)
-                weight = img.interior * vw.valid
-                e_img = image_error(img.rgb, vw.target, weight) * w_image
-                terms[f"image{ti}"] = e_img
-                total += e_img
-                if vw.lm_u is not None:
-                    s_lm = vw.renderer.camera.width_px / targets[ti].camera.width_px
-                    w_lm = 1.0 / ((w.sigma_landmark_px * s_lm) ** 2)
-                    u, vv = vw.renderer.projected_vertices(v, model.ibug68)
-                    e_lm = landmark_error(u, vv, vw.lm_u, vw.lm_v, vw.lm_w) * w_lm
-                    terms[f"landmarks{ti}"] = e_lm
-                    total += e_lm
-                if "expression" in stage.free:
-                    e_ex = sum_of_squares(v["expression"]) * (w.expression_prior / _expr_var(model))
-                    terms[f"expression_prior{ti}"] = e_ex
-                    total += e_ex
-                for key in RHO_KEYS:
-                    if key in stage.free and key in w.sigma_rho:
-                        e_r = rho_prior(v[key], vw.start[key], w.sigma_rho[key])
-                        terms[f"rho_{key}{ti}"] = e_r
-                        total += e_r
-            v0 = current(0)
-            # per-segment coefficients: the prior is averaged over the segments, so that
-            # equal coefficients in every segment cost what the global face costs
-            seg_norm = 1.0 / max(n_seg, 1)
-            e_s = sum_of_squares(v0["shape"]) * (w.shape_prior * seg_norm)
-            e_c = sum_of_squares(v0["color"]) * (w.color_prior * seg_norm)
-            terms["shape_prior"], terms["color_prior"] = e_s, e_c
-            total += e_s + e_c
-            dr.backward(total)
-            grads = [dr.grad(opt[k]) for k in opt.keys()]
-            dr.eval(total, *terms.values(), *grads)  # one launch, then cheap reads
-            energy = float(total.numpy()[0])
-            if not math.isfinite(energy) or not all(np.all(np.isfinite(g.numpy())) for g in grads):
-                failures += 1
-                if failures >= 3 or best[1] is None:
-                    raise FitDivergedError(f"stage {stage.name!r}, iteration {it}: the energy is {energy} "
-                                           "(NaN/inf) after retries; try smaller learning rates")
-                for k, val in best[1].items():
-                    opt[k] = Float(val)
-                opt.reset()
-                for k in opt.keys():
-                    lr0[k] *= 0.5
-                    opt.set_learning_rate({k: lr0[k]})
-                continue
-            if energy < best[0]:
-                best = (energy, {k: np.array(opt[k].numpy()) for k in opt.keys()})
-            opt.step()
-            for k in list(opt.keys()):
-                ti_key = k.split("/")
-                base_key = ti_key[-1]
-                if base_key == "focal":
-                    lo, hi = focal_bounds[int(ti_key[0])]
-                else:
-                    lo, hi = BOUNDS[base_key]
-                opt[k] = dr.clip(opt[k], lo, hi)
-            event = FitEvent(stage.name, si, it, stage.iterations, energy,
-                             {k: float(t.numpy()[0]) for k, t in terms.items()}, time.perf_counter() - t_start)
-            history.append(event)
-            if callback is not None:
-                callback(event)
-        # keep the best state of the stage
-        if best[1] is not None:
-            for k, val in best[1].items():
-                opt[k] = Float(val)
-        new_state = []
-        for ti, vw in enumerate(views):
-            v = current(ti)
-            new_state.append(vw.renderer.parameters({k: dr.detach(x) for k, x in v.items()}, vw.base))
-        state = new_state
+        views, x0 = _prepare_views(model, targets, state, stage, renderers, renderer)
+        x, e0, e_best, backtracks = _run_stage(model, views, x0, stage, si, seed, callback, t_start, history)
+        state = tuple(vw.renderer.parameters(x.renderer_dict(ti), vw.base) for ti, vw in enumerate(views))
         stage_times[stage.name] = time.perf_counter() - t_stage
-    return FitResult(tuple(state), tuple(history), stage_times, time.perf_counter() - t_start, schedule, renderer)
-
-
-def _expr_var(model: MorphableModel) -> float:
-    from ..model.expressions import Blendshapes
-
-    ex = model.expressions
-    return ex.prior_std ** 2 if isinstance(ex, Blendshapes) else 1.0
+        end = StageEnd(stage, si, state, e0, e_best, backtracks, stage_times[stage.name])
+        ends.append(end)
+        if on_stage_end is not None:
+            on_stage_end(end)
+    return FitResult(state, tuple(history), stage_times, time.perf_counter() - t_start, schedule, renderer,
+                     tuple(ends))

@@ -24,7 +24,7 @@ import numpy as np
 from ..model.morphable import FaceCoefficients, MorphableModel
 from ..params import Camera, ColorTransform, Illumination, RenderParameters
 from .landmark_fit import LandmarkFit, default_camera_for_image, fit_landmarks
-from .optimize import FitEvent, FitResult, FitTarget, fit, resize_image, stage_camera
+from .optimize import FitEvent, FitResult, FitTarget, StageEnd, fit, resize_image, stage_camera
 from .schedule import Schedule, default_schedule
 
 __all__ = ["Photo", "load_photo", "face_region_mask", "initial_parameters", "PhotoFit", "fit_photos"]
@@ -112,7 +112,8 @@ def _match_brightness(model, p: RenderParameters, photo: Photo, renderer: str) -
     m = (alpha > 0.99) & (region > 0.5)
     if m.sum() < 10:
         return p
-    ratio = target[m].mean(axis=0) / np.maximum(rgb[m].mean(axis=0), 1e-4)
+    # the median of per-pixel ratios: a small occluder or a highlight does not set the light
+    ratio = np.median(target[m] / np.maximum(rgb[m], 1e-4), axis=0)
     lum = float(np.clip(ratio.mean(), 0.05, 20.0))
     il = p.illumination
     gains = tuple(np.clip(ratio / lum, 0.3, 3.0)) if not photo.grey else (1.0, 1.0, 1.0)
@@ -169,8 +170,13 @@ class PhotoFit:
 
 def fit_photos(model: MorphableModel, photos: Sequence[Photo], *, renderer: str = "pbr",
                schedule: Schedule | None = None, seed: int = 0,
-               callback: Callable[[FitEvent], None] | None = None) -> PhotoFit:
-    """Fit the model to one or more photos of the same person (shared identity)."""
+               callback: Callable[[FitEvent], None] | None = None,
+               on_stage_end: Callable[[StageEnd], None] | None = None) -> PhotoFit:
+    """Fit the model to one or more photos of the same person (shared identity).
+
+    ``on_stage_end`` receives each stage's :class:`~mitsuface.fit.optimize.StageEnd`, its
+    parameters in the frame of the fit's face crops (``PhotoFit.crops`` says where they lie).
+    """
     schedule = schedule or default_schedule(256)
     inits, lfs = [], []
     for ph in photos:
@@ -190,7 +196,8 @@ def fit_photos(model: MorphableModel, photos: Sequence[Photo], *, renderer: str 
         targets.append(FitTarget(img, lm, cam, valid, ph.name))
         crop_inits.append(p.replace(camera=cam))
         boxes.append((x0, y0))
-    res = fit(model, targets, crop_inits, schedule, renderer=renderer, seed=seed, callback=callback)
+    res = fit(model, targets, crop_inits, schedule, renderer=renderer, seed=seed, callback=callback,
+              on_stage_end=on_stage_end)
     params = tuple(p.replace(camera=_shift_camera(p.camera, x0, y0, ph.image.shape[1], ph.image.shape[0]))
                    for p, ph, (x0, y0) in zip(res.params, photos, boxes))
     res = dataclasses.replace(res, params=params)

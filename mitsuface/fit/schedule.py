@@ -31,6 +31,10 @@ from types import MappingProxyType
 from typing import Any, Mapping
 
 from ..io.errors import InputFileError
+from ..model.expressions import ExpressionPrior
+from .landmark_fit import JAW_SIGMA_FACTOR, LANDMARK_SIGMA_MM
+
+_EP = ExpressionPrior()
 
 __all__ = ["EnergyWeights", "Stage", "Schedule", "default_schedule", "quick_schedule",
            "load_schedule", "FREE_KEYS", "DEFAULT_LEARNING_RATES"]
@@ -51,32 +55,69 @@ class EnergyWeights:
     """Weights of E = w_I E_I + E_prior + Σ (ρ - ρ̄)² / σ_ρ² + E_F / σ_F² (paper eq. 5-6).
 
     Attributes:
-        sigma_image: σ_I, standard deviation of the image noise (linear RGB units).
+        sigma_image: σ_I, standard deviation of the image noise (linear RGB units); with
+            ``adaptive_sigma`` its lower bound.
         image_pixels: n_eff, how many independent pixels E_I counts: E_I is the mean
-            squared error over the face's pixels times n_eff, so the balance against the
-            prior does not change with the resolution of the stage.
-        sigma_landmark_px: σ_F in pixels of the *input* image.
-        jaw_landmark_weight: relative weight of the 17 jaw-contour landmarks (their
-            vertices slide along the silhouette when the head turns).
-        shape_prior, color_prior, expression_prior: multipliers of Σ c² (1 = the paper's).
+            (robust) squared error over the face's pixels times n_eff, so the balance
+            against the prior does not change with the resolution of the stage.
+        adaptive_sigma: estimate σ_I at the start of each stage from the residual of the
+            current fit (robustly: 1.4826 x the median absolute RGB residual), so that what
+            the model cannot explain (the real skin's texture, hair, stubble, glasses, cast
+            shadows) sets the noise level instead of the sensor noise.  Measured on the real
+            scan (``scripts/bench_real.py``): with σ_I = 0.05 fixed the image term outweighed
+            the priors ~10:1 and the shape left the landmark fit for a worse one.
+        robust_scale: the per-pixel error is Cauchy's ρ(r) = c² log(1 + r²/c²) with
+            c = ``robust_scale`` σ_I, quadratic for small residuals and logarithmic for
+            outliers (occluders, specular highlights, eyebrows the colour model lacks).
+        occlusion_threshold: pixels the stage's starting state misses by more than this
+            many σ_I leave E_I for the stage (:func:`~mitsuface.fit.optimize.occlusion_mask`;
+            0 keeps every pixel).
+        sigma_landmark_mm: σ_F in millimetres on the face, converted to pixels at the
+            face's depth (the landmark fit's :data:`~mitsuface.fit.landmark_fit.LANDMARK_SIGMA_MM`).
+        sigma_landmark_px: if set, σ_F in pixels of the *input* image instead.
+        jaw_landmark_weight: relative weight of the 17 jaw-contour landmarks (an outline,
+            placed least consistently; 1 / :data:`~mitsuface.fit.landmark_fit.JAW_SIGMA_FACTOR`²).
+        shape_prior, color_prior, expression_prior: multipliers of the priors (1 = the paper's Σ c²
+            for shape and colour; the :class:`~mitsuface.model.expressions.ExpressionPrior`).
+        expression_std, expression_symmetry, expression_sparsity: that expression prior.
         sigma_rho: σ_ρ per rendering variable, around the stage's starting values ρ̄.
     """
 
     sigma_image: float = 0.05
     image_pixels: float = 400.0
-    sigma_landmark_px: float = 4.0
-    jaw_landmark_weight: float = 0.3
+    adaptive_sigma: bool = True
+    robust_scale: float = 2.5
+    occlusion_threshold: float = 3.0
+    sigma_landmark_mm: float = LANDMARK_SIGMA_MM
+    sigma_landmark_px: float | None = None
+    jaw_landmark_weight: float = 1.0 / JAW_SIGMA_FACTOR ** 2
     shape_prior: float = 1.0
     color_prior: float = 1.0
     expression_prior: float = 1.0
+    expression_std: float = _EP.std
+    expression_symmetry: float = _EP.symmetry
+    expression_sparsity: float = _EP.sparsity
     sigma_rho: Mapping[str, float] = field(default_factory=lambda: MappingProxyType({
         "gains": 0.5, "offsets": 0.1, "contrast": 0.5, "ambient": 2.0, "directed": 4.0}))
 
     def __post_init__(self) -> None:
-        for k in ("sigma_image", "image_pixels", "sigma_landmark_px"):
-            if not getattr(self, k) > 0:
-                raise ValueError(f"EnergyWeights.{k} must be > 0")
+        for k in ("sigma_image", "image_pixels", "sigma_landmark_mm", "robust_scale", "expression_std"):
+            v = getattr(self, k)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
+                raise ValueError(f"EnergyWeights.{k} must be a number > 0, got {v!r}")
+        if self.sigma_landmark_px is not None and not self.sigma_landmark_px > 0:
+            raise ValueError(f"EnergyWeights.sigma_landmark_px must be > 0, got {self.sigma_landmark_px!r}")
+        for k in ("occlusion_threshold", "jaw_landmark_weight", "shape_prior", "color_prior", "expression_prior",
+                  "expression_symmetry", "expression_sparsity"):
+            v = getattr(self, k)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0:
+                raise ValueError(f"EnergyWeights.{k} must be a number >= 0, got {v!r}")
         object.__setattr__(self, "sigma_rho", MappingProxyType(dict(self.sigma_rho)))
+
+    @property
+    def expression(self) -> ExpressionPrior:
+        """The expression prior (shared with the landmark fit)."""
+        return ExpressionPrior(self.expression_std, self.expression_symmetry, self.expression_sparsity)
 
 
 @dataclass(frozen=True)
@@ -96,6 +137,17 @@ class Stage:
         landmarks: include the landmark term E_F.
         learning_rates: overrides of :data:`DEFAULT_LEARNING_RATES`.
         weights: the energy weights.
+        warmup: the learning rates ramp up linearly over this many iterations (Adam's first
+            steps move every variable by its full learning rate, whatever its gradient;
+            at a stage's start that overshot and the stage's energy climbed).
+        final_lr: after the warm-up the learning rates decay (half a cosine) to this
+            fraction of their value at the stage's last iteration, so that the energy
+            settles instead of jittering at the size of the last steps.
+        rise_tolerance: if set, when the energy exceeds the stage's best by this fraction
+            the step backtracks: the best state is restored, Adam's moments are reset and
+            the learning rates halved.  Off by default: measured on the two-view test fit
+            (``tests/test_fit.py``) its halvings in Adam's noisy first iterations stalled
+            the fit (shape error 1.9 mm against 1.0 mm without).
     """
 
     name: str
@@ -112,12 +164,19 @@ class Stage:
     landmarks: bool = True
     learning_rates: Mapping[str, float] = field(default_factory=dict)
     weights: EnergyWeights = field(default_factory=EnergyWeights)
+    warmup: int = 5
+    final_lr: float = 0.3
+    rise_tolerance: float | None = None
 
     def __post_init__(self) -> None:
         if self.iterations < 0:
             raise ValueError(f"stage {self.name!r}: iterations must be >= 0")
         if self.resolution < 8:
             raise ValueError(f"stage {self.name!r}: resolution must be >= 8 px")
+        if self.warmup < 0 or not 0 < self.final_lr <= 1 or (self.rise_tolerance is not None
+                                                               and not self.rise_tolerance > 0):
+            raise ValueError(f"stage {self.name!r}: warmup must be >= 0, final_lr in (0, 1] and "
+                             "rise_tolerance > 0")
         if self.spp < 1 or (self.spp_grad is not None and self.spp_grad < 1):
             raise ValueError(f"stage {self.name!r}: spp and spp_grad must be >= 1")
         bad = [k for k in self.free if k not in FREE_KEYS]
@@ -152,9 +211,10 @@ class Schedule:
                               for s in self.stages))
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain data in the TOML layout of :func:`load_schedule` (``{"stage": [...]}``)."""
+        """Plain data in the TOML layout of :func:`load_schedule` (``{"stage": [...]}``;
+        unset optional fields are left out, as TOML has no null)."""
         def plain(dc) -> dict[str, Any]:
-            return {f.name: getattr(dc, f.name) for f in dataclasses.fields(dc)}
+            return {f.name: getattr(dc, f.name) for f in dataclasses.fields(dc) if getattr(dc, f.name) is not None}
 
         out = []
         for s in self.stages:
@@ -178,13 +238,24 @@ file where a camera's response needs them; use more spp then."""
 
 
 def default_schedule(final_resolution: int = 256) -> Schedule:
-    """The default coarse-to-fine schedule ending at ``final_resolution`` px."""
+    """The default coarse-to-fine schedule ending at ``final_resolution`` px.
+
+    The first stage fits only the colour and the light to the landmark fit's geometry:
+    with a wrong light the first shape steps explain the brightness with the geometry
+    (measured: the shape error of a clean synthetic fit rose from 3.1 to 3.6 mm in its
+    coarse stage), and with real skin texture it locked in a worse shape.
+    The focal length stays fixed (at the photo's assumed or EXIF focal): from one image it
+    trades off against the face's depth and size (measured on the real scan: free focal
+    and depth left the face 10-16 % too small and 40-60 mm too close); free it in a
+    schedule file for several images or a known camera model.
+    """
     r = final_resolution
     geo = ("shape", "expression", "rotation", "translation")
     return Schedule((
+        Stage("light", iterations=30, resolution=max(32, r // 4), spp=2, free=("color",) + _RHO, n_color=5),
         Stage("coarse", iterations=50, resolution=max(32, r // 4), spp=2, free=geo + ("color",) + _RHO,
               n_shape=10, n_color=5, n_expression=12),
-        Stage("medium", iterations=50, resolution=max(48, r // 2), spp=2, free=geo + ("color", "focal") + _RHO,
+        Stage("medium", iterations=50, resolution=max(48, r // 2), spp=2, free=geo + ("color",) + _RHO,
               n_shape=30, n_color=10),
         Stage("fine", iterations=40, resolution=r, spp=2, free=geo + ("color",) + _RHO),
         Stage("segments", iterations=30, resolution=r, spp=2, free=("shape", "color"), segmented=True,
@@ -196,6 +267,7 @@ def quick_schedule(final_resolution: int = 64) -> Schedule:
     """A short schedule for tests and previews."""
     r = final_resolution
     return Schedule((
+        Stage("light", iterations=15, resolution=max(24, r // 2), spp=1, free=("color",) + _RHO, n_color=4),
         Stage("coarse", iterations=25, resolution=max(24, r // 2), spp=1,
               free=("shape", "expression", "rotation", "translation", "color") + _RHO, n_shape=6, n_color=4),
         Stage("fine", iterations=20, resolution=r, spp=1,

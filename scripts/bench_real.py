@@ -1,0 +1,459 @@
+"""Real-data benchmark of the photo fit: a real scan rendered from several views, and a real photo.
+
+Real data decides: faces drawn from our own model and rendered by our own renderer cannot
+show what goes wrong on real faces.  This script fits
+
+* **the james scan** (``../shared/data/scans/james``: a real textured head scan in mm,
+  its own topology, 68 annotated 3-D landmarks) rendered by Mitsuba's path tracer
+  (principled BSDF with the scan's photo texture as albedo, a specular layer unlike the
+  fitting renderer's) from the views of :data:`VIEWS` -- frontal, moderate and large yaw
+  (beyond 40 degrees), each under its own light, one of them a strong side light -- at
+  512x512 with the default camera of a photo of unknown focal length
+  (:func:`~mitsuface.fit.landmark_fit.default_camera_for_image`), composited over grey.
+  The input landmarks are the scan's 3-D landmarks projected into the image.
+* **einstein.jpg** with its 68 ground-truth landmarks (a grey 1921 photograph).
+
+and scores, per scan view, the full fit, its own landmark-only start, eos-py (the
+landmark-only peer, with the Surrey Face Model from ``../shared/data/sfm``) and the
+default model's mean face:
+
+* ``now_median_mm`` -- NoW-style: the reconstruction is aligned to the scan by a
+  similarity transform on 7 landmarks (eye corners, nose tip, mouth corners), then by
+  rigid ICP; the error is the distance from every scan vertex within 95 mm of the scan's
+  nose tip to the reconstruction's surface (median, mean, p90);
+* ``camera_median_mm`` -- the same distances in the camera frame with no alignment at all
+  (the fitted pose and scale as they are; not defined for eos' orthographic camera or the
+  mean face);
+* ``psnr_db`` -- PSNR (peak 1, linear RGB) in the face region (inside the ground-truth
+  landmarks' face polygon where both the target and the fit cover the pixel) between the
+  target and the fit re-rendered by the path tracer;
+* ``max_expression`` -- the largest expression weight of the fit (the scan is neutral);
+* ``scale`` -- the fitted face's size over the scan's (spread of the 51 inner landmarks);
+* stage energies -- whether any stage ended above its starting energy, and how many
+  stages rose anywhere by more than 10 % above their start.
+
+For einstein: the mean landmark error in px and in % of the inter-ocular distance (outer
+eye corners) of the full fit, the landmark-only fit and eos-py, against the ground truth.
+
+Usage::
+
+    .venv/bin/python scripts/bench_real.py --json out/bench_real.json            # everything
+    .venv/bin/python scripts/bench_real.py --views frontal --no-einstein          # one view
+    .venv/bin/python scripts/bench_real.py --schedule my.toml --renderer phong
+
+Renders of the scan are cached in ``out/bench_real/cache`` (keyed by the view); the
+pictures ``out/bench_real/<view>.png`` show target | landmark-only | fit | residual.
+Needs ``../shared`` (exits with a message when it is absent) and, for the eos column,
+``pip install eos-py`` (the column is left out without it).
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import platform
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+SHARED = ROOT.parent / "shared" / "data"
+SCAN_DIR = SHARED / "scans" / "james"
+SFM_DIR = SHARED / "sfm"
+EINSTEIN = SHARED / "images" / "einstein.jpg"
+
+IMAGE_SIZE = 512
+TARGET_SPP = 128
+BACKGROUND = 0.18
+CROP_RADIUS_MM = 95.0
+NOW_LANDMARKS = (36, 39, 42, 45, 30, 48, 54)
+"""iBUG ids of the 7 NoW alignment landmarks: eye corners, nose tip, mouth corners."""
+FILE_TO_IBUG = (list(range(0, 17)) + list(range(29, 34)) + list(range(43, 48)) + list(range(34, 43))
+                + list(range(17, 23)) + list(range(23, 29)) + list(range(48, 68)))
+"""james.ljson is grouped by label (chin, leye, reye, leyebrow, nose, reyebrow, mouth): the
+file indices of iBUG landmarks 0..67 (see ../shared/data/README.md)."""
+
+
+@dataclass(frozen=True)
+class View:
+    name: str
+    yaw_deg: float
+    pitch_deg: float
+    light_az_deg: float
+    light_el_deg: float
+    directed: tuple[float, float, float]
+    ambient: tuple[float, float, float]
+    distance_mm: float = 650.0
+
+
+VIEWS = (
+    View("frontal", 0.0, 0.0, 25.0, 30.0, (2.4, 2.4, 2.4), (0.35, 0.35, 0.35)),
+    View("yaw+30", 30.0, -5.0, -40.0, 20.0, (2.6, 2.3, 2.0), (0.30, 0.30, 0.32)),
+    View("yaw-45", -45.0, 5.0, 40.0, 35.0, (2.2, 2.2, 2.4), (0.30, 0.29, 0.27)),
+    View("side-light", 15.0, 0.0, 80.0, 10.0, (3.6, 3.4, 3.2), (0.10, 0.10, 0.11)),
+)
+"""The scan's views: yaw beyond 40 degrees (yaw-45), a strong side light with little ambient
+(side-light, light 80 degrees to the side), coloured lights."""
+
+
+# ------------------------------------------------------------------ geometry helpers
+def umeyama(src: np.ndarray, dst: np.ndarray, scale: bool = True):
+    """Similarity (s, R, t) minimising |s R src + t - dst|^2 (Umeyama 1991)."""
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    A, B = src - mu_s, dst - mu_d
+    U, S, Vt = np.linalg.svd(B.T @ A / len(src))
+    D = np.eye(3)
+    D[2, 2] = np.sign(np.linalg.det(U @ Vt))
+    R = U @ D @ Vt
+    s = float(np.trace(np.diag(S) @ D) / (A ** 2).sum(1).mean()) if scale else 1.0
+    return s, R, mu_d - s * R @ mu_s
+
+
+def point_to_mesh(points: np.ndarray, V: np.ndarray, T: np.ndarray, k: int = 12):
+    """Exact distances (and closest points) from points to a triangle mesh's surface.
+
+    Candidates are the ``k`` triangles with the nearest centroids (exact for a mesh of
+    roughly even triangles, which morphable models are).
+    """
+    import trimesh
+    from scipy.spatial import cKDTree
+
+    tris = V[T]
+    tree = cKDTree(tris.mean(1))
+    _, cand = tree.query(points, k=k)
+    P = np.repeat(points, k, axis=0)
+    C = trimesh.triangles.closest_point(tris[cand.reshape(-1)], P)
+    d = np.linalg.norm(C - P, axis=1).reshape(len(points), k)
+    j = d.argmin(1)
+    return d[np.arange(len(points)), j], C.reshape(len(points), k, 3)[np.arange(len(points)), j]
+
+
+def now_error(recon_V, recon_T, recon_lm7, scan_points, scan_lm7, icp_iterations: int = 10):
+    """NoW-style distances (mm) from the cropped scan points to the aligned reconstruction."""
+    s, R, t = umeyama(recon_lm7, scan_lm7, scale=True)
+    V = s * recon_V @ R.T + t
+    for _ in range(icp_iterations):
+        _, closest = point_to_mesh(scan_points, V, recon_T)
+        _, R2, t2 = umeyama(closest, scan_points, scale=False)
+        V = V @ R2.T + t2
+    d, _ = point_to_mesh(scan_points, V, recon_T)
+    return d
+
+
+def spread(landmarks: np.ndarray) -> float:
+    """Mean distance of the 51 inner iBUG landmarks from their centroid (a face's size)."""
+    x = np.asarray(landmarks, np.float64)[17:]
+    return float(np.linalg.norm(x - x.mean(0), axis=1).mean())
+
+
+def stats(d: np.ndarray) -> dict:
+    d = np.asarray(d, np.float64)
+    return {"median": float(np.median(d)), "mean": float(d.mean()), "p90": float(np.percentile(d, 90))}
+
+
+# ------------------------------------------------------------------ the scan
+def read_ljson_ibug(path: Path) -> np.ndarray:
+    data = json.loads(path.read_text())
+    pts = np.array(data["groups"]["LJSON"]["landmarks"]["points"], np.float64)
+    if pts.shape != (68, 3):
+        raise SystemExit(f"{path}: expected 68 3-D points, found {pts.shape}")
+    return pts[FILE_TO_IBUG]
+
+
+class Scan:
+    """The james scan rigidly aligned to the default model's frame (no scaling)."""
+
+    def __init__(self, model):
+        from mitsuface.io.image import read_image
+        from mitsuface.io.mesh import load_mesh, orient_outward
+
+        mesh = load_mesh(SCAN_DIR / "james.obj")
+        lm = read_ljson_ibug(SCAN_DIR / "james.ljson")
+        model_lm = model.vertices(model.mean_coefficients())[model.ibug68]
+        inner = np.arange(17, 68)
+        _, R, t = umeyama(lm[inner], model_lm[inner], scale=False)
+        self.vertices = np.asarray(mesh.vertices, np.float64) @ R.T + t
+        self.landmarks = lm @ R.T + t
+        self.triangles, _ = orient_outward(self.vertices, mesh.triangles)
+        flip = not np.array_equal(self.triangles, mesh.triangles)
+        ft = mesh.face_texcoords[:, [0, 2, 1]] if flip else mesh.face_texcoords
+        self.texcoords, self.face_texcoords = mesh.texcoords, ft
+        self.texture = read_image(SCAN_DIR / "james.jpg")
+        nose = self.landmarks[30]
+        self.crop = self.vertices[np.linalg.norm(self.vertices - nose, axis=1) < CROP_RADIUS_MM]
+
+
+def view_parameters(view: View):
+    from mitsuface.fit.landmark_fit import default_camera_for_image
+    from mitsuface.params import Illumination, Pose
+
+    cam = default_camera_for_image(IMAGE_SIZE, IMAGE_SIZE)
+    pose = Pose(math.radians(view.yaw_deg), math.radians(view.pitch_deg), 0.0, (0.0, 0.0, -view.distance_mm))
+    il = Illumination(view.ambient, view.directed, math.radians(view.light_az_deg), math.radians(view.light_el_deg))
+    return cam, pose, il
+
+
+def render_view(scan: Scan, view: View, cache: Path):
+    """(image over grey, alpha, landmarks px, camera, pose) of one view (cached)."""
+    from mitsuface.params import project_points
+    from mitsuface.render.mesh_render import render_textured_mesh
+
+    cam, pose, il = view_parameters(view)
+    key = hashlib.sha1(repr((view, IMAGE_SIZE, TARGET_SPP, 2)).encode()).hexdigest()[:12]
+    path = cache / f"{view.name}_{key}.npz"
+    if path.exists():
+        z = np.load(path)
+        rgb, alpha = z["rgb"], z["alpha"]
+    else:
+        rgb, alpha = render_textured_mesh(pose.transform(scan.vertices), scan.triangles, scan.texcoords,
+                                          scan.face_texcoords, scan.texture, cam, il, spp=TARGET_SPP, seed=7)
+        cache.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(path, rgb=rgb, alpha=alpha)
+    image = rgb + (1.0 - alpha[..., None]) * BACKGROUND
+    lm = project_points(pose.transform(scan.landmarks), cam)
+    return image.astype(np.float32), alpha, lm, cam, pose, il
+
+
+# ------------------------------------------------------------------ eos-py
+class Eos:
+    """eos-py's landmark-only fit with the Surrey Face Model (3448 vertices)."""
+
+    def __init__(self):
+        import eos
+
+        self.eos = eos
+        shape = eos.morphablemodel.load_model(str(SFM_DIR / "sfm_shape_3448.bin"))
+        blend = eos.morphablemodel.load_blendshapes(str(SFM_DIR / "expression_blendshapes_3448.bin"))
+        self.model = eos.morphablemodel.MorphableModel(
+            shape_model=shape.get_shape_model(), expression_model=blend, color_model=eos.morphablemodel.PcaModel(),
+            vertex_definitions=None, texture_coordinates=shape.get_texture_coordinates())
+        self.mapper = eos.core.LandmarkMapper(str(SFM_DIR / "ibug_to_sfm.txt"))
+        self.edges = eos.morphablemodel.load_edge_topology(str(SFM_DIR / "sfm_3448_edge_topology.json"))
+        self.contour_lm = eos.fitting.ContourLandmarks.load(str(SFM_DIR / "ibug_to_sfm.txt"))
+        self.model_contour = eos.fitting.ModelContour.load(str(SFM_DIR / "sfm_model_contours.json"))
+        self.triangles = np.asarray(shape.get_shape_model().get_triangle_list(), np.int64)
+        self.lm_vertex = {i: int(self.mapper.convert(str(i + 1))) for i in NOW_LANDMARKS}
+
+    def fit(self, landmarks_px: np.ndarray, width: int, height: int):
+        """Returns (vertices (n, 3) mm, projected 68 landmarks or None)."""
+        eos = self.eos
+        lms = [eos.core.Landmark(str(i + 1), [float(x), float(y)]) for i, (x, y) in enumerate(landmarks_px)]
+        mesh, rp, shape_c, blend_c = eos.fitting.fit_shape_and_pose(
+            self.model, lms, self.mapper, width, height, self.edges, self.contour_lm, self.model_contour)
+        V = np.asarray(mesh.vertices, np.float64)
+        return V, rp
+
+    def landmarks_2d(self, V: np.ndarray, rp, width: int, height: int) -> dict[int, np.ndarray]:
+        """Projections of the mapped iBUG landmarks (id -> (x, y) px) under eos' camera."""
+        P = np.asarray(self.eos.fitting.get_3x4_affine_camera_matrix(rp, width, height))
+        out = {}
+        for i in range(68):
+            vid = self.mapper.convert(str(i + 1))
+            if vid is not None:
+                out[i] = P @ np.append(V[int(vid)], 1.0)
+        return out
+
+
+# ------------------------------------------------------------------ scoring
+def stage_report(history) -> dict:
+    """Per stage: start, best, last energy; whether it ended above its start; max rise."""
+    stages: dict[str, list[float]] = {}
+    for ev in history:
+        stages.setdefault(ev.stage, []).append(ev.energy)
+    out = {}
+    for name, e in stages.items():
+        e = np.asarray(e)
+        out[name] = {"start": float(e[0]), "best": float(e.min()), "last": float(e[-1]),
+                     "ended_higher": bool(e.min() > e[0] * (1 + 1e-9)),
+                     "max_rise": float(e.max() / e[0] - 1.0)}
+    return out
+
+
+def psnr(a, b, mask) -> float:
+    m = mask > 0.5
+    if m.sum() == 0:
+        return float("nan")
+    mse = float(np.mean((a[m] - b[m]) ** 2))
+    return 10.0 * math.log10(1.0 / max(mse, 1e-12))
+
+
+def render_fit(model, p, renderer: str, spp: int = 64):
+    from mitsuface.render.face_renderer import FaceRenderer, RenderSettings
+
+    integ = "path" if renderer == "pbr" else "direct"
+    seg = np.asarray(p.coefficients.shape).ndim == 2
+    r = FaceRenderer(model, p.camera, RenderSettings(renderer=renderer, integrator=integ, spp=spp, segmented=seg))
+    return r.render_numpy(p, seed=11)
+
+
+def expression_report(model, coeffs) -> dict:
+    e = np.asarray(coeffs.expression, np.float64)
+    names = list(model.expressions.names) if hasattr(model.expressions, "names") else [str(i) for i in range(len(e))]
+    order = np.argsort(-np.abs(e))[:3]
+    return {"max": float(np.abs(e).max()) if e.size else 0.0,
+            "top": [(names[i], round(float(e[i]), 3)) for i in order]}
+
+
+def picture(path: Path, tiles: list[np.ndarray]) -> None:
+    from mitsuface.io.image import write_png
+
+    write_png(path, np.concatenate([np.clip(t, 0, 1) for t in tiles], axis=1))
+
+
+def run_view(model, scan: Scan, view: View, args, eos_fit, out_dir: Path) -> dict:
+    from mitsuface.fit.pipeline import Photo, face_region_mask, fit_photos
+
+    image, alpha, lm, cam, pose, il = render_view(scan, view, out_dir / "cache")
+    t0 = time.perf_counter()
+    pf = fit_photos(model, [Photo(image, lm, view.name)], renderer=args.renderer, schedule=args.schedule_obj,
+                    seed=args.seed)
+    t_fit = time.perf_counter() - t0
+    nose = scan.landmarks[30]
+    scan_cam = pose.transform(scan.crop)
+    row = {"view": view.name, "fit_s": round(t_fit, 2)}
+    region = face_region_mask(lm, IMAGE_SIZE, IMAGE_SIZE)
+    renders = {}
+    for label, p in (("landmarks", pf.initial[0]), ("fit", pf.result.params[0])):
+        c = p.coefficients
+        V = model.vertices(c).astype(np.float64)
+        d = now_error(V, model.triangles, V[model.ibug68][list(NOW_LANDMARKS)], scan.crop,
+                      scan.landmarks[list(NOW_LANDMARKS)])
+        dc, _ = point_to_mesh(scan_cam, p.pose.transform(V), model.triangles)
+        rgb, a = render_fit(model, p, args.renderer)
+        renders[label] = rgb + (1 - a[..., None]) * BACKGROUND
+        m = region * (alpha > 0.99) * (a > 0.99)
+        row[label] = {"now": stats(d), "camera": stats(dc), "psnr_db": psnr(renders[label], image, m),
+                      "expression": expression_report(model, c),
+                      "scale": spread(V[model.ibug68]) / spread(scan.landmarks),
+                      "depth_mm": float(p.pose.translation_mm[2])}
+    row["true_depth_mm"] = float(pose.translation_mm[2])
+    row["stages"] = stage_report(pf.result.history)
+    mean = model.mean_coefficients()
+    Vm = model.vertices(mean).astype(np.float64)
+    row["mean_face"] = {"now": stats(now_error(Vm, model.triangles, Vm[model.ibug68][list(NOW_LANDMARKS)], scan.crop,
+                                               scan.landmarks[list(NOW_LANDMARKS)]))}
+    if eos_fit is not None:
+        Ve, _ = eos_fit.fit(lm, IMAGE_SIZE, IMAGE_SIZE)
+        lm7 = np.array([Ve[eos_fit.lm_vertex[i]] for i in NOW_LANDMARKS])
+        row["eos"] = {"now": stats(now_error(Ve, eos_fit.triangles, lm7, scan.crop,
+                                             scan.landmarks[list(NOW_LANDMARKS)]))}
+    picture(out_dir / f"{view.name}.png", [image, renders["landmarks"], renders["fit"],
+                                           np.abs(renders["fit"] - image) * 4 * region[..., None]])
+    return row
+
+
+def run_einstein(model, args, eos_fit, out_dir: Path) -> dict:
+    from mitsuface.fit.outputs import fitted_landmarks_px
+    from mitsuface.fit.pipeline import fit_photos, load_photo
+
+    ph = load_photo(EINSTEIN, EINSTEIN.with_suffix(".pts"), allow_grey=True)
+    gt = ph.landmarks
+    iod = float(np.linalg.norm(gt[36] - gt[45]))
+    t0 = time.perf_counter()
+    pf = fit_photos(model, [ph], renderer=args.renderer, schedule=args.schedule_obj, seed=args.seed)
+    row = {"fit_s": round(time.perf_counter() - t0, 2), "iod_px": iod}
+    for label, p in (("landmarks", pf.initial[0]), ("fit", pf.result.params[0])):
+        e = np.linalg.norm(fitted_landmarks_px(model, p) - gt, axis=1)
+        row[label] = {"lm_px": float(e.mean()), "lm_iod_pct": float(100 * e.mean() / iod),
+                      "expression": expression_report(model, p.coefficients)}
+    row["stages"] = stage_report(pf.result.history)
+    if eos_fit is not None:
+        h, w = ph.image.shape[:2]
+        Ve, rp = eos_fit.fit(gt, w, h)
+        proj = eos_fit.landmarks_2d(Ve, rp, w, h)
+        # eos' camera matrix maps to OpenGL-style window coordinates (y up): flip to image rows
+        e = [np.linalg.norm(np.array([q[0], h - q[1]]) - gt[i]) for i, q in proj.items()]
+        e_noflip = [np.linalg.norm(np.array([q[0], q[1]]) - gt[i]) for i, q in proj.items()]
+        e = e if np.mean(e) < np.mean(e_noflip) else e_noflip
+        row["eos"] = {"lm_px": float(np.mean(e)), "lm_iod_pct": float(100 * np.mean(e) / iod),
+                      "n_landmarks": len(e)}
+    return row
+
+
+def print_table(rows: list[dict], einstein: dict | None) -> None:
+    print()
+    print(f"{'view':<11} {'method':<10} {'NoW med':>8} {'mean':>6} {'p90':>6} {'cam med':>8} {'PSNR':>6} "
+          f"{'max expr':>9} {'scale':>6} {'depth':>7}")
+    for r in rows:
+        for label in ("mean_face", "eos", "landmarks", "fit"):
+            if label not in r:
+                continue
+            x = r[label]
+            cam = f"{x['camera']['median']:8.2f}" if "camera" in x else f"{'-':>8}"
+            ps = f"{x['psnr_db']:6.2f}" if "psnr_db" in x else f"{'-':>6}"
+            ex = f"{x['expression']['max']:9.2f}" if "expression" in x else f"{'-':>9}"
+            sc = f"{x['scale']:6.3f}" if "scale" in x else f"{'-':>6}"
+            dp = f"{x['depth_mm']:7.0f}" if "depth_mm" in x else f"{r['true_depth_mm']:7.0f}" if label == "mean_face" else f"{'-':>7}"
+            print(f"{r['view']:<11} {label:<10} {x['now']['median']:8.3f} {x['now']['mean']:6.2f} "
+                  f"{x['now']['p90']:6.2f} {cam} {ps} {ex} {sc} {dp}")
+        rises = sum(1 for s in r["stages"].values() if s["max_rise"] > 0.10)
+        ended = [n for n, s in r["stages"].items() if s["ended_higher"]]
+        print(f"{'':<11} stages ended higher: {ended or 'none'}; rose >10 % anywhere: {rises}; "
+              f"fit {r['fit_s']} s; expression top {r['fit']['expression']['top']}")
+    if einstein:
+        print()
+        print(f"einstein (IOD {einstein['iod_px']:.1f} px): landmark error mean px (% IOD)")
+        for label in ("eos", "landmarks", "fit"):
+            if label in einstein:
+                x = einstein[label]
+                print(f"  {label:<10} {x['lm_px']:6.2f} px  ({x['lm_iod_pct']:.2f} %)")
+        print(f"  fit / landmark-only = {einstein['fit']['lm_px'] / einstein['landmarks']['lm_px']:.3f}; "
+              f"fit {einstein['fit_s']} s; stages rose >10 %: "
+              f"{sum(1 for s in einstein['stages'].values() if s['max_rise'] > 0.10)}; ended higher: "
+              f"{[n for n, s in einstein['stages'].items() if s['ended_higher']] or 'none'}")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--views", nargs="*", default=[v.name for v in VIEWS], help="which scan views")
+    ap.add_argument("--no-einstein", action="store_true")
+    ap.add_argument("--no-eos", action="store_true")
+    ap.add_argument("--renderer", default="pbr", choices=("pbr", "phong"))
+    ap.add_argument("--schedule", default=None, help="schedule TOML (default: the default schedule)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default=str(ROOT / "out" / "bench_real"))
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+    if not SCAN_DIR.is_dir():
+        print(f"bench_real: {SCAN_DIR} is absent: this benchmark needs ../shared/data", file=sys.stderr)
+        return 2
+    from mitsuface.data import load_default_model
+    from mitsuface.fit.schedule import default_schedule, load_schedule
+    from mitsuface.render import choose_variant
+
+    choose_variant()
+    args.schedule_obj = load_schedule(args.schedule) if args.schedule else default_schedule(256)
+    model = load_default_model()
+    eos_fit = None
+    if not args.no_eos:
+        try:
+            eos_fit = Eos()
+        except ImportError:
+            print("bench_real: eos-py is not installed (pip install eos-py): no eos column", file=sys.stderr)
+    out_dir = Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    scan = Scan(model)
+    rows = []
+    for view in VIEWS:
+        if view.name in args.views:
+            rows.append(run_view(model, scan, view, args, eos_fit, out_dir))
+            print(f"{view.name}: NoW {rows[-1]['landmarks']['now']['median']:.3f} -> "
+                  f"{rows[-1]['fit']['now']['median']:.3f} mm, {rows[-1]['fit_s']} s", flush=True)
+    einstein = None if args.no_einstein else run_einstein(model, args, eos_fit, out_dir)
+    print_table(rows, einstein)
+    if args.json:
+        payload = {"views": rows, "einstein": einstein, "renderer": args.renderer,
+                   "schedule": args.schedule_obj.to_dict(), "model_id": model.id,
+                   "machine": platform.platform(), "time": time.strftime("%Y-%m-%d %H:%M:%S")}
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(payload, indent=1, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
