@@ -144,16 +144,6 @@ def psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
 _FACE_VERTICES = {}
 
 
-def _inside_polygon(p: np.ndarray, poly: np.ndarray) -> np.ndarray:
-    """Even-odd rule: which points (n, 2) lie inside the polygon (m, 2)."""
-    x, y = p[:, 0][:, None], p[:, 1][:, None]
-    a, b = poly[None, :, :], np.roll(poly, -1, axis=0)[None, :, :]
-    cross = (a[..., 1] > y) != (b[..., 1] > y)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        xi = a[..., 0] + (y - a[..., 1]) * (b[..., 0] - a[..., 0]) / (b[..., 1] - a[..., 1])
-    return np.sum(cross & (x < xi), axis=1) % 2 == 1
-
-
 def face_vertices(model) -> np.ndarray:
     """Vertices of the face proper (bool, n): on the mean face, inside the polygon of the jaw
     landmarks closed over the brows raised by 25 % of the face height (the region
@@ -166,7 +156,9 @@ def face_vertices(model) -> np.ndarray:
         face_h = lm[27, 1] - lm[8, 1]
         brows[:, 1] += 0.25 * face_h
         poly = np.vstack([lm[0:17, :2], brows[:, :2]])
-        inside = _inside_polygon(V[:, :2], poly)
+        from mitsuface.model.geometry import inside_polygon
+
+        inside = inside_polygon(V[:, :2], poly)
         _FACE_VERTICES[model.id] = inside & (V[:, 2] > lm[[0, 16], 2].min())
     return _FACE_VERTICES[model.id]
 

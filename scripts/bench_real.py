@@ -103,15 +103,11 @@ VIEWS = (
 
 # ------------------------------------------------------------------ geometry helpers
 def umeyama(src: np.ndarray, dst: np.ndarray, scale: bool = True):
-    """Similarity (s, R, t) minimising |s R src + t - dst|^2 (Umeyama 1991)."""
-    mu_s, mu_d = src.mean(0), dst.mean(0)
-    A, B = src - mu_s, dst - mu_d
-    U, S, Vt = np.linalg.svd(B.T @ A / len(src))
-    D = np.eye(3)
-    D[2, 2] = np.sign(np.linalg.det(U @ Vt))
-    R = U @ D @ Vt
-    s = float(np.trace(np.diag(S) @ D) / (A ** 2).sum(1).mean()) if scale else 1.0
-    return s, R, mu_d - s * R @ mu_s
+    """Similarity (s, R, t) minimising |s R src + t - dst|^2 (:func:`mitsuface.model.rigid.umeyama`)."""
+    from mitsuface.model.rigid import umeyama as _umeyama
+
+    sim = _umeyama(src, dst, with_scale=scale)
+    return sim.scale, sim.rotation, sim.translation
 
 
 def point_to_mesh(points: np.ndarray, V: np.ndarray, T: np.ndarray, k: int = 12):

@@ -64,6 +64,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..model.expressions import EXPRESSION_BOUNDS, Blendshapes, ExpressionPrior
+from ..model.geometry import inside_polygon, vertex_normals
 from ..model.morphable import FaceCoefficients, MorphableModel
 from ..params import Camera, Pose, project_points
 
@@ -373,19 +374,6 @@ class _ContourBand:
     edges: np.ndarray                   # (E, 2) unique mesh edges
 
 
-def _inside_polygon(p: np.ndarray, poly: np.ndarray) -> np.ndarray:
-    """Even-odd rule, (N,) bool for points p (N, 2) in the closed polygon (M, 2)."""
-    inside = np.zeros(p.shape[0], bool)
-    x, y = p[:, 0], p[:, 1]
-    for i in range(poly.shape[0]):
-        (x1, y1), (x2, y2) = poly[i], poly[(i + 1) % poly.shape[0]]
-        crosses = (y1 > y) != (y2 > y)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            xi = x1 + (y - y1) * (x2 - x1) / (y2 - y1)
-        inside ^= crosses & (x < xi)
-    return inside
-
-
 def _contour_band(model: MorphableModel) -> _ContourBand:
     """The candidate band along the jaw, from the mean mesh (see the module docstring)."""
     V = model.shape.mean.reshape(-1, 3).astype(np.float64)
@@ -410,7 +398,7 @@ def _contour_band(model: MorphableModel) -> _ContourBand:
     # turning the head moves the outline *inwards*, over the cheek.  (Not outside it:
     # under the jaw the outline would trade off against the head's elevation.)
     up = np.array([0.0, CONTOUR_BAND_FRACTION * width])
-    inside = _inside_polygon(xy, np.vstack([poly, poly[16] + up, poly[0] + up]))
+    inside = inside_polygon(xy, np.vstack([poly, poly[16] + up, poly[0] + up]))
     in_band = inside & (d <= CONTOUR_BAND_FRACTION * width)
     # only the front of the face: not behind the jaw landmarks (that is where the ears
     # and their folds are)
@@ -430,19 +418,10 @@ def _contour_band(model: MorphableModel) -> _ContourBand:
     return _ContourBand(tuple(cands), e)
 
 
-def _vertex_normals(V: np.ndarray, tri: np.ndarray) -> np.ndarray:
-    a, b, c = V[tri[:, 0]], V[tri[:, 1]], V[tri[:, 2]]
-    fn = np.cross(b - a, c - a)  # area-weighted, outward for counter-clockwise triangles
-    n = np.zeros_like(V)
-    for k in range(3):
-        np.add.at(n, tri[:, k], fn)
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-
-
 def _contour_correspondences(model, band: _ContourBand, V_model, R, t, camera, f, x, ids):
     """Re-assign jaw landmarks to the nearest-projecting silhouette candidates."""
     P = V_model @ R.T + t
-    N = _vertex_normals(V_model, model.triangles) @ R.T
+    N = vertex_normals(V_model, model.triangles) @ R.T
     front = np.einsum("ij,ij->i", N, -P) > 0
     e = band.edges
     flip = front[e[:, 0]] != front[e[:, 1]]

@@ -63,6 +63,8 @@ from typing import Callable
 
 import numpy as np
 
+from .geometry import inside_polygon
+
 from .pca import PcaModel, pca_from_data
 
 __all__ = [
@@ -302,15 +304,6 @@ def _distance_to_polyline(points: np.ndarray, polyline: np.ndarray, closed: bool
     return np.min(np.linalg.norm(P[:, None, :] - closest, axis=2), axis=1)
 
 
-def _inside_polygon_xy(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
-    """Even-odd test of the points' (x, y) against a polygon's (x, y)."""
-    x, y = points[:, 0][:, None], points[:, 1][:, None]
-    px, py = polygon[:, 0], polygon[:, 1]
-    qx, qy = np.roll(px, -1), np.roll(py, -1)
-    crosses = ((py > y) != (qy > y)) & (x < (qx - px) * (y - py) / np.where(qy == py, 1e-12, qy - py) + px)
-    return (np.sum(crosses, axis=1) % 2) == 1
-
-
 def face_region_weights(vertices: np.ndarray, triangles: np.ndarray, ibug68: np.ndarray) -> dict[str, np.ndarray]:
     """Soft per-vertex weights (0..1) of the regions whose skin colour differs.
 
@@ -347,7 +340,7 @@ def face_region_weights(vertices: np.ndarray, triangles: np.ndarray, ibug68: np.
 
     out: dict[str, np.ndarray] = {}
     front = V[:, 2] > lm[[0, 16], 2].mean()  # in front of the jaw's upper ends
-    inside_lips = _inside_polygon_xy(V, lm[48:60]) & (V[:, 2] > lm[[48, 54], 2].min() - 12.0)
+    inside_lips = inside_polygon(V, lm[48:60]) & (V[:, 2] > lm[[48, 54], 2].min() - 12.0)
     out["lips"] = np.clip(_smooth(inside_lips.astype(float), src, dst, deg, 4), 0, 1)
     cheeks = np.zeros(n)
     for jaw, wing, eye in ((1, 31, 39), (15, 35, 42)):

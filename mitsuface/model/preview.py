@@ -16,6 +16,8 @@ from typing import Sequence
 
 import numpy as np
 
+from .geometry import vertex_normals as _normals
+
 __all__ = ["rasterize", "render_preview", "contact_sheet", "vertex_normals", "to_srgb8", "BACKGROUND"]
 
 BACKGROUND = np.array([0.08, 0.08, 0.09], np.float32)
@@ -27,14 +29,7 @@ _AMBIENT = 0.25
 
 def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     """Area-weighted unit vertex normals, (n, 3) float32 (outward for CCW triangles)."""
-    V = np.asarray(vertices, np.float64)
-    T = np.asarray(triangles, np.int64)
-    fn = np.cross(V[T[:, 1]] - V[T[:, 0]], V[T[:, 2]] - V[T[:, 0]])
-    N = np.zeros_like(V)
-    for k in range(3):
-        np.add.at(N, T[:, k], fn)
-    length = np.linalg.norm(N, axis=1, keepdims=True)
-    return (N / np.maximum(length, 1e-12)).astype(np.float32)
+    return _normals(vertices, triangles).astype(np.float32)
 
 
 def rasterize(xy: np.ndarray, depth: np.ndarray, triangles: np.ndarray, width: int, height: int):
