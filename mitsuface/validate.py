@@ -564,8 +564,6 @@ def validate(args) -> None:
         check_fit_inputs(args.images, args.landmarks, no_limits=nl, detector=getattr(args, "detector", "auto") or "auto")
     # outputs
     kind = OUTPUT_KINDS.get(cmd)
-    if cmd == "edit" and _has(args, "face_or_fit") and Path(args.face_or_fit).is_dir():
-        kind = "result-folder"  # the FITDIR form writes its pictures as one set
     out = getattr(args, "out", None)
     if cmd == "convert-model":
         check_output_file("output", args.output, (".npz",), need_bytes=1_000_000)
