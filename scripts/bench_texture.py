@@ -33,6 +33,9 @@ Phong-baseline fits (the targets stay path traced; the relit renders of the reco
 use the path tracer), and for a two-photo fit (the face seen from -yaw as well, another
 light) against the one-photo fit of the same faces.  Also the extraction time at 1024^2.
 
+``--oracle``: the textures are extracted with the *true* parameters instead of a fit (what
+the extraction gives when the fit is exact: separates the method from the fit's errors).
+
 ``--scan``: the real scan ``../shared/data/scans/james`` (its own texture is the truth)
 rendered by the path tracer, fitted, textured, and the scan and the reconstruction
 relit under the same new lights and poses (PSNR in the face region, model albedo against
@@ -286,8 +289,11 @@ def run_face(model, i, args, renderer, two_photo=False):
     photos = [photo_of(model, truth, truth_tex, noise[0], args.spp, seed)]
     if two_photo:
         photos.append(photo_of(model, second, truth_tex, noise[1], args.spp, seed + 7))
-    pf, t_fit = fit_one(model, photos, renderer, args, seed)
-    fitted = pf.result.params
+    if args.oracle:  # the true parameters as the "fit": the method's ceiling, free of fit errors
+        fitted, t_fit = (truth, second)[:len(photos)], 0.0
+    else:
+        pf, t_fit = fit_one(model, photos, renderer, args, seed)
+        fitted = pf.result.params
     textures, full, t_ex = method_textures(model, photos, fitted, renderer, args)
     res = {"face": i, "tone": tone, "renderer": renderer, "photos": len(photos), "fit_s": round(t_fit, 1),
            "extract_s": round(t_ex, 2), "albedo": albedo_errors(textures, full, truth_tex, model, args.tex_size),
@@ -499,6 +505,8 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true", help="small sizes (smoke test)")
     ap.add_argument("--scan", action="store_true", help="also the real scan ../shared/data/scans/james")
     ap.add_argument("--no-timing", action="store_true")
+    ap.add_argument("--oracle", action="store_true",
+                    help="extract with the true parameters instead of fitting (the method's ceiling)")
     ap.add_argument("--json", default=None)
     ap.add_argument("--save-dir", default=None, help="write texture strips of the first faces here")
     args = ap.parse_args(argv)
