@@ -75,19 +75,9 @@ def rasterise_uv(uv: np.ndarray, triangles: np.ndarray, resolution: int) -> tupl
 
 def vertex_normals(V: np.ndarray, T: np.ndarray) -> np.ndarray:
     """(n, 3) unit vertex normals, corner-angle weighted (as Mitsuba computes them)."""
-    V = np.asarray(V, np.float64)
-    T = np.asarray(T, np.int64)
-    N = np.zeros_like(V)
-    p = [V[T[:, k]] for k in range(3)]
-    fn = np.cross(p[1] - p[0], p[2] - p[0])
-    fn /= np.maximum(np.linalg.norm(fn, axis=1, keepdims=True), 1e-20)
-    for k in range(3):
-        e1 = p[(k + 1) % 3] - p[k]
-        e2 = p[(k + 2) % 3] - p[k]
-        cosang = np.einsum("ij,ij->i", e1, e2) / np.maximum(np.linalg.norm(e1, axis=1) * np.linalg.norm(e2, axis=1), 1e-20)
-        ang = np.arccos(np.clip(cosang, -1.0, 1.0))
-        np.add.at(N, T[:, k], fn * ang[:, None])
-    return N / np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-20)
+    from ..model.geometry import vertex_normals as _vn
+
+    return _vn(V, T, weighting="angle")
 
 
 def visibility_and_shadow(V_cam_mm: np.ndarray, T: np.ndarray, points_mm: np.ndarray, normals: np.ndarray,
