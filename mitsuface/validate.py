@@ -106,8 +106,7 @@ auto``: any one complete set)."""
 
 
 # ------------------------------------------------------------------ numbers
-def _soft(*_) -> str:
-    return " (a limit against runaway work; --no-limits lifts it)"
+_SOFT = " (a limit against runaway work; --no-limits lifts it)"
 
 
 def check_int(arg: str, value, lo: int | None = None, hi: int | None = None, *,
@@ -121,7 +120,7 @@ def check_int(arg: str, value, lo: int | None = None, hi: int | None = None, *,
     if hi is not None and v > hi:
         raise ArgumentError(arg, f"an integer <= {hi}", str(v))
     if soft_max is not None and not no_limits and v > soft_max:
-        raise ArgumentError(arg, f"at most {soft_max}{_soft(soft_max, no_limits)}", str(v))
+        raise ArgumentError(arg, f"at most {soft_max}{_SOFT}", str(v))
     return v
 
 
@@ -138,7 +137,7 @@ def check_float(arg: str, value, lo: float | None = None, hi: float | None = Non
     if hi is not None and v > hi:
         raise ArgumentError(arg, f"a number <= {hi:g}", f"{v:g}")
     if soft_abs_max is not None and not no_limits and abs(v) > soft_abs_max:
-        raise ArgumentError(arg, f"a magnitude of at most {soft_abs_max:g}{_soft(soft_abs_max, no_limits)}",
+        raise ArgumentError(arg, f"a magnitude of at most {soft_abs_max:g}{_SOFT}",
                             f"{v:g}")
     return v
 
@@ -429,15 +428,15 @@ def check_schedule_limits(schedule, source: str, *, no_limits: bool = False) -> 
     for i, st in enumerate(schedule.stages):
         if st.resolution > LIMITS.fit_resolution_px:
             raise InputFileError(source, f"stage {i + 1} ({st.name}): resolution <= {LIMITS.fit_resolution_px} px"
-                                         f"{_soft(0, False)}", f"resolution = {st.resolution}")
+                                         f"{_SOFT}", f"resolution = {st.resolution}")
         for key in ("spp", "spp_grad"):
             v = getattr(st, key)
             if v is not None and v > LIMITS.spp:
-                raise InputFileError(source, f"stage {i + 1} ({st.name}): {key} <= {LIMITS.spp}{_soft(0, False)}",
+                raise InputFileError(source, f"stage {i + 1} ({st.name}): {key} <= {LIMITS.spp}{_SOFT}",
                                      f"{key} = {v}")
     total = schedule.total_iterations
     if total > LIMITS.fit_iterations:
-        raise InputFileError(source, f"at most {LIMITS.fit_iterations} iterations in all{_soft(0, False)}",
+        raise InputFileError(source, f"at most {LIMITS.fit_iterations} iterations in all{_SOFT}",
                              f"{total}")
 
 
