@@ -202,6 +202,23 @@ def cmd_relight(args) -> int:
     return 0
 
 
+def cmd_register(args) -> int:
+    from .model.registration import RegistrationSettings
+    from .model.registration_outputs import register_file
+
+    def progress(stage, frac):
+        print(f"\r{stage:>10s} {'#' * int(frac * 30):<30s} {frac * 100:5.1f}%", end="", file=sys.stderr)
+
+    settings = RegistrationSettings(method=args.method, texture_size=args.texture_size)
+    reg, files = register_file(args.scan, args.landmarks, Path(args.out), _model(args.model), settings=settings,
+                               progress=None if args.quiet else progress)
+    print(file=sys.stderr)
+    for name in sorted(files):
+        print(files[name])
+    print(json.dumps(reg.metrics, indent=1))
+    return 0
+
+
 def cmd_build_model(args) -> int:
     from .io.model_file import save_model
     from .model.build import build_model
@@ -209,6 +226,19 @@ def cmd_build_model(args) -> int:
     def progress(stage, frac):
         print(f"\r{stage:>8s} {'#' * int(frac * 30):<30s} {frac * 100:5.1f}%", end="", file=sys.stderr)
 
+    if args.register:
+        from .model.build import build_model_from_scans
+
+        m, report = build_model_from_scans(args.folder, _model(args.model), rounds=args.rounds,
+                                           n_components=args.components, variance_fraction=args.variance,
+                                           method=args.method, progress=progress,
+                                           metadata={"name": args.name, "units": args.units})
+        print(file=sys.stderr)
+        for line in report:
+            print(line, file=sys.stderr)
+        print(save_model(m, args.out))
+        print(json.dumps(m.describe(), indent=1))
+        return 0
     m = build_model(args.folder, n_components=args.components, variance_fraction=args.variance,
                     progress=progress, metadata={"name": args.name, "units": args.units,
                                                  "provenance": f"built from {args.folder}"})
@@ -449,7 +479,23 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--variance", type=float, default=None, help="variance fraction to keep, e.g. 0.98")
     p.add_argument("--name", default="custom")
     p.add_argument("--units", default="mm")
+    p.add_argument("--register", action="store_true",
+                   help="the folder holds raw scans (+ SCAN.ljson/.txt landmarks): register them first")
+    p.add_argument("--rounds", type=int, default=1, help="with --register: bootstrapping rounds")
+    p.add_argument("--method", choices=("nicp", "flow", "none"), default="nicp", help="with --register")
+    model_arg(p)
     p.set_defaults(func=cmd_build_model)
+
+    p = sub.add_parser("register", help="bring a 3D scan into the model's correspondence")
+    model_arg(p)
+    p.add_argument("scan", help="scan mesh (.obj with .mtl/texture, .ply with colours, .glb)")
+    p.add_argument("--landmarks", required=True, help="68 3D landmarks (.ljson or x y z text), or 'auto'")
+    p.add_argument("--method", choices=("nicp", "flow", "none"), default="nicp",
+                   help="non-rigid refinement: optimal-step NICP (default), optic flow on cylindrical maps, none")
+    p.add_argument("--texture-size", type=int, default=1024, help="UV texture map side in pixels (0: none)")
+    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_register)
 
     p = sub.add_parser("convert-model", help="convert BFM/eos/mitsuface models to the mitsuface format")
     p.add_argument("input")

@@ -406,3 +406,80 @@ def project_exemplars(model: MorphableModel, exemplars: Exemplars) -> tuple[np.n
         cc = (C @ model.color.basis.astype(np.float64)) / np.where(cstd > 0, cstd, 1.0)
         cc[:, cstd == 0] = 0
     return cs.astype(np.float32), cc.astype(np.float32)
+
+
+# ---------------------------------------------------------------- from raw scans
+def _landmark_file(scan: Path) -> Path | None:
+    for suffix in (".ljson", ".lm3.txt", ".txt", ".landmarks.txt"):
+        for cand in (scan.with_suffix(suffix), scan.parent / (scan.stem + suffix)):
+            if cand.is_file():
+                return cand
+    return None
+
+
+def build_model_from_scans(folder, reference: MorphableModel, *, rounds: int = 1, n_components: int | None = None,
+                           variance_fraction: float | None = None, method: str = "nicp",
+                           progress: Callable[[str, float], None] | None = None,
+                           metadata: dict | None = None) -> tuple[MorphableModel, list[str]]:
+    """Register every scan in a folder to ``reference`` and bootstrap a model (paper §3).
+
+    Each scan (``.obj/.ply/.glb``) needs its 3D landmarks beside it (``SCAN.ljson`` or
+    ``SCAN.txt``, see :mod:`mitsuface.io.scan`).  A scan that cannot be read or registered
+    is reported and skipped.  Then :func:`mitsuface.model.registration.bootstrap_model`
+    runs ``rounds`` rounds of build, refit, refine, rebuild.
+
+    Returns:
+        (the model, report lines: one per scan, then the rounds).
+    Raises:
+        InputFileError: no scans in the folder; ValueError: fewer than 3 scans usable.
+    """
+    import dataclasses
+    import warnings
+
+    from ..io.errors import InputFileError
+    from ..io.scan import SCAN_SUFFIXES, check_landmarks_on_scan, load_scan, load_scan_landmarks
+    from .registration import Registration, RegistrationSettings, bootstrap_model
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise InputFileError(folder, "a folder of scans with their landmark files", "no such folder")
+    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in SCAN_SUFFIXES and not p.name.startswith("."))
+    if not files:
+        raise InputFileError(folder, f"scans ({', '.join(SCAN_SUFFIXES)}) with landmark files", "none")
+    report_lines = []
+    scans, lms, names = [], [], []
+    for i, f in enumerate(files):
+        lf = _landmark_file(f)
+        try:
+            if lf is None:
+                raise InputFileError(f, f"a landmark file {f.stem}.ljson or {f.stem}.txt beside it", "none")
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always")
+                sc = load_scan(f)
+                L = load_scan_landmarks(lf)
+                check_landmarks_on_scan(L, sc, lf)
+            scans.append(sc)
+            lms.append(L)
+            names.append(f.stem)
+            notes = "; ".join(str(w.message) for w in caught)
+            report_lines.append(f"{f.name}: read" + (f" ({notes})" if notes else ""))
+        except (InputFileError, ValueError) as e:
+            report_lines.append(f"{f.name}: skipped: {e}")
+        if progress:
+            progress("reading", (i + 1) / len(files))
+    settings = RegistrationSettings(method=method, texture_size=0)
+    model, results = bootstrap_model(reference, scans, lms, rounds=rounds, n_components=n_components,
+                                     variance_fraction=variance_fraction, settings=settings, progress=progress)
+    for name, r in zip(names, results):
+        if isinstance(r, Registration):
+            d = r.metrics["registered"]["scan_to_reg"]
+            report_lines.append(f"{name}: registered, scan->registered median {d['median']:.3f} mm, "
+                                f"p90 {d['p90']:.3f} mm")
+        else:
+            report_lines.append(f"{name}: registration failed, skipped: {r}")
+    meta = dict(model.metadata)
+    meta.update(metadata or {})
+    meta["exemplars"] = [n for n, r in zip(names, results) if isinstance(r, Registration)]
+    meta["provenance"] = (f"{model.metadata.get('provenance', '')}; registered to {reference.id} with {method}, "
+                          f"{rounds} bootstrapping rounds, from {folder}")
+    return dataclasses.replace(model, metadata=meta), report_lines

@@ -7,7 +7,8 @@ Every template vertex i gets its own affine transform X_i (4 x 3); the energy
 (paper eqs. 2-6: stiffness over the template's edges, data term to the closest scan points
 U with per-vertex weights W, landmark term) is quadratic in X; for fixed correspondences
 its minimiser solves the sparse normal equations A^T A X = A^T B (paper eq. 12), here by
-a sparse LU factorisation (scipy.sparse).  The stiffness alpha is annealed from stiff to
+a sparse LU factorisation (scipy.sparse; conjugate gradients preconditioned by the previous
+factor were tried and were far slower).  The stiffness alpha is annealed from stiff to
 soft; at each alpha, correspondences and solution alternate until X stops changing.
 Matches are rejected (weight 0) where the closest scan point lies on the scan's open
 border, where the normals disagree, or where the distance is large.
@@ -50,7 +51,7 @@ class NicpSettings:
     stiffness: tuple[float, ...] = (50.0, 20.0, 10.0, 5.0, 2.0, 1.0)
     landmark_weight: tuple[float, ...] = (5.0, 2.0, 1.0, 0.5, 0.2, 0.0)
     gamma: float = 1.0
-    max_iterations: int = 4
+    max_iterations: int = 3
     tolerance_mm: float = 0.05
     max_distance_mm: float = 10.0
     max_normal_angle_deg: float = 60.0

@@ -57,6 +57,9 @@ class FitSettings:
         max_distance_mm: closest-point matches farther than this are rejected, at the end
             of the schedule (the first rounds accept up to 3x this).
         update_similarity: re-estimate the similarity from the matches each round.
+        estimate_scale: let the similarity scale the model (default: rigid; the scan is
+            converted to mm first, and a face's size is shape, which a model built from
+            registered scans must keep).
         scan_to_model: also match scan samples to the model surface (both directions;
             model -> scan alone is biased where the scan cannot see the model's surface:
             under the chin and nose, inside the eye sockets).
@@ -67,10 +70,11 @@ class FitSettings:
     n_shape: int | None = None
     expressions: bool = True
     sigma_mm: float = 1.0
-    effective_points: float = 2000.0
-    landmark_sigma_mm: float = 3.0
+    effective_points: float = 300.0
+    landmark_sigma_mm: float = 2.0
     max_distance_mm: float = 4.0
     update_similarity: bool = True
+    estimate_scale: bool = False
     scan_to_model: bool = True
     scan_samples: int = 6000
     model_to_scan_weight: float = 0.0
@@ -212,7 +216,7 @@ def _basis(model: MorphableModel, settings: FitSettings):
 
 def fit_model_to_surface(model: MorphableModel, target: SurfaceQuery, similarity: Similarity, *,
                          scan_landmarks=None, settings: FitSettings = FitSettings(), region=None,
-                         progress: Callable[[str, float], None] | None = None):
+                         use_landmarks=None, progress: Callable[[str, float], None] | None = None):
     """Fit shape and expression coefficients and the similarity to a scan surface (step 2).
 
     The scan surface ``target`` is in the scan's (mm) frame; ``similarity`` maps the model
@@ -234,6 +238,10 @@ def fit_model_to_surface(model: MorphableModel, target: SurfaceQuery, similarity
     n = model.n_vertices
     region = np.ones(n, bool) if region is None else np.asarray(region, bool)
     lv = model.ibug68 if (scan_landmarks is not None and model.has_ibug68) else None
+    if lv is not None:
+        use = np.ones(68, bool) if use_landmarks is None else np.asarray(use_landmarks, bool)
+        lv = lv[use]
+        scan_landmarks = np.asarray(scan_landmarks, np.float64)[use]
     c = np.zeros(Bm.shape[2])
     sim = similarity
     tri = model.triangles
@@ -281,12 +289,12 @@ def fit_model_to_surface(model: MorphableModel, target: SurfaceQuery, similarity
         if lv is not None:
             L = np.asarray(scan_landmarks, np.float64)
             BL = Bm[lv]  # (68, 3, k)
-            AL = sim.scale * np.einsum("ij,ljc->lic", sim.rotation, BL).reshape(-1, Bm.shape[2])
+            AL = sim.scale * np.einsum("ij,ljc->lic", sim.rotation, BL).reshape(3 * len(lv), Bm.shape[2])
             bL = (L - sim.apply(mean[lv])).reshape(-1)
             wl = 1.0 / s.landmark_sigma_mm ** 2
             H += wl * AL.T @ AL
             g += wl * AL.T @ bL
-        c = np.linalg.solve(H, g)
+        c = np.linalg.solve(H, g) if c.size else c
         if s.update_similarity:
             V = mean + Bm @ c
             src = [V[idx]]
@@ -294,7 +302,7 @@ def fit_model_to_surface(model: MorphableModel, target: SurfaceQuery, similarity
             if lv is not None:
                 src.append(V[lv])
                 dst.append(np.asarray(scan_landmarks, np.float64))
-            sim = umeyama(np.vstack(src), np.vstack(dst))
+            sim = umeyama(np.vstack(src), np.vstack(dst), with_scale=s.estimate_scale)
         if progress:
             progress("model fit", (it + 1) / s.iterations)
     V = mean + Bm @ c
@@ -380,7 +388,7 @@ def _as_mm(scan, landmarks, units_to_mm: float | None):
 
 def register_scan(model: MorphableModel, scan, landmarks, *,
                   settings: RegistrationSettings = RegistrationSettings(), units_to_mm: float | None = None,
-                  progress: Callable[[str, float], None] | None = None) -> Registration:
+                  use_landmarks=None, progress: Callable[[str, float], None] | None = None) -> Registration:
     """Register a scan to a model (steps 1-4 of the module docstring).
 
     Args:
@@ -389,6 +397,9 @@ def register_scan(model: MorphableModel, scan, landmarks, *,
         landmarks: (68, 3) the scan's iBUG landmarks, scan coordinates.
         units_to_mm: the scan's unit in mm; ``None`` detects it from the face's size
             (warning when it is not 1).
+        use_landmarks: optional (68,) bool: which landmarks constrain the registration
+            (e.g. not the jaw of detected landmarks, which lie on a silhouette); all are
+            still reported.
         progress: optional ``progress(stage, fraction_done)``.
     Returns:
         A :class:`Registration`.
@@ -402,20 +413,22 @@ def register_scan(model: MorphableModel, scan, landmarks, *,
     scan_mm = scan.transformed(to_mm)
     L = np.asarray(landmarks, np.float64) * f
     mean = model.shape.mean.astype(np.float64).reshape(-1, 3)
-    lv = model.ibug68
-    sim0 = umeyama(mean[lv], L)
+    lv_all = model.ibug68
+    use = np.ones(68, bool) if use_landmarks is None else np.asarray(use_landmarks, bool)
+    lv = lv_all[use]
+    sim0 = umeyama(mean[lv], L[use], with_scale=settings.fit.estimate_scale)
     target = SurfaceQuery(scan_mm.vertices, scan_mm.triangles)
     region = face_region(model)
     times["similarity_s"] = time.perf_counter() - t0
     t1 = time.perf_counter()
     coeffs, sim, fitted = fit_model_to_surface(model, target, sim0, scan_landmarks=L, settings=settings.fit,
-                                               region=region, progress=progress)
+                                               region=region, use_landmarks=use, progress=progress)
     times["model_fit_s"] = time.perf_counter() - t1
     t2 = time.perf_counter()
     fitted_s = sim.apply(fitted)  # scan frame, mm
     if settings.method == "nicp":
         reg_s = nicp(fitted_s, model.triangles, target, settings=settings.nicp, landmark_vertices=lv,
-                     landmark_targets=L, progress=progress)
+                     landmark_targets=L[use], progress=progress)
     elif settings.method == "flow":
         from .cylinder_flow import FlowSettings, flow_register
 
@@ -437,14 +450,15 @@ def register_scan(model: MorphableModel, scan, landmarks, *,
     dist = surface_distances(reg_s, model.triangles, region, scan_mm.vertices, scan_mm.triangles)
     dfit = surface_distances(fitted_s, model.triangles, region, scan_mm.vertices, scan_mm.triangles)
     times["total_s"] = time.perf_counter() - t0
-    lm_err = np.linalg.norm(reg_s[lv] - L, axis=1)
-    lm_fit = np.linalg.norm(fitted_s[lv] - L, axis=1)
-    lm_init = np.linalg.norm(sim0.apply(mean[lv]) - L, axis=1)
+    lm_err = np.linalg.norm(reg_s[lv_all] - L, axis=1)
+    lm_fit = np.linalg.norm(fitted_s[lv_all] - L, axis=1)
+    lm_init = np.linalg.norm(sim0.apply(mean[lv_all]) - L, axis=1)
     metrics = {
         "method": settings.method,
         "units_to_mm": f,
         "scale_model_to_scan_mm": sim.scale,
         "face_region_vertices": int(region.sum()),
+        "landmarks_used": int(use.sum()),
         "registered": {k: dist[k] for k in ("reg_to_scan", "scan_to_reg")},
         "model_fit": {k: dfit[k] for k in ("reg_to_scan", "scan_to_reg")},
         "landmark_error_mm": {"registered_mean": float(lm_err.mean()), "registered_median": float(np.median(lm_err)),
@@ -469,20 +483,34 @@ def _project_colors(model: MorphableModel, colors, valid) -> np.ndarray:
 
 
 # ---------------------------------------------------------------- bootstrapping
+def _colour_exemplars(good, reference: MorphableModel):
+    """(m, n, 3) colours; where a scan had no data, the mean of the scans that had (else the
+    reference's mean colour), so the colour PCA sees no holes."""
+    C = np.stack([x.colors for x in good]).astype(np.float64)
+    M = np.stack([x.color_valid for x in good])
+    cnt = M.sum(axis=0)
+    mean = np.where(cnt[:, None] > 0, (C * M[..., None]).sum(axis=0) / np.maximum(cnt, 1)[:, None],
+                    reference.color.mean.reshape(-1, 3))
+    return np.where(M[..., None], C, mean[None]).astype(np.float32)
+
+
 def bootstrap_model(reference: MorphableModel, scans: Sequence, landmarks: Sequence, *, rounds: int = 1,
-                    n_components: int | None = None, settings: RegistrationSettings = RegistrationSettings(),
+                    n_components: int | None = None, variance_fraction: float | None = None,
+                    settings: RegistrationSettings = RegistrationSettings(), use_landmarks=None,
                     progress: Callable[[str, float], None] | None = None):
     """The paper's bootstrapping: register every scan, build a model, refit, refine, rebuild.
 
     Args:
         reference: the starting model (its mean is the reference face; its components,
-            if any, guide the first model fit).  It supplies the topology, landmarks, UVs
-            and face region of every model built.
+            if any, guide the first model fit).  It supplies the topology, landmarks, UVs,
+            expressions and face region of every model built.
         scans, landmarks: the scans and their (68, 3) landmarks.
-        rounds: how many rebuild-and-reregister rounds follow the first registration.
-        n_components: components of each built model (None: all).
+        rounds: how many build-and-register-again rounds follow the first registration
+            (0: register once and build).
+        n_components / variance_fraction: components of each built model (default: all).
     Returns:
-        (the final model, list of Registration or an Exception per scan).
+        (the final model, list with a :class:`Registration` or the exception per scan, of
+        the last round).  A scan that fails is skipped, not fatal.
     """
     from .build import Exemplars, build_model
 
@@ -492,22 +520,26 @@ def bootstrap_model(reference: MorphableModel, scans: Sequence, landmarks: Seque
         results = []
         for i, (sc, lm) in enumerate(zip(scans, landmarks)):
             try:
-                results.append(register_scan(model, sc, lm, settings=settings))
+                results.append(register_scan(model, sc, lm, settings=settings, use_landmarks=use_landmarks))
             except (ValueError, np.linalg.LinAlgError) as e:
                 results.append(e)
             if progress:
-                progress(f"round {r} registering", (i + 1) / len(scans))
+                progress(f"round {r}: registering", (i + 1) / len(scans))
         good = [x for x in results if isinstance(x, Registration)]
-        if len(good) < 2:
-            raise ValueError(f"only {len(good)} of {len(scans)} scans registered; a model needs 2")
+        if len(good) < 3:
+            raise ValueError(f"only {len(good)} of {len(scans)} scans registered; a model needs at least 3")
         V = np.stack([x.vertices for x in good])
-        C = np.stack([x.colors for x in good]) if all(np.all(x.color_valid) for x in good) else None
+        has_colour = all(np.any(x.color_valid) for x in good)
+        C = _colour_exemplars(good, reference) if has_colour else None
         ex = Exemplars.from_arrays(V, reference.triangles, C)
-        built = build_model(ex, n_components=None if n_components is None else min(n_components, len(good) - 1),
-                            metadata={"provenance": f"bootstrapped from {len(good)} registered scans, round {r}"})
-        color = built.color if C is not None else reference.color
-        model = dataclasses.replace(reference, shape=built.shape, color=color if color.dim == reference.color.dim
-                                    else reference.color, expressions=reference.expressions,
-                                    attributes=(), metadata={**reference.metadata, **built.metadata,
-                                                             "name": "bootstrapped", "id": ""})
+        k = None if n_components is None else min(n_components, len(good) - 1)
+        built = build_model(ex, n_components=k, variance_fraction=variance_fraction,
+                            metadata={"provenance": f"bootstrapped from {len(good)} registered scans "
+                                                    f"({r + 1} registration rounds)"})
+        meta = {k2: v for k2, v in reference.metadata.items() if k2 not in ("id", "attributes", "attribute_check")}
+        meta.update({"name": "bootstrapped", "provenance": built.metadata["provenance"],
+                     "color_model": built.metadata["color_model"] if C is not None else
+                     reference.metadata.get("color_model", ""), "exemplars": list(built.metadata["exemplars"])})
+        model = dataclasses.replace(reference, shape=built.shape, color=built.color if C is not None else reference.color,
+                                    attributes=(), metadata=meta)
     return model, results

@@ -11,6 +11,7 @@ place, so a failure leaves an existing folder as it was):
 * ``residual.txt`` — distance per vertex to the scan, mm (``nan`` where no data), and
   ``residual.png`` — the registered face coloured by it (0 to ``RESIDUAL_SCALE_MM``);
 * ``landmarks.txt`` — the registered model's 68 landmark vertices, scan coordinates;
+* ``scan_landmarks.txt`` — the scan's landmarks used (from the file, or detected);
 * ``report.png`` — scan | registered | overlay | residual, front and side views;
 * ``registration.json`` — format, version, model id, the similarity, figures, notes.
 """
@@ -82,7 +83,8 @@ def report_image(scan_v, scan_t, scan_c, reg_v, triangles, reg_c, residual, *, s
     return np.concatenate([rows[0], np.full((4, rows[0].shape[1], 3), 1.0, np.float32), rows[1]], axis=0)
 
 
-def write_registration(out, model, reg, scan, *, extra: dict | None = None) -> dict[str, Path]:
+def write_registration(out, model, reg, scan, *, extra: dict | None = None,
+                       scan_landmarks=None) -> dict[str, Path]:
     """Write every output of a registration into folder ``out`` (see the module docstring).
 
     Args:
@@ -113,6 +115,9 @@ def write_registration(out, model, reg, scan, *, extra: dict | None = None) -> d
         (tmp / "residual.txt").write_text(
             f"# mitsuface residual: distance from each registered vertex to the scan, mm; nan = no scan data\n"
             f"# model {model.id}, {res.shape[0]} vertices\n" + "".join(f"{x:.4f}\n" for x in res))
+        if scan_landmarks is not None:
+            (tmp / "scan_landmarks.txt").write_text("# the scan's 68 iBUG landmarks used, scan coordinates\n" + "".join(
+                f"{x:.5f} {y:.5f} {z:.5f}\n" for x, y, z in np.asarray(scan_landmarks, np.float64)))
         lm = Vs[model.ibug68]
         (tmp / "landmarks.txt").write_text("# the registered model's 68 iBUG landmark vertices, scan coordinates\n"
                                            + "".join(f"{x:.5f} {y:.5f} {z:.5f}\n" for x, y, z in lm))
@@ -138,3 +143,57 @@ def write_registration(out, model, reg, scan, *, extra: dict | None = None) -> d
         return final
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def register_file(scan_path, landmarks, out, model, *, settings=None, detector: str = "auto",
+                  progress=None) -> tuple[object, dict[str, Path]]:
+    """Read a scan and its landmarks, register it to ``model`` and write the outputs.
+
+    Args:
+        scan_path: ``.obj`` / ``.ply`` / ``.glb``.
+        landmarks: a landmark file (``.ljson`` or ``x y z`` text), or ``"auto"`` (render the
+            scan, detect 2D landmarks, lift them to the surface: :mod:`mitsuface.model.auto_landmarks`).
+        out: the output folder.
+    Returns:
+        (the :class:`Registration`, name -> path of each file written).
+    Raises:
+        InputFileError: bad scan or landmark file (before anything is written).
+    """
+    import time
+
+    from ..io.scan import check_landmarks_on_scan, load_scan, load_scan_landmarks
+    from .registration import RegistrationSettings, register_scan
+
+    t0 = time.perf_counter()
+    scan = load_scan(scan_path)
+    extra = {}
+    use = None
+    if str(landmarks) == "auto":
+        from .auto_landmarks import scan_landmarks_auto
+
+        L, info = scan_landmarks_auto(scan, detector=detector)
+        use = np.arange(68) >= 17  # detected jaw points lie on the silhouette, not on the jaw
+        extra["landmarks"] = {"source": "auto", "used": "17-67 (not the jaw)", **info}
+    else:
+        L = load_scan_landmarks(landmarks)
+        check_landmarks_on_scan(L, scan, landmarks)
+        extra["landmarks"] = {"source": str(landmarks)}
+    reg = register_scan(model, scan, L, settings=settings or RegistrationSettings(), use_landmarks=use,
+                        progress=progress)
+    reg.metrics["times_s"]["with_reading_s"] = round(time.perf_counter() - t0, 3)
+    extra["settings"] = _settings_dict(settings or RegistrationSettings())
+    files = write_registration(out, model, reg, scan, extra=extra, scan_landmarks=L)
+    return reg, files
+
+
+def _settings_dict(settings) -> dict:
+    import dataclasses
+
+    def plain(v):
+        if dataclasses.is_dataclass(v):
+            return {f.name: plain(getattr(v, f.name)) for f in dataclasses.fields(v)}
+        if isinstance(v, tuple):
+            return list(v)
+        return v
+
+    return plain(settings)
