@@ -515,7 +515,8 @@ def validate(args) -> None:
         if isinstance(getattr(args, name, None), list):
             _check_named_values(f"--{name}", getattr(args, name), nl)
     if _has(args, "texture_size"):
-        check_int("--texture-size", args.texture_size, 16, soft_max=LIMITS.render_side_px, no_limits=nl)
+        if not (cmd == "register" and args.texture_size == 0):  # register: 0 = no texture map
+            check_int("--texture-size", args.texture_size, 16, soft_max=LIMITS.render_side_px, no_limits=nl)
     if _has(args, "ambient_spp"):
         check_int("--ambient-spp", args.ambient_spp, 1, soft_max=LIMITS.spp, no_limits=nl)
     if _has(args, "name") and cmd in ("edit",):
@@ -542,6 +543,8 @@ def validate(args) -> None:
     for name, what in (("env", "an environment map (EXR)"), ("image", "the fitted photo (PNG, JPEG or EXR)")):
         if _has(args, name) and cmd != "fit":
             check_input_file(f"--{name}", getattr(args, name), what)
+    if _has(args, "scan"):
+        check_input_file("scan", args.scan, "a scan mesh (.obj, .ply or .glb)")
     if _has(args, "scene"):
         check_input_file("--scene", args.scene, "a Mitsuba scene file (.xml)")
     if _has(args, "params"):
