@@ -67,9 +67,10 @@ def test_recovery_reduces_shape_and_image_error(variant, tiny_model):
     e0, e1 = _shape_error(m, init, truth), _shape_error(m, p, truth)
     assert e1 < 0.75 * e0, (e0, e1)  # measured: 1.50 -> 0.90 mm (0.60)
     assert abs(p.pose.azimuth_rad - truth.pose.azimuth_rad) < abs(init.pose.azimuth_rad - truth.pose.azimuth_rad)
-    first = [h.energy for h in res.history if h.stage == "shape"][:3]
-    last = [h.energy for h in res.history if h.stage == "shape"][-3:]
-    assert np.mean(last) < 0.5 * np.mean(first)
+    # the image term (not the total, which also holds the shape prior) falls by half
+    first = [h.terms["image0"] for h in res.history if h.stage == "shape"][:3]
+    last = [h.terms["image0"] for h in res.history if h.stage == "shape"][-3:]
+    assert np.mean(last) < 0.5 * np.mean(first), (first, last)
 
 
 def test_multi_image_shares_identity_better(variant, tiny_model):

@@ -121,8 +121,8 @@ def test_full_energy_with_priors_matches_finite_differences(variant, tiny_model)
     left/right symmetry and L1) + rho priors, exactly as a stage evaluates them.  Colour,
     light and expression entries: no silhouette in view, Phong nearly noise-free."""
     model = _paired_model(tiny_model)
-    w = EnergyWeights(sigma_rho={"ambient": 0.2, "directed": 0.5})
-    stage = Stage("s", 1, RES, 16, free=("shape", "color", "expression", "ambient", "directed"), weights=w)
+    w = EnergyWeights(sigma_rho={"ambient": 0.2, "directed": 0.5}, robust_scale=2.5)
+    stage = Stage("s", 1, RES, 32, free=("shape", "color", "expression", "ambient", "directed"), weights=w)
     x0, energy = _energy_setup(model, stage)
     # move the rendering variables off the stage's start so the rho priors have a gradient
     import mitsuba as mi

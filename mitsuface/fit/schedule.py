@@ -59,7 +59,10 @@ class EnergyWeights:
             ``adaptive_sigma`` its lower bound.
         image_pixels: n_eff, how many independent pixels E_I counts: E_I is the mean
             (robust) squared error over the face's pixels times n_eff, so the balance
-            against the prior does not change with the resolution of the stage.
+            against the prior does not change with the resolution of the stage.  100:
+            the residual of a real face is texture the model lacks, correlated over many
+            pixels; with 400 the image term outweighed the shape prior and the landmarks
+            and the real scan's NoW error rose from 1.03 to 2.7 mm (``scripts/bench_real.py``).
         adaptive_sigma: estimate σ_I at the start of each stage from the residual of the
             current fit (robustly: 1.4826 x the median absolute RGB residual), so that what
             the model cannot explain (the real skin's texture, hair, stubble, glasses, cast
@@ -84,9 +87,9 @@ class EnergyWeights:
     """
 
     sigma_image: float = 0.05
-    image_pixels: float = 400.0
+    image_pixels: float = 100.0
     adaptive_sigma: bool = True
-    robust_scale: float = 2.5
+    robust_scale: float = 1.0
     occlusion_threshold: float = 3.0
     sigma_landmark_mm: float = LANDMARK_SIGMA_MM
     sigma_landmark_px: float | None = None
@@ -237,6 +240,13 @@ Monte Carlo samples as the residual, which biases it by gain * Var(I) (measured:
 file where a camera's response needs them; use more spp then."""
 
 
+_LIGHT_WEIGHTS = EnergyWeights(robust_scale=3.0, occlusion_threshold=0.0)
+"""The first (light-only) stage: no occlusion mask and a milder robust error.  It starts
+with the light at the camera, so the residual is large wherever the real light falls
+differently -- exactly the pixels that say where it is; masking them kept the light at the
+camera (measured on the real scan's yaw+30 view: PSNR 18.8 dB)."""
+
+
 def default_schedule(final_resolution: int = 256) -> Schedule:
     """The default coarse-to-fine schedule ending at ``final_resolution`` px.
 
@@ -244,6 +254,9 @@ def default_schedule(final_resolution: int = 256) -> Schedule:
     with a wrong light the first shape steps explain the brightness with the geometry
     (measured: the shape error of a clean synthetic fit rose from 3.1 to 3.6 mm in its
     coarse stage), and with real skin texture it locked in a worse shape.
+    The segments stage fits each segment's colour coefficients alone (the paper fits shape
+    and colour there): on the real scan its per-segment shape freedom made the NoW error
+    worse in 3 of 4 views (by 0.07-0.24 mm) while the colour gains the region detail.
     The focal length stays fixed (at the photo's assumed or EXIF focal): from one image it
     trades off against the face's depth and size (measured on the real scan: free focal
     and depth left the face 10-16 % too small and 40-60 mm too close); free it in a
@@ -252,14 +265,15 @@ def default_schedule(final_resolution: int = 256) -> Schedule:
     r = final_resolution
     geo = ("shape", "expression", "rotation", "translation")
     return Schedule((
-        Stage("light", iterations=30, resolution=max(32, r // 4), spp=2, free=("color",) + _RHO, n_color=5),
+        Stage("light", iterations=40, resolution=max(32, r // 4), spp=2, free=("color",) + _RHO, n_color=5,
+              learning_rates={"light": 0.06}, weights=_LIGHT_WEIGHTS),
         Stage("coarse", iterations=50, resolution=max(32, r // 4), spp=2, free=geo + ("color",) + _RHO,
               n_shape=10, n_color=5, n_expression=12),
         Stage("medium", iterations=50, resolution=max(48, r // 2), spp=2, free=geo + ("color",) + _RHO,
               n_shape=30, n_color=10),
         Stage("fine", iterations=40, resolution=r, spp=2, free=geo + ("color",) + _RHO),
-        Stage("segments", iterations=30, resolution=r, spp=2, free=("shape", "color"), segmented=True,
-              learning_rates={"shape": 0.03, "color": 0.03}),
+        Stage("segments", iterations=30, resolution=r, spp=2, free=("color",), segmented=True,
+              learning_rates={"color": 0.03}),
     ))
 
 
@@ -267,7 +281,8 @@ def quick_schedule(final_resolution: int = 64) -> Schedule:
     """A short schedule for tests and previews."""
     r = final_resolution
     return Schedule((
-        Stage("light", iterations=15, resolution=max(24, r // 2), spp=1, free=("color",) + _RHO, n_color=4),
+        Stage("light", iterations=15, resolution=max(24, r // 2), spp=1, free=("color",) + _RHO, n_color=4,
+              learning_rates={"light": 0.06}, weights=_LIGHT_WEIGHTS),
         Stage("coarse", iterations=25, resolution=max(24, r // 2), spp=1,
               free=("shape", "expression", "rotation", "translation", "color") + _RHO, n_shape=6, n_color=4),
         Stage("fine", iterations=20, resolution=r, spp=1,
