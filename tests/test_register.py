@@ -221,3 +221,27 @@ def test_cli_refuses_bad_landmarks_and_keeps_outputs(tmp_path):
     assert r.returncode == 2
     assert "bad.txt" in r.stderr and "68 3D landmarks" in r.stderr
     assert not out.exists()
+
+
+def test_cli_build_model_register_skips_bad_scans(tmp_path, model):
+    """build-model --register on a folder of raw scans: one without landmarks is reported and skipped."""
+    rng = np.random.default_rng(7)
+    grid = scan_grid(model, 90, 100)
+    folder = tmp_path / "scans"
+    folder.mkdir()
+    for i in range(3):
+        s = synthetic_scan(model, _coefficients(model, rng, 3), rng, grid=grid)
+        save_mesh(folder / f"s{i}.ply", s.scan.vertices, s.scan.triangles, colors=s.scan.colors)
+        (folder / f"s{i}.txt").write_text("".join(f"{x} {y} {z}\n" for x, y, z in s.landmarks))
+    save_mesh(folder / "nolandmarks.ply", s.scan.vertices, s.scan.triangles)
+    out = tmp_path / "m.npz"
+    r = subprocess.run([sys.executable, "-m", "mitsuface.cli", "build-model", str(folder), "--register",
+                        "--rounds", "0", "--method", "none", "--components", "2", "--out", str(out)],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "nolandmarks.ply: skipped" in r.stderr
+    from mitsuface.io import load_model
+
+    m = load_model(out)
+    assert m.n_vertices == model.n_vertices and m.shape.n_components == 2 and m.has_ibug68
+    assert m.metadata["exemplars"] == ["s0", "s1", "s2"]
