@@ -2,8 +2,10 @@
 
 Steps (:func:`register_scan`):
 
-1. **Similarity** from the scan's 3D landmarks to the model's landmark vertices (Umeyama),
-   after converting the scan to millimetres when its size says it is in other units.
+1. **Alignment** from the scan's 3D landmarks to the model's landmark vertices (Umeyama),
+   after converting the scan to millimetres when its size says it is in other units.  It
+   is rigid by default (``FitSettings.estimate_scale``): a face's size is part of its shape,
+   which a model built from registered scans must keep; units are converted separately.
 2. **Model fit** to the scan geometry: shape and expression coefficients of the model and
    the similarity, alternating closest-point matching (point-to-plane, with rejection of
    scan-border and far matches) and a linear MAP solve with the model's prior
