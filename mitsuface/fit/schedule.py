@@ -59,10 +59,12 @@ class EnergyWeights:
             ``adaptive_sigma`` its lower bound.
         image_pixels: n_eff, how many independent pixels E_I counts: E_I is the mean
             (robust) squared error over the face's pixels times n_eff, so the balance
-            against the prior does not change with the resolution of the stage.  100:
+            against the prior does not change with the resolution of the stage.  200:
             the residual of a real face is texture the model lacks, correlated over many
             pixels; with 400 the image term outweighed the shape prior and the landmarks
-            and the real scan's NoW error rose from 1.03 to 2.7 mm (``scripts/bench_real.py``).
+            and the real scan's NoW error rose from 1.03 to 2.7 mm (``scripts/bench_real.py``);
+            100 and 200 score alike there (mean over 4 views 1.09 mm), and 200 recovers
+            synthetic shapes better (``scripts/bench_fit.py``: 2.72 against 2.89 mm).
         adaptive_sigma: estimate σ_I at the start of each stage from the residual of the
             current fit (robustly: 1.4826 x the median absolute RGB residual), so that what
             the model cannot explain (the real skin's texture, hair, stubble, glasses, cast
@@ -87,7 +89,7 @@ class EnergyWeights:
     """
 
     sigma_image: float = 0.05
-    image_pixels: float = 100.0
+    image_pixels: float = 200.0
     adaptive_sigma: bool = True
     robust_scale: float = 1.0
     occlusion_threshold: float = 3.0
