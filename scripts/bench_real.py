@@ -309,7 +309,6 @@ def run_view(model, scan: Scan, view: View, args, eos_fit, out_dir: Path) -> dic
     pf = fit_photos(model, [Photo(image, lm, view.name)], renderer=args.renderer, schedule=args.schedule_obj,
                     seed=args.seed)
     t_fit = time.perf_counter() - t0
-    nose = scan.landmarks[30]
     scan_cam = pose.transform(scan.crop)
     row = {"view": view.name, "fit_s": round(t_fit, 2)}
     region = face_region_mask(lm, IMAGE_SIZE, IMAGE_SIZE)

@@ -152,7 +152,7 @@ def sample_case(model, seed: int, i: int, n: int, args):
 
 def photo_of(model, p, tex, noise, spp, seed):
     from mitsuface.fit.pipeline import Photo
-    from mitsuface.params import apply_color_transform, project_points
+    from mitsuface.params import project_points
     from mitsuface.render.albedo_source import TextureAlbedo
     from mitsuface.render.face_renderer import FaceRenderer, RenderSettings
 
@@ -252,7 +252,7 @@ def method_textures(model, photos, fitted_params, renderer, args):
     o = np.asarray(fitted_params[0].color_transform.offsets)
     seen = full.lit.max(-1) > 0
     naive = np.where(seen[..., None], np.clip((full.lit - o) / g, 0, 1), M)
-    from mitsuface.texture.maps import fill_empty_texels, texel_map
+    from mitsuface.texture.maps import fill_empty_texels
 
     naive = fill_empty_texels(np.where(full.covered[..., None], naive, 0), full.covered)
     return {"model": M, "naive": naive, "divide": none.albedo, "full": full.albedo}, full, t_full
@@ -436,7 +436,7 @@ def run_scan(model, args):
     """The real scan: rendered, fitted, textured; relit PSNR of model albedo vs extracted."""
     from mitsuface.fit.landmark_fit import default_camera_for_image
     from mitsuface.fit.pipeline import Photo, face_region_mask
-    from mitsuface.params import ColorTransform, Illumination, Pose, project_points
+    from mitsuface.params import Illumination, Pose, project_points
     from mitsuface.render.relight import render_textured
 
     sc = scan_in_model_frame(model, ROOT.parent / "shared" / "data" / "scans" / "james")

@@ -27,6 +27,18 @@ def shared_file(rel: str) -> Path:
     return p
 
 
+def run_cli(*args, check=True):
+    """``python -m mitsuface.cli ARGS`` in a child process; raises unless it exits 0 (with ``check``)."""
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "mitsuface.cli", *map(str, args)], capture_output=True, text=True,
+                       timeout=600)
+    if check and r.returncode != 0:
+        raise AssertionError(f"mitsuface {' '.join(map(str, args))} failed ({r.returncode}):\n{r.stderr}")
+    return r
+
+
 def make_grid_face(nx: int = 12, ny: int = 14, seed: int = 0, k_shape: int = 6, k_color: int = 4,
                    k_expr: int = 3) -> MorphableModel:
     """A small seeded model: a bulged height field ~ a face, 150 x 200 mm, facing +z."""

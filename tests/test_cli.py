@@ -2,8 +2,6 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -12,15 +10,12 @@ from PIL import Image
 
 from mitsuface.data import data_path, default_model_path
 
+from conftest import run_cli
+
 pytestmark = pytest.mark.skipif(not default_model_path().exists(), reason="default model not built")
 
 
-def run(*args, check=True):
-    r = subprocess.run([sys.executable, "-m", "mitsuface.cli", *map(str, args)], capture_output=True, text=True,
-                       timeout=600)
-    if check and r.returncode != 0:
-        raise AssertionError(f"mitsuface {' '.join(map(str, args))} failed ({r.returncode}):\n{r.stderr}")
-    return r
+run = run_cli
 
 
 def test_info_and_sample(tmp_path):

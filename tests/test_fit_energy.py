@@ -19,7 +19,7 @@ import pytest
 
 from mitsuface.model import FaceCoefficients
 from mitsuface.params import Camera, ColorTransform, Illumination, Pose, RenderParameters, project_points
-from mitsuface.fit.schedule import EnergyWeights, Schedule, Stage
+from mitsuface.fit.schedule import EnergyWeights, Stage
 
 
 @pytest.fixture(scope="module")

@@ -6,7 +6,6 @@ Real parts throughout: the shipped default model, synthetic cylindrical scans of
 """
 from __future__ import annotations
 
-import dataclasses
 import json
 import subprocess
 import sys
@@ -18,7 +17,7 @@ import pytest
 from conftest import shared_file
 from mitsuface.data import load_default_model
 from mitsuface.io import InputFileError, save_mesh
-from mitsuface.io.scan import (Scan, ScanWarning, check_landmarks_on_scan, detect_units_to_mm, load_scan,
+from mitsuface.io.scan import (ScanWarning, check_landmarks_on_scan, detect_units_to_mm, load_scan,
                                load_scan_landmarks)
 from mitsuface.model.morphable import FaceCoefficients
 from mitsuface.model.registration import (FitSettings, RegistrationSettings, bootstrap_model, face_region,

@@ -48,7 +48,6 @@ the comments above ``CASES``; each tolerance leaves a margin of 2.4x (the noisy
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 
 import numpy as np

@@ -149,7 +149,6 @@ def test_confidence_is_zero_where_the_camera_cannot_see(variant, model, extracti
     """Texels facing away from the camera, or hidden behind nearer surface (their depth
     5 mm behind every depth of a numpy z-buffer around their pixel -- an independent check
     of the Mitsuba ray queries) have confidence 0."""
-    from mitsuface.render.face_renderer import FaceRenderer, RenderSettings
     from mitsuface.render.texture_queries import vertex_normals
     from mitsuface.texture.maps import texel_map
 

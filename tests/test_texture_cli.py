@@ -3,8 +3,6 @@ from a render with known parameters (no fit: fast), and their bad-input errors."
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -12,13 +10,10 @@ import pytest
 from mitsuface.model.morphable import FaceCoefficients
 from mitsuface.params import Camera, Illumination, Pose, RenderParameters
 
+from conftest import run_cli
 
-def run(*args, check=True):
-    r = subprocess.run([sys.executable, "-m", "mitsuface.cli", *map(str, args)], capture_output=True, text=True,
-                       timeout=600)
-    if check and r.returncode != 0:
-        raise AssertionError(f"mitsuface {' '.join(map(str, args))} failed ({r.returncode}):\n{r.stderr}")
-    return r
+
+run = run_cli
 
 
 @pytest.fixture(scope="module")

@@ -147,6 +147,18 @@ class LandmarkDetector(Protocol):
         ...
 
 
+def _detection_image(img: np.ndarray) -> tuple[np.ndarray, float]:
+    """The image downscaled to :data:`MAX_DETECT_SIDE` for face detection, and the scale."""
+    h, w = img.shape[:2]
+    if max(h, w) <= MAX_DETECT_SIDE:
+        return img, 1.0
+    from PIL import Image
+
+    scale = MAX_DETECT_SIDE / max(h, w)
+    return np.asarray(Image.fromarray(img).resize(
+        (max(1, round(w * scale)), max(1, round(h * scale))), Image.BILINEAR)), scale
+
+
 def to_srgb_uint8(image: np.ndarray) -> np.ndarray:
     """An image as sRGB uint8 (H, W, 3).
 
@@ -205,14 +217,7 @@ class DlibDetector:
     def detect(self, image_srgb_uint8: np.ndarray) -> list[Detection]:
         img = to_srgb_uint8(image_srgb_uint8)
         h, w = img.shape[:2]
-        scale = 1.0
-        small = img
-        if max(h, w) > MAX_DETECT_SIDE:
-            from PIL import Image
-
-            scale = MAX_DETECT_SIDE / max(h, w)
-            small = np.asarray(Image.fromarray(img).resize(
-                (max(1, round(w * scale)), max(1, round(h * scale))), Image.BILINEAR))
+        small, scale = _detection_image(img)
         boxes: list[tuple[tuple[float, float, float, float], float]] = []
         for up in self.upsample_levels:
             rects, scores, _ = self._face_detector.run(small, up, self.min_score)
@@ -409,14 +414,7 @@ class MediaPipeDetector:
     def _candidates(self, det, img: np.ndarray, sides: list[int | None]):
         """Detector boxes (full-image coordinates) over the tiles of the given levels."""
         h, w = img.shape[:2]
-        scale = 1.0
-        small = img
-        if max(h, w) > MAX_DETECT_SIDE:
-            from PIL import Image
-
-            scale = MAX_DETECT_SIDE / max(h, w)
-            small = np.asarray(Image.fromarray(img).resize(
-                (max(1, round(w * scale)), max(1, round(h * scale))), Image.BILINEAR))
+        small, scale = _detection_image(img)
         sh, sw = small.shape[:2]
         boxes = []
         for side in sides:

@@ -17,7 +17,6 @@ good file.
 """
 from __future__ import annotations
 
-import os
 import warnings
 from pathlib import Path
 

@@ -34,7 +34,7 @@ import numpy as np
 from .morphable import FaceCoefficients, MorphableModel
 from .nicp import NicpSettings, nicp
 from .rigid import Similarity, umeyama
-from .surface import SurfaceQuery, boundary_vertices, vertex_normals
+from .surface import SurfaceQuery, vertex_normals
 
 __all__ = ["FitSettings", "RegistrationSettings", "Registration", "register_scan", "fit_model_to_surface",
            "face_region", "surface_distances", "transfer_colors", "uv_texture", "bootstrap_model",

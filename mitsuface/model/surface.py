@@ -8,18 +8,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .geometry import vertex_normals as _normals
+
 __all__ = ["closest_on_triangles", "SurfaceQuery", "boundary_vertices", "vertex_normals", "Closest"]
 
 
 def vertex_normals(vertices, triangles) -> np.ndarray:
-    """Area-weighted unit vertex normals, (n, 3) float64."""
-    V = np.asarray(vertices, np.float64)
-    T = np.asarray(triangles, np.int64)
-    fn = np.cross(V[T[:, 1]] - V[T[:, 0]], V[T[:, 2]] - V[T[:, 0]])
-    N = np.zeros_like(V)
-    for k in range(3):
-        np.add.at(N, T[:, k], fn)
-    return N / np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-12)
+    """Area-weighted unit vertex normals, (n, 3) float64 (:func:`.geometry.vertex_normals`)."""
+    return _normals(vertices, triangles)
 
 
 def boundary_vertices(n: int, triangles) -> np.ndarray:

@@ -23,7 +23,7 @@ import mitsuba as mi
 import numpy as np
 
 from ..model.morphable import MorphableModel
-from ..params import Camera, Pose, RenderParameters, light_direction
+from ..params import Camera, RenderParameters, light_direction
 
 __all__ = ["Light", "textured_head", "render_textured", "render_textured_in_scene", "PALETTE_ROWS"]
 

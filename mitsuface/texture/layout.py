@@ -77,7 +77,7 @@ def texel_centres(resolution: int) -> tuple[np.ndarray, np.ndarray]:
 def layout_report(model: MorphableModel, resolution: int = 1024) -> dict:
     """Seams, islands, orientation and overlaps of the model's UV layout (numpy only)."""
     lay = UVLayout.from_model(model)
-    T, FT, UV = lay.model_triangles, lay.triangles, lay.uv.astype(np.float64)
+    FT, UV = lay.triangles, lay.uv.astype(np.float64)
     n_uv_per_vertex = np.bincount(lay.uv_vertex, minlength=model.n_vertices)
     a = UV[FT]
     area = 0.5 * ((a[:, 1, 0] - a[:, 0, 0]) * (a[:, 2, 1] - a[:, 0, 1]) -
