@@ -144,7 +144,9 @@ class Stage:
         weights: the energy weights.
         warmup: the learning rates ramp up linearly over this many iterations (Adam's first
             steps move every variable by its full learning rate, whatever its gradient;
-            at a stage's start that overshot and the stage's energy climbed).
+            at a stage's start that overshot and the stage's energy climbed).  Measured with
+            ``scripts/bench_fit.py`` (10 faces): 12 stages of 50 rose more than 10 % above
+            their start with a warm-up of 5, none with 12 (and shape 2.60 against 2.72 mm).
         final_lr: after the warm-up the learning rates decay (half a cosine) to this
             fraction of their value at the stage's last iteration, so that the energy
             settles instead of jittering at the size of the last steps.
@@ -169,7 +171,7 @@ class Stage:
     landmarks: bool = True
     learning_rates: Mapping[str, float] = field(default_factory=dict)
     weights: EnergyWeights = field(default_factory=EnergyWeights)
-    warmup: int = 5
+    warmup: int = 12
     final_lr: float = 0.3
     rise_tolerance: float | None = None
 
