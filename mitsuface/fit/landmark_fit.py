@@ -101,8 +101,8 @@ JAW_SIGMA_FACTOR = 4.0
 detectors place the jaw line least consistently (it is an outline, not a feature point),
 and a model's jaw landmark vertices follow one annotation convention: measured on the real
 scan (``scripts/bench_real.py``), jaw landmarks at full weight made the landmark-only fit
-shrink the face and pull it 50-90 mm (8-14 %) towards the camera; at 1/3 of the weight
-(factor 1.7) still 35-40 mm, at factor 3 about 10 mm."""
+shrink the face and pull it 70-90 mm (11-14 %) towards the camera; at 0.3 of the weight
+(factor 1.8) still 34-39 mm; with factor 4 and 4 mm landmark noise (the defaults) 10-25 mm."""
 CONTOUR_BAND_FRACTION = 0.35
 """Width of the contour candidate band inside the jaw line, as a fraction of the face
 width (distance between iBUG landmarks 0 and 16): ~50 mm on the default model, enough
