@@ -63,23 +63,22 @@ def scene_xml(p: RenderParameters, *, mesh_file: str, texture_file: str, rendere
     E = np.asarray(il.directed_rgb, np.float64) * g
     A = np.asarray(il.ambient_rgb, np.float64) * g
     d = -il.direction
-    if renderer == "pbr":
-        bsdf = f"""<bsdf type="principled">
-            <texture type="bitmap" name="base_color">
+    def texture(name: str) -> str:
+        return f"""<texture type="bitmap" name="{name}">
                 <string name="filename" value="{texture_file}"/>
                 <boolean name="raw" value="true"/>
                 <string name="wrap_mode" value="clamp"/>
-            </texture>
+            </texture>"""
+
+    if renderer == "pbr":
+        bsdf = f"""<bsdf type="principled">
+            {texture("base_color")}
             <float name="roughness" value="{mat.roughness:.6g}"/>
             <float name="specular" value="{mat.specular:.6g}"/>
         </bsdf>"""
     else:
         bsdf = f"""<bsdf type="diffuse">
-            <texture type="bitmap" name="reflectance">
-                <string name="filename" value="{texture_file}"/>
-                <boolean name="raw" value="true"/>
-                <string name="wrap_mode" value="clamp"/>
-            </texture>
+            {texture("reflectance")}
         </bsdf>"""
     return f"""<?xml version="1.0" encoding="utf-8"?>
 <!-- mitsuface fit as a Mitsuba 3 scene (format mitsuface-fit-scene 1, model {p.model_id}).
