@@ -73,12 +73,6 @@ BACKGROUND = 0.18
 CROP_RADIUS_MM = 95.0
 NOW_LANDMARKS = (36, 39, 42, 45, 30, 48, 54)
 """iBUG ids of the 7 NoW alignment landmarks: eye corners, nose tip, mouth corners."""
-FILE_TO_IBUG = (list(range(0, 17)) + list(range(29, 34)) + list(range(43, 48)) + list(range(34, 43))
-                + list(range(17, 23)) + list(range(23, 29)) + list(range(48, 68)))
-"""james.ljson is grouped by label (chin, leye, reye, leyebrow, nose, reyebrow, mouth): the
-file indices of iBUG landmarks 0..67 (see ../shared/data/README.md)."""
-
-
 @dataclass(frozen=True)
 class View:
     name: str
@@ -153,14 +147,6 @@ def stats(d: np.ndarray) -> dict:
 
 
 # ------------------------------------------------------------------ the scan
-def read_ljson_ibug(path: Path) -> np.ndarray:
-    data = json.loads(path.read_text())
-    pts = np.array(data["groups"]["LJSON"]["landmarks"]["points"], np.float64)
-    if pts.shape != (68, 3):
-        raise SystemExit(f"{path}: expected 68 3-D points, found {pts.shape}")
-    return pts[FILE_TO_IBUG]
-
-
 class Scan:
     """The james scan rigidly aligned to the default model's frame (no scaling)."""
 
@@ -169,7 +155,9 @@ class Scan:
         from mitsuface.io.mesh import load_mesh, orient_outward
 
         mesh = load_mesh(SCAN_DIR / "james.obj")
-        lm = read_ljson_ibug(SCAN_DIR / "james.ljson")
+        from mitsuface.io.scan import load_scan_landmarks
+
+        lm = np.asarray(load_scan_landmarks(SCAN_DIR / "james.ljson"), np.float64)  # reordered to iBUG
         model_lm = model.vertices(model.mean_coefficients())[model.ibug68]
         inner = np.arange(17, 68)
         _, R, t = umeyama(lm[inner], model_lm[inner], scale=False)
