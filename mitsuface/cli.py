@@ -319,59 +319,22 @@ def _progress_printer():
 
 
 def _run_fit(args, images, landmarks, out) -> int:
-    from .fit.outputs import write_fit_outputs
-    from .fit.pipeline import fit_photos, load_photo
-    from .fit.schedule import default_schedule, load_schedule
-    from .io.image import exif_orientation
-    from .validate import check_fit_inputs, check_schedule_limits
+    from .batch.jobs import FitOptions, fit_and_write, fit_schedule, load_photos
+    from .validate import check_fit_inputs
 
     # every input is read and checked before the variant is chosen and the fit starts
-    lms = check_fit_inputs(images, landmarks, no_limits=args.no_limits, detector=getattr(args, "detector", "auto"))
-    schedule = load_schedule(args.schedule) if args.schedule else default_schedule(args.resolution)
-    if args.iterations_scale != 1.0:
-        schedule = schedule.scaled(args.iterations_scale)
-    check_schedule_limits(schedule, args.schedule or "--resolution/--iterations-scale", no_limits=args.no_limits)
-    photos = [load_photo(img, None if lm == "auto" else lm, allow_grey=args.allow_grey,
-                         detector_name=getattr(args, "detector", "auto"))
-              for img, lm in zip(images, lms)]
+    options = FitOptions.from_args(args)
+    lms = check_fit_inputs(images, landmarks, no_limits=args.no_limits, detector=options.detector)
+    schedule = fit_schedule(options)
+    photos = load_photos(images, lms, options)
     m = _model(args.model)
     _variant(args)
-    t0 = time.perf_counter()
-    pf = fit_photos(m, photos, renderer=args.renderer, schedule=schedule, seed=args.seed,
-                    callback=None if args.quiet else _progress_printer())
-    summary = _fit_summary(m, pf, time.perf_counter() - t0)
-    summary["deterministic"] = bool(args.deterministic)
-    summary["seed"] = int(args.seed)
-    for entry, img in zip(summary["images"], images):
-        entry["exif_orientation"] = exif_orientation(img)  # applied on reading (1 = none)
-    files = write_fit_outputs(m, pf, out, renderer=args.renderer, spp=args.spp,
-                              extra_files={"summary.json": lambda path: path.write_text(json.dumps(summary, indent=1))})
+    files, summary = fit_and_write(m, photos, images, out, options, schedule,
+                                   callback=None if args.quiet else _progress_printer())
     for name in sorted(files):
         print(files[name])
     print(json.dumps(summary, indent=1))
     return 0
-
-
-def _fit_summary(model, pf, seconds: float) -> dict:
-    from .fit.outputs import fitted_landmarks_px
-
-    per_image = []
-    for ph, p, lf in zip(pf.photos, pf.result.params, pf.landmark_fits):
-        lm = fitted_landmarks_px(model, p)
-        per_image.append({
-            "image": ph.source, "grey": ph.grey,
-            "landmark_error_px_mean": float(np.linalg.norm(lm - ph.landmarks, axis=1).mean()),
-            "landmark_only_fit_rms_px": float(lf.rms_px),
-        })
-    last = pf.result.history[-1] if pf.result.history else None
-    stages = [{"name": e.stage.name, "start_energy": e.start_energy, "best_energy": e.best_energy,
-               "backtracks": e.backtracks} for e in pf.result.stages]
-    return {"format": "mitsuface-fit-summary", "version": 1, "model_id": model.id,
-            "schedule": pf.result.schedule.to_dict(), "stages": stages,
-            "seconds": round(seconds, 2), "renderer": pf.result.renderer,
-            "stage_seconds": {k: round(v, 2) for k, v in pf.result.stage_times_s.items()},
-            "final_energy": None if last is None else last.energy,
-            "final_terms": None if last is None else last.terms, "images": per_image}
 
 
 def cmd_fit(args) -> int:
@@ -384,6 +347,25 @@ def cmd_demo(args) -> int:
     args.allow_grey = False
     args.no_limits = getattr(args, "no_limits", False)
     return _run_fit(args, [data_path("astronaut.png")], [str(data_path("astronaut.pts"))], args.out)
+
+
+def cmd_fit_batch(args) -> int:
+    """Exit status 0 when every job is done (or was complete already), 1 when some failed."""
+    from .batch.jobs import FitOptions
+    from .batch.manifest import read_manifest
+    from .fit.batch import fit_batch
+    from .validate import check_int, check_output_folder
+
+    check_output_folder("--out", args.out)
+    check_int("--workers", args.workers, 1, soft_max=256, no_limits=args.no_limits)
+    check_int("--retries", args.retries, 0, 100)
+    jobs = read_manifest(args.manifest, landmarks=args.landmarks)
+    res = fit_batch(jobs, args.out, options=FitOptions.from_args(args), executor=args.scheduler,
+                    workers=args.workers, retries=args.retries, progress=not args.quiet)
+    for name in sorted(res.files):
+        print(res.files[name])
+    print(json.dumps({"counts": res.counts, "wall_s": res.wall_s, "failed": res.failed}))
+    return 1 if res.failed else 0
 
 
 # ----------------------------------------------------------------- parser
@@ -543,6 +525,21 @@ def _parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="fit the default model to the bundled portrait")
     fit_args(p)
     p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("fit-batch", help="fit a dataset: a CSV manifest (image,landmarks,person) or a folder "
+                       "of images; resumable, on local warm workers or a Dask cluster")
+    p.add_argument("manifest", metavar="MANIFEST", help="CSV file (image,landmarks,person) or a folder of images")
+    p.add_argument("--landmarks", choices=("auto",), default=None,
+                   help="detect the landmarks of images without a .pts (default: the .pts beside each image)")
+    p.add_argument("--workers", type=int, default=None, help="local worker processes (default: one per 2 cores)")
+    p.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
+                   help="run the jobs on this Dask distributed scheduler instead of local workers")
+    p.add_argument("--retries", type=int, default=2, help="retries of a job that raised or whose worker died")
+    p.add_argument("--detector", choices=("auto", "mediapipe", "dlib"), default="auto",
+                   help="landmark detector for --landmarks auto")
+    p.add_argument("--allow-grey", action="store_true", help="accept grey photos (colour contrast starts at 0)")
+    fit_args(p)
+    p.set_defaults(func=cmd_fit_batch)
     _add_common_flags(ap, sub)
     return ap
 
