@@ -1,0 +1,313 @@
+"""``mitsuface fit-batch`` / ``fit_batch``: real fits in real worker processes.
+
+The dataset is made of crops of the bundled portrait (each with its own .pts), one of them a
+two-photo person, plus a corrupt image.  Every fit uses a one-stage 6-iteration schedule,
+the Phong renderer, 1 spp and ``--deterministic``, so that a fit in a warm batch worker,
+on a Dask worker and in a fresh ``mitsuface fit`` process must give the same parameters.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from mitsuface.data import data_path, default_model_path
+
+from conftest import run_cli
+
+pytestmark = pytest.mark.skipif(not default_model_path().exists(), reason="default model not built")
+
+SCHEDULE = """
+[[stage]]
+name = "coarse"
+iterations = 6
+resolution = 48
+spp = 1
+free = ["shape", "expression", "rotation", "translation", "ambient", "directed", "gains"]
+n_shape = 5
+"""
+FIT_FLAGS = ["--renderer", "phong", "--spp", "1", "--deterministic"]
+CROPS = {"a": (0, 0, 512, 512), "b": (100, 20, 356, 276), "c": (120, 0, 340, 220), "e": (80, 40, 400, 360)}
+GOOD_JOBS = {"alpha": ["a"], "beta": ["b", "c"], "e": ["e"]}
+"""Job name -> its photos (beta: one person, two photos)."""
+CHROMIUM = Path("/usr/bin/chromium")
+
+
+def _cli(*args) -> list[str]:
+    return [sys.executable, "-m", "mitsuface.cli", *map(str, args)]
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    """Photos, landmarks, the schedule, a CSV manifest and the sequential reference fits."""
+    from mitsuface.io.landmarks import read_pts, write_pts
+
+    d = tmp_path_factory.mktemp("batch")
+    photos = d / "photos"
+    photos.mkdir()
+    im = Image.open(data_path("astronaut.png")).convert("RGB")
+    lm = read_pts(data_path("astronaut.pts"))
+    for name, (x0, y0, x1, y1) in CROPS.items():
+        s = 256.0 / (x1 - x0)
+        im.crop((x0, y0, x1, y1)).resize((256, 256), Image.LANCZOS).save(photos / f"{name}.png")
+        write_pts(photos / f"{name}.pts", (lm - [x0, y0]) * s)
+    (photos / "d.png").write_bytes(b"\x89PNG\r\n\x1a\n" + os.urandom(300))  # corrupt
+    shutil.copy(photos / "a.pts", photos / "d.pts")
+    sched = d / "quick.toml"
+    sched.write_text(SCHEDULE)
+    manifest = d / "manifest.csv"
+    with open(manifest, "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["image", "landmarks", "person"])
+        w.writerow(["photos/a.png", "photos/a.pts", "alpha"])
+        w.writerow(["photos/b.png", "photos/b.pts", "beta"])
+        w.writerow(["photos/d.png", "photos/d.pts", "delta"])
+        w.writerow(["photos/c.png", "photos/c.pts", "beta"])
+        w.writerow(["photos/e.png", "", ""])  # .pts beside it; its own job, named after the image
+    refs = {}
+    for job, names in GOOD_JOBS.items():
+        out = d / "ref" / job
+        run_cli("fit", *[photos / f"{n}.png" for n in names], "--landmarks", *[photos / f"{n}.pts" for n in names],
+                "--schedule", sched, *FIT_FLAGS, "--quiet", "--out", out)
+        refs[job] = out
+    return {"dir": d, "photos": photos, "schedule": sched, "manifest": manifest, "refs": refs}
+
+
+def _params(folder: Path, i: int = 0):
+    from mitsuface.params import RenderParameters
+
+    return RenderParameters.load(folder / f"params{'' if i == 0 else f'_{i}'}.json")
+
+
+def assert_same_fits(out: Path, refs: dict) -> None:
+    """Every good job's parameters equal the sequential fit's (deterministic mode: to float precision)."""
+    for job, names in GOOD_JOBS.items():
+        for i in range(len(names)):
+            a, b = _params(out / job, i), _params(refs[job], i)
+            for field in ("shape", "expression", "color"):
+                np.testing.assert_allclose(getattr(a.coefficients, field), getattr(b.coefficients, field),
+                                           rtol=1e-5, atol=1e-5, err_msg=f"{job} image {i} {field}")
+            np.testing.assert_allclose(a.pose.translation_mm, b.pose.translation_mm, atol=1e-3)
+            np.testing.assert_allclose([a.pose.azimuth_rad, a.pose.elevation_rad, a.pose.roll_rad],
+                                       [b.pose.azimuth_rad, b.pose.elevation_rad, b.pose.roll_rad], atol=1e-6)
+
+
+def _results(out: Path) -> dict[str, dict]:
+    doc = json.loads((out / "results.json").read_text())
+    assert doc["format"] == "mitsuface-batch-results" and doc["model_id"].startswith("ict-face")
+    return {r["job"]: r for r in doc["jobs"]}
+
+
+def _kill_when_running(out: Path, job: str, sig=signal.SIGKILL, timeout: float = 300.0,
+                       proc: subprocess.Popen | None = None) -> int:
+    """SIGKILL the worker process that runs ``job`` (read from its running marker); its pid."""
+    marker = out / ".mitsuface-batch" / "running" / f"{job}.json"
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        if proc is not None and proc.poll() is not None:
+            raise AssertionError(f"fit-batch ended before {job} started:\n{proc.stderr.read()}")
+        try:
+            pid = json.loads(marker.read_text())["pid"]
+        except (OSError, ValueError, KeyError):
+            time.sleep(0.02)
+            continue
+        os.kill(pid, sig)
+        return pid
+    raise AssertionError(f"job {job} never started")
+
+
+def _no_temporaries(out: Path) -> None:
+    left = [p.name for p in out.iterdir() if p.name.startswith(".") and (".new." in p.name or ".old." in p.name)]
+    assert not left, left
+
+
+@pytest.fixture(scope="module")
+def local_run(data):
+    """The CLI on the local pool (2 workers); alpha's worker is SIGKILLed mid-fit."""
+    out = data["dir"] / "local"
+    proc = subprocess.Popen(_cli("fit-batch", data["manifest"], "--out", out, "--workers", 2, "--schedule",
+                                 data["schedule"], *FIT_FLAGS), stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    killed = _kill_when_running(out, "alpha", proc=proc)
+    stdout, stderr = proc.communicate(timeout=600)
+    return {"out": out, "rc": proc.returncode, "stdout": stdout, "stderr": stderr, "killed": killed}
+
+
+def test_local_pool_matches_sequential_fits_and_survives_a_killed_worker_and_a_corrupt_photo(data, local_run):
+    out, rc, stderr = local_run["out"], local_run["rc"], local_run["stderr"]
+    assert rc == 1, stderr  # some job failed
+    res = _results(out)
+    assert set(res) == {"alpha", "beta", "delta", "e"}
+    assert res["delta"]["status"] == "failed" and "d.png" in res["delta"]["error"]
+    assert res["delta"]["attempts"] == 1  # bad input: recorded, not retried
+    assert not (out / "delta").exists()
+    alpha = res["alpha"]
+    assert alpha["status"] == "done" and alpha["attempts"] == 2, alpha
+    assert f"worker process {local_run['killed']} died" in alpha["errors"][0]
+    for job in GOOD_JOBS:
+        assert res[job]["status"] == "done", res[job]
+        assert res[job]["landmark_error_px"] < 25 and np.isfinite(res[job]["final_energy"])
+        assert res[job]["terms"] and res[job]["model_id"] == res["alpha"]["model_id"]
+        assert (out / job / "job.json").is_file() and (out / job / "report.png").is_file()
+        assert (out / "thumbnails" / f"{job}.png").is_file()
+    assert len(res["beta"]["images"]) == 2 and (out / "beta" / "params_1.json").is_file()
+    assert_same_fits(out, data["refs"])
+    _no_temporaries(out)
+    assert not any((out / ".mitsuface-batch" / "running").glob("*.json"))
+    # the progress line: plain lines (stderr is not a terminal) with the counts and the rate
+    assert "finished: 3 done, 1 failed, 0 running, 0 skipped" in stderr and "fits/h" in stderr
+    rows = list(csv.DictReader((out / "results.csv").open()))
+    assert [r["job"] for r in rows] == ["alpha", "beta", "delta", "e"]
+    assert float(rows[0]["landmark_error_px"]) == pytest.approx(alpha["landmark_error_px"])
+    assert json.loads(rows[0]["options"])["seed"] == 0
+
+
+def test_a_rerun_skips_complete_jobs_and_checks_their_key(data, local_run):
+    from mitsuface.batch.jobs import FitOptions, is_complete, job_key
+    from mitsuface.batch.manifest import read_manifest
+
+    out = local_run["out"]
+    before = {j: (out / j / "job.json").stat().st_mtime_ns for j in GOOD_JOBS}
+    r = run_cli("fit-batch", data["manifest"], "--out", out, "--workers", 1, "--schedule", data["schedule"],
+                *FIT_FLAGS, check=False)
+    assert r.returncode == 1  # delta still fails
+    res = _results(out)
+    assert {j: res[j]["status"] for j in res} == {"alpha": "skipped", "beta": "skipped", "e": "skipped",
+                                                  "delta": "failed"}
+    assert {j: (out / j / "job.json").stat().st_mtime_ns for j in GOOD_JOBS} == before
+    assert res["alpha"]["landmark_error_px"] is not None  # figures carried over from job.json
+    # what makes a result stale: other options, another input, a damaged output
+    jobs = {j.name: j for j in read_manifest(data["manifest"])}
+    doc = json.loads((out / "alpha" / "job.json").read_text())
+    key = doc["key"]
+    assert is_complete(out / "alpha", key)
+    other = dict(key, options={**key["options"], "seed": 1})
+    assert not is_complete(out / "alpha", other)
+    from mitsuface.fit.batch import _model_id
+    from mitsuface.batch.jobs import fit_schedule
+
+    opts = FitOptions(schedule=str(data["schedule"]), renderer="phong", spp=1, deterministic=True)
+    assert job_key(jobs["alpha"], _model_id(None), opts.key(fit_schedule(opts))) == key
+    assert not is_complete(out / "alpha", dict(key, inputs=[{**key["inputs"][0], "image_sha256": "0" * 64}]))
+
+
+def test_dask_cluster_matches_sequential_fits_and_records_a_killed_worker(data, tmp_path):
+    distributed = pytest.importorskip("distributed")
+    from mitsuface.batch.manifest import read_manifest
+    from mitsuface.fit.batch import FitOptions, fit_batch
+
+    jobs = read_manifest(data["manifest"])
+    opts = FitOptions(schedule=str(data["schedule"]), renderer="phong", spp=1, deterministic=True)
+    out = tmp_path / "dask"
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                  dashboard_address=None) as cluster, distributed.Client(cluster) as client:
+        import threading
+
+        killed = []
+        t = threading.Thread(target=lambda: killed.append(_kill_when_running(out, "beta")), daemon=True)
+        t.start()
+        res = fit_batch(jobs, out, options=opts, executor=client, progress=False)
+        t.join(5)
+    rows = {r["job"]: r for r in res.rows}
+    assert res.counts == {"done": 3, "skipped": 0, "failed": 1, "not run": 0}, rows
+    assert rows["delta"]["status"] == "failed" and "d.png" in rows["delta"]["error"]
+    assert killed and rows["beta"]["attempts"] == 2, rows["beta"]
+    assert f":{killed[0]} died while fitting" in rows["beta"]["errors"][0]
+    assert_same_fits(out, data["refs"])
+    assert _results(out)["e"]["status"] == "done"
+    _no_temporaries(out)
+
+
+def test_ctrl_c_leaves_complete_results_and_the_rerun_does_only_the_missing_jobs(data, tmp_path):
+    out = tmp_path / "interrupted"
+    args = ["--out", out, "--workers", 1, "--schedule", data["schedule"], *FIT_FLAGS]
+    # Ctrl-C at a terminal: SIGINT to the whole process group (coordinator and workers)
+    proc = subprocess.Popen(_cli("fit-batch", data["manifest"], *args), stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    marker = out / ".mitsuface-batch" / "running" / "beta.json"
+    t0 = time.monotonic()
+    while not marker.exists():  # alpha is complete, beta is being fitted
+        assert proc.poll() is None and time.monotonic() - t0 < 300, proc.stderr.read() if proc.poll() else "timeout"
+        time.sleep(0.02)
+    time.sleep(1.0)
+    os.killpg(proc.pid, signal.SIGINT)
+    _, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 130, stderr
+    assert "stopped by SIGINT" in stderr and "Traceback" not in stderr
+    assert sorted(p.name for p in out.iterdir() if not p.name.startswith(".")) == \
+        ["alpha", "report.html", "results.csv", "results.json", "thumbnails"]
+    _no_temporaries(out)
+    res = _results(out)
+    assert res["alpha"]["status"] == "done" and res["beta"]["status"] == "not run"
+    alpha_doc = (out / "alpha" / "job.json").read_bytes()
+    r = run_cli("fit-batch", data["manifest"], *args, check=False)
+    assert r.returncode == 1, r.stderr
+    res = _results(out)
+    assert {j: res[j]["status"] for j in res} == {"alpha": "skipped", "beta": "done", "e": "done", "delta": "failed"}
+    assert (out / "alpha" / "job.json").read_bytes() == alpha_doc
+    assert_same_fits(out, data["refs"])
+
+
+def test_report_html_renders_in_headless_chromium(local_run, tmp_path):
+    if not CHROMIUM.exists():
+        pytest.skip(f"needs {CHROMIUM} (Debian package chromium) for the browser check")
+    page = local_run["out"] / "report.html"
+    text = page.read_text()
+    assert 'src="thumbnails/alpha.png"' in text and 'href="alpha/report.png"' in text and "file://" not in text
+    shot = tmp_path / "shot.png"
+    r = subprocess.run([str(CHROMIUM), "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
+                        "--no-first-run", "--disable-background-networking", "--disable-component-update",
+                        "--disable-sync", f"--user-data-dir={tmp_path / 'profile'}", f"--screenshot={shot}",
+                        "--window-size=1200,900", page.as_uri()], capture_output=True, text=True, timeout=120)
+    assert shot.is_file(), r.stderr
+    img = np.asarray(Image.open(shot).convert("RGB"), np.float32)
+    assert img.shape == (900, 1200, 3)
+    assert img.std() > 20  # not blank
+    # the thumbnails were loaded: the photos' skin tones appear (a page of text alone is grey on white)
+    r_, g_, b_ = img[..., 0], img[..., 1], img[..., 2]
+    assert ((r_ - b_ > 40) & (r_ > 120)).mean() > 0.01
+
+
+def test_manifest_forms_and_bad_manifests(tmp_path):
+    from mitsuface.batch.executors import WorkerMismatchError, check_identities
+    from mitsuface.batch.manifest import read_manifest
+    from mitsuface.io.errors import InputFileError
+
+    (tmp_path / "x y.png").write_bytes(b"")
+    (tmp_path / "z.JPG").write_bytes(b"")
+    (tmp_path / ".hidden.png").write_bytes(b"")
+    (tmp_path / "notes.txt").write_text("")
+    jobs = read_manifest(tmp_path)
+    assert [(j.name, Path(j.landmarks[0]).name) for j in jobs] == [("x_y", "x y.pts"), ("z", "z.pts")]
+    assert read_manifest(tmp_path, landmarks="auto")[0].landmarks == ("auto",)
+    m = tmp_path / "m.csv"
+    m.write_text("image,person\nx y.png,results.csv\nz.JPG,\n/abs/q.png,results.csv\n")
+    jobs = read_manifest(m)
+    assert [j.name for j in jobs] == ["job_results.csv", "z"]
+    assert jobs[0].images == (str(tmp_path / "x y.png"), "/abs/q.png")
+    for text, what in (("", "empty"), ("photo,pts\n", "'image' column"), ("image,colour\na.png,red\n", "colour"),
+                       ("image\n", "only the header"), ("image,person\n,p\n", "line 2")):
+        m.write_text(text)
+        with pytest.raises(InputFileError, match=what):
+            read_manifest(m)
+    r = run_cli("fit-batch", tmp_path / "missing.csv", "--out", tmp_path / "o", check=False)
+    assert r.returncode == 2 and "missing.csv" in r.stderr and "Traceback" not in r.stderr
+    r = run_cli("fit-batch", tmp_path, "--out", tmp_path / "o", "--workers", 0, check=False)
+    assert r.returncode == 2 and "--workers" in r.stderr
+    ident = {"mitsuface": "0.1.0", "code": "c", "model_id": "m", "variant": "llvm_ad_rgb", "mitsuba": "3.9.1",
+             "drjit": "1.5.0", "host": "h", "pid": 1}
+    assert check_identities([ident, dict(ident, pid=2)], {"model_id": "m"})["variant"] == "llvm_ad_rgb"
+    with pytest.raises(WorkerMismatchError, match="h:2: expected variant llvm_ad_rgb"):
+        check_identities([ident, dict(ident, pid=2, variant="cuda_ad_rgb")], {})
+    with pytest.raises(WorkerMismatchError, match="expected model_id other"):
+        check_identities([ident], {"model_id": "other"})
