@@ -36,6 +36,8 @@ class AlbedoSource:
 
     #: (T,) model vertex per mesh vertex, or None for the model's own vertices
     vertex_ids: np.ndarray | None = None
+    #: Dr.Jit arrays a frozen function must see as inputs (see FaceRenderer)
+    DRJIT_STRUCT: dict = {}
 
     def prepare(self, model: MorphableModel) -> None:
         """Bind to the model (called once by the renderer before building the mesh)."""
@@ -98,12 +100,15 @@ class TextureAlbedo(AlbedoSource):
             UV layout.
     """
 
+    DRJIT_STRUCT = {"_tri": list, "_uv_vid": object}
+
     def __init__(self, texture: np.ndarray):
         tex = np.asarray(texture, np.float32)
         if tex.ndim != 3 or tex.shape[2] != 3 or not np.all(np.isfinite(tex)):
             raise ValueError(f"texture must be a finite (H, W, 3) image, got shape {tex.shape}")
         self.texture = np.ascontiguousarray(np.clip(tex, 0.0, 1.0))
         self.layout = None
+        self._tri, self._uv_vid = [], None
 
     @property
     def shape(self) -> tuple[int, int, int]:

@@ -24,6 +24,8 @@ class DrLinear:
             row-major (segment s uses entries s*k .. s*k + k - 1).
     """
 
+    DRJIT_STRUCT = {"mean": object, "basis": object, "_col": object, "_w": list}
+
     def __init__(self, mean, scaled_basis, segment_weights=None):
         B = np.ascontiguousarray(scaled_basis, dtype=np.float32)
         self.dim, self.k = B.shape
@@ -31,6 +33,7 @@ class DrLinear:
         self.basis = mi.Float(B.reshape(-1))  # index d * k + j
         self._col = dr.arange(mi.UInt32, self.dim * self.k) % max(self.k, 1)
         self.n_segments = 0
+        self._w = []
         if segment_weights is not None and self.k > 0:
             W = np.repeat(np.asarray(segment_weights, np.float32), 3, axis=1)  # (S, dim)
             self.n_segments = W.shape[0]
@@ -62,6 +65,8 @@ class DrMorphableModel:
         n_shape, n_color, n_expression: how many components to carry (``None``: all).
         segmented: also prepare per-segment evaluation (needs ``model.segments``).
     """
+
+    DRJIT_STRUCT = {"shape": object, "color": object, "expression": object, "_vid": object}
 
     def __init__(self, model: MorphableModel, *, n_shape=None, n_color=None, n_expression=None,
                  segmented: bool = False):

@@ -31,9 +31,13 @@ from .albedo_source import AlbedoSource, VertexAlbedo, gather3
 from .drmodel import DrMorphableModel, rotation_dr
 from .variables import from_variables, to_variables
 
-__all__ = ["RenderSettings", "FaceRenderer", "RenderedImage", "RENDERERS", "PBR_INTEGRATORS"]
+__all__ = ["RenderSettings", "FaceRenderer", "RenderedImage", "RENDERERS", "PBR_INTEGRATORS", "GEOMETRY_KEYS"]
 
 RENDERERS = ("pbr", "phong")
+GEOMETRY_KEYS = frozenset({"shape", "expression", "rotation", "translation"})
+"""The variables that move the mesh (writing them rebuilds the BVH)."""
+VARIABLE_WRITES = GEOMETRY_KEYS | {"color", "texture", "focal", "light", "directed", "ambient"}
+"""Every variable :meth:`FaceRenderer.update` writes into the scene."""
 PBR_INTEGRATORS = ("direct", "prb", "path", "direct_projective")
 MM = 1.0e-3  # metres per millimetre
 AMBIENT_SAMPLING_WEIGHT = 1.0e-4
@@ -135,7 +139,12 @@ class FaceRenderer:
         img = r.render(v, seed=0)
         loss = dr.mean(dr.square(img.rgb - target))  # ...
         dr.backward(loss)
+
+    The renderer is a Dr.Jit PyTree (``DRJIT_STRUCT``): passed to a ``dr.freeze``
+    function, its model arrays and its scene are traversed as inputs.
     """
+
+    DRJIT_STRUCT = {"dm": object, "scene": object, "albedo": object, "_pix": object, "_split_ids": object}
 
     def __init__(self, model: MorphableModel, camera: Camera, settings: RenderSettings = RenderSettings(),
                  *, albedo: AlbedoSource | None = None):
@@ -152,6 +161,8 @@ class FaceRenderer:
         self.params = mi.traverse(self.scene)
         self._keys = self._parameter_keys()
         self._pix = dr.arange(mi.UInt32, camera.width_px * camera.height_px)
+        ids = self.albedo.vertex_ids
+        self._split_ids = None if ids is None else mi.UInt32(np.asarray(ids, np.uint32))
 
     # ------------------------------------------------------------------ build
     def _mesh(self) -> mi.Mesh:
@@ -270,30 +281,44 @@ class FaceRenderer:
         a = v[key]
         return mi.Color3f(dr.gather(mi.Float, a, 0), dr.gather(mi.Float, a, 1), dr.gather(mi.Float, a, 2))
 
-    def update(self, v: dict[str, mi.Float]) -> None:
-        """Write the variables into the scene (keeps the AD graph)."""
+    def update(self, v: dict[str, mi.Float], keys=None) -> mi.Point3f | None:
+        """Write the variables into the scene (keeps the AD graph).
+
+        Args:
+            keys: which variables changed (default: all).  The mesh (and with it the
+                Embree BVH, 15 ms for the default model) is rewritten only when one of
+                :data:`GEOMETRY_KEYS` is among them; the albedo only for ``color`` or
+                ``texture``, the field of view for ``focal``, the lights for theirs.
+        Returns:
+            The camera-frame vertex positions (mm) when the geometry was written, else None.
+        """
         k, cam = self._keys, self.camera
-        P = self.camera_points_mm(v)
-        self.last_points_mm = P
-        ids = self.albedo.vertex_ids
-        if ids is None:
-            self.params[k["positions"]] = dr.ravel(P * MM)
-        else:  # the mesh is split along UV seams: one Mitsuba vertex per UV
-            idx = getattr(self, "_split_ids", None)
-            if idx is None:
-                idx = self._split_ids = mi.UInt32(np.asarray(ids, np.uint32))
-            self.params[k["positions"]] = dr.ravel(gather3(mi.Point3f, P, idx) * MM)
-            self.params[k["normals"]] = dr.ravel(self.albedo.normals(P))
-        self.albedo.write(self.params, self._albedo_key, v, self.dm, self.n_segments > 0)
-        f = dr.gather(mi.Float, v["focal"], 0)
-        self.params[k["fov"]] = 2.0 * dr.atan(cam.width_px / (2.0 * f)) * (180.0 / math.pi)
-        cx, cy = cam.principal_point
-        self.params[k["ppx"]] = mi.Float((cam.width_px / 2 - cx) / cam.width_px)
-        self.params[k["ppy"]] = mi.Float((cam.height_px / 2 - cy) / cam.height_px)
-        self.params[k["light_direction"]] = self.light_direction(v)
-        self.params[k["directed"]] = self._rgb3("directed", v)
-        self.params[k["ambient"]] = self._rgb3("ambient", v)
+        keys = VARIABLE_WRITES if keys is None else frozenset(keys)
+        P = None
+        if keys & GEOMETRY_KEYS:
+            P = self.camera_points_mm(v)
+            self.last_points_mm = P
+            if self._split_ids is None:
+                self.params[k["positions"]] = dr.ravel(P * MM)
+            else:  # the mesh is split along UV seams: one Mitsuba vertex per UV
+                self.params[k["positions"]] = dr.ravel(gather3(mi.Point3f, P, self._split_ids) * MM)
+                self.params[k["normals"]] = dr.ravel(self.albedo.normals(P))
+        if keys & {"color", "texture"}:
+            self.albedo.write(self.params, self._albedo_key, v, self.dm, self.n_segments > 0)
+        if "focal" in keys:
+            f = dr.gather(mi.Float, v["focal"], 0)
+            self.params[k["fov"]] = 2.0 * dr.atan(cam.width_px / (2.0 * f)) * (180.0 / math.pi)
+            cx, cy = cam.principal_point
+            self.params[k["ppx"]] = mi.Float((cam.width_px / 2 - cx) / cam.width_px)
+            self.params[k["ppy"]] = mi.Float((cam.height_px / 2 - cy) / cam.height_px)
+        if "light" in keys:
+            self.params[k["light_direction"]] = self.light_direction(v)
+        if "directed" in keys:
+            self.params[k["directed"]] = self._rgb3("directed", v)
+        if "ambient" in keys:
+            self.params[k["ambient"]] = self._rgb3("ambient", v)
         self.params.update()
+        return P
 
     # ----------------------------------------------------------------- render
     def render(self, v: dict[str, mi.Float], *, seed: int = 0, spp: int | None = None,
@@ -305,6 +330,13 @@ class FaceRenderer:
         about 70 % of an iteration's cost with ``direct``.
         """
         self.update(v)
+        return self.render_written(v, seed=seed, spp=spp, seed_grad=seed_grad, spp_grad=spp_grad)
+
+    def render_written(self, v: dict[str, mi.Float], *, seed=0, spp: int | None = None,
+                       seed_grad=None, spp_grad: int | None = None) -> RenderedImage:
+        """Render the scene as the last :meth:`update` left it (``v`` supplies only the
+        colour transform).  No host reads and no scene update: it may run inside a frozen
+        function, with ``seed`` an ``mi.UInt32`` (see :mod:`mitsuface.fit.optimize`)."""
         spp = self.settings.spp if spp is None else int(spp)
         kwargs = {} if seed_grad is None else {"seed_grad": seed_grad}
         if spp_grad is not None:
