@@ -354,9 +354,11 @@ def cmd_fit_batch(args) -> int:
     from .batch.jobs import FitOptions
     from .batch.manifest import read_manifest
     from .fit.batch import fit_batch
-    from .validate import check_int, check_output_folder
+    from .validate import check_int, check_output_folder, require_extra
 
     check_output_folder("--out", args.out)
+    if args.scheduler:
+        require_extra("--scheduler", "a Dask cluster", "dask", ("distributed",))
     check_int("--workers", args.workers, 1, soft_max=256, no_limits=args.no_limits)
     check_int("--retries", args.retries, 0, 100)
     jobs = read_manifest(args.manifest, landmarks=args.landmarks)
