@@ -26,19 +26,20 @@ def image_error(rgb, target, weight):
     return dr.sum(weight * sq) / dr.maximum(dr.sum(weight), 1.0)
 
 
-def robust_image_error(rgb, target, weight, scale: float):
+def robust_image_error(rgb, target, weight, scale):
     """Mean Cauchy error over the weighted pixels (a robust E_I per pixel).
 
     ρ(r) = c² log(1 + |I_p − T_p|² / c²): |I_p − T_p|² for residuals well below ``scale``
-    (= c, linear RGB units), growing only logarithmically beyond it, so that pixels the
-    model cannot explain (occluders, hair, highlights) pull on the fit with bounded force.
+    (= c, linear RGB units; a number or a Dr.Jit Float of width 1), growing only
+    logarithmically beyond it, so that pixels the model cannot explain (occluders, hair,
+    highlights) pull on the fit with bounded force.
 
     Returns:
         Float: Σ_p w_p ρ(r_p) / Σ_p w_p.
     """
     d = rgb - target
     sq = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
-    c2 = float(scale) ** 2
+    c2 = float(scale) ** 2 if isinstance(scale, (int, float)) else dr.square(scale)
     return dr.sum(weight * dr.log(1.0 + sq / c2)) * c2 / dr.maximum(dr.sum(weight), 1.0)
 
 

@@ -41,7 +41,8 @@ from .schedule import Schedule, Stage
 
 __all__ = ["FitTarget", "FitEvent", "StageEnd", "FitResult", "FitDivergedError", "fit", "BOUNDS",
            "IdentityVariables", "ImageVariables", "FitVariables", "assemble_energy", "stage_energy",
-           "resize_image", "stage_camera", "mix_seed", "occlusion_mask"]
+           "resize_image", "stage_camera", "mix_seed", "occlusion_mask", "write_views", "adam_direction",
+           "freezing_enabled", "frozen_recordings"]
 
 BOUNDS = {
     "shape": (-4.0, 4.0), "color": (-4.0, 4.0), "expression": (0.0, 1.0),
@@ -140,6 +141,8 @@ class FitResult:
     schedule: Schedule
     renderer: str
     stages: tuple[StageEnd, ...] = ()
+    traces: int = 0
+    """How often the frozen iteration functions were traced (recorded) during this fit."""
 
 
 @dataclass(frozen=True)
@@ -237,16 +240,17 @@ def _active_mask(k_total: int, k_active: int | None, n_segments: int):
 
 @dataclass(frozen=True, eq=False)
 class _View:
-    """Per-image constants of one stage (internal)."""
+    """Per-image constants of one stage (internal).  A Dr.Jit PyTree: the frozen energy
+    takes it as an input, so that every array (and the renderer's scene) is traversed;
+    the noise levels are Dr.Jit values so that one recording serves every photo."""
 
     renderer: object
     target: object
     valid: object
-    landmarks: tuple | None   # (u, v, weights) Dr.Jit arrays at the stage's resolution
-    base: RenderParameters
+    landmarks: tuple | None   # (u, v, weights, vertex ids) Dr.Jit arrays at the stage's resolution
     start: dict
-    sigma_image: float
-    sigma_landmark_px: float
+    sigma_image: object       # mi.Float, width 1
+    sigma_landmark_px: object  # mi.Float, width 1
 
 
 @dataclass(frozen=True, eq=False)
@@ -328,45 +332,208 @@ def occlusion_mask(rgb: np.ndarray, target: np.ndarray, sigma: float, threshold:
 
 
 # ------------------------------------------------------------------ energy
-def assemble_energy(model: MorphableModel, views: Sequence[_View], x: FitVariables, stage: Stage,
-                    masks: dict, expr_energy: _ExpressionEnergy, seed_base: int, iteration: int):
-    """The energy of one iteration (one render per image) and its named terms.
+@dataclass(frozen=True)
+class _EnergyConfig:
+    """The Python constants of a stage's energy (hashable: a frozen function keys its
+    recordings on them, so one recording serves every fit with the same schedule)."""
 
+    free: tuple
+    image_pixels: float
+    robust_scale: float
+    sigma_rho: tuple          # ((key, sigma), ...) of the free rendering variables
+    shape_prior: float
+    color_prior: float
+    spp_grad: int | None
+    landmarks: bool
+
+    @staticmethod
+    def of(stage: Stage) -> "_EnergyConfig":
+        w = stage.weights
+        rho = tuple((k, float(w.sigma_rho[k])) for k in RHO_KEYS if k in stage.free and k in w.sigma_rho)
+        return _EnergyConfig(tuple(stage.free), float(w.image_pixels), float(w.robust_scale), rho,
+                             float(w.shape_prior), float(w.color_prior), stage.spp_grad, bool(stage.landmarks))
+
+
+def _masked(x: FitVariables, ti: int, masks: dict) -> dict:
+    """Image ``ti``'s renderer variables; inactive components keep their values and get no gradient."""
+    v = x.renderer_dict(ti)
+    for key in ("shape", "color", "expression"):
+        val = v[key]
+        v[key] = dr.detach(val) + (val - dr.detach(val)) * masks[key]
+    return v
+
+
+def write_views(views: Sequence[_View], x: FitVariables, masks: dict, keys) -> tuple:
+    """Write the variables ``keys`` of every image into its scene (outside the frozen
+    energy: a new mesh needs Embree's BVH rebuilt on the host).
+
+    Returns:
+        Per image, the camera-frame vertex positions (mm) when the geometry was written, else None.
+    """
+    return tuple(vw.renderer.update(_masked(x, ti, masks), keys) for ti, vw in enumerate(views))
+
+
+def assemble_energy(views: Sequence[_View], x: FitVariables, points: Sequence, cfg: _EnergyConfig,
+                    masks: dict, expr_energy: "_ExpressionEnergy", seeds: Sequence):
+    """The energy of one iteration (one render per image, of the scenes :func:`write_views`
+    left) and its named terms.
+
+    Args:
+        points: per image, its vertex positions (mm, camera frame) for the landmark term.
+        seeds: per image, the sampler seed (``mi.UInt32`` inside a frozen function).
     Returns:
         (total, terms): Dr.Jit Floats of width 1; ``terms`` by name (``image0``,
         ``landmarks0``, ``expression_prior0``, ``rho_<key>0``, ``shape_prior``, ``color_prior``).
     """
-    w = stage.weights
     terms: dict[str, object] = {}
     n_seg = views[0].renderer.n_segments
     for ti, vw in enumerate(views):
-        v = x.renderer_dict(ti)
-        for key in ("shape", "color", "expression"):
-            # inactive components keep their values and receive no gradient
-            val = v[key]
-            v[key] = dr.detach(val) + (val - dr.detach(val)) * masks[key]
-        img = vw.renderer.render(v, seed=seed_base + iteration * len(views) + ti, spp_grad=stage.spp_grad)
+        v = _masked(x, ti, masks)
+        img = vw.renderer.render_written(v, seed=seeds[ti], spp_grad=cfg.spp_grad)
         weight = img.interior * vw.valid
-        c = w.robust_scale * vw.sigma_image
-        terms[f"image{ti}"] = robust_image_error(img.rgb, vw.target, weight, c) * (w.image_pixels / vw.sigma_image ** 2)
-        if vw.landmarks is not None:
-            lu, lv, lw = vw.landmarks
-            u, vv = vw.renderer.projected_vertices(v, model.ibug68)
-            terms[f"landmarks{ti}"] = landmark_error(u, vv, lu, lv, lw) / (vw.sigma_landmark_px ** 2)
-        if "expression" in stage.free:
+        terms[f"image{ti}"] = (robust_image_error(img.rgb, vw.target, weight, vw.sigma_image * cfg.robust_scale)
+                               * cfg.image_pixels / dr.square(vw.sigma_image))
+        if vw.landmarks is not None and cfg.landmarks:
+            lu, lv, lw, ids = vw.landmarks
+            u, vv = vw.renderer.projected_vertices(v, ids, points=points[ti])
+            terms[f"landmarks{ti}"] = landmark_error(u, vv, lu, lv, lw) / dr.square(vw.sigma_landmark_px)
+        if "expression" in cfg.free:
             terms[f"expression_prior{ti}"] = expr_energy(v["expression"])
-        for key in RHO_KEYS:
-            if key in stage.free and key in w.sigma_rho:
-                terms[f"rho_{key}{ti}"] = rho_prior(v[key], vw.start[key], w.sigma_rho[key])
+        for key, sigma in cfg.sigma_rho:
+            terms[f"rho_{key}{ti}"] = rho_prior(v[key], vw.start[key], sigma)
     # per-segment coefficients: the prior is averaged over the segments, so that equal
     # coefficients in every segment cost what the global face costs
     seg_norm = 1.0 / max(n_seg, 1)
-    terms["shape_prior"] = sum_of_squares(x.identity.shape * masks["shape"]) * (w.shape_prior * seg_norm)
-    terms["color_prior"] = sum_of_squares(x.identity.color * masks["color"]) * (w.color_prior * seg_norm)
+    terms["shape_prior"] = sum_of_squares(x.identity.shape * masks["shape"]) * (cfg.shape_prior * seg_norm)
+    terms["color_prior"] = sum_of_squares(x.identity.color * masks["color"]) * (cfg.color_prior * seg_norm)
     total = None
     for t in terms.values():
         total = t if total is None else total + t
     return total, terms
+
+
+def _energy_and_backward(views, x, points, cfg, masks, expr_energy, seeds):
+    """One iteration's energy, its gradient (``dr.backward``) and the terms as one array
+    ``[total, term_0, term_1, ...]`` (one host read per iteration, when it is read)."""
+    total, terms = assemble_energy(views, x, points, cfg, masks, expr_energy, seeds)
+    dr.backward(total)
+    return total, dr.concat([total] + list(terms.values()))
+
+
+# ------------------------------------------------------------------ the step
+@dataclass(frozen=True)
+class _StepConfig:
+    """The Python constants of a stage's step (hashable, see :class:`_EnergyConfig`)."""
+
+    learning_rates: tuple     # ((optimiser name, lr), ...)
+    rise_tolerance: float | None
+    beta_1: float = 0.9
+    beta_2: float = 0.999
+    epsilon: float = 1e-8
+
+
+@dataclass
+class _StepState:
+    """Adam's state and the stage's bookkeeping, all on the Dr.Jit side (a PyTree).
+
+    ``x``, ``m``, ``s``, ``best_x``, ``lo``, ``hi``: dicts by optimiser name; ``t``, ``best_e``,
+    ``lr_scale``, ``failures``, ``backtracks``: Floats of width 1.
+    """
+
+    x: dict
+    m: dict
+    s: dict
+    t: object
+    best_x: dict
+    best_e: object
+    lr_scale: object
+    failures: object
+    backtracks: object
+    lo: dict
+    hi: dict
+
+
+def adam_direction(g, m, s, t, beta_1: float, beta_2: float, epsilon: float):
+    """Adam's moments and bias-corrected direction (Kingma & Ba 2015) for gradient ``g``.
+
+    Returns:
+        (m, s, direction): the new first and second moments and ``m̂ / (sqrt(ŝ) + ε)``
+        (in the ε² form of Dr.Jit's own Adam) for step number ``t`` (>= 1).
+    """
+    m = beta_1 * m + (1.0 - beta_1) * g
+    s = beta_2 * s + (1.0 - beta_2) * dr.square(g)
+    corr = dr.sqrt(1.0 - dr.power(beta_2, t)) / (1.0 - dr.power(beta_1, t))
+    return m, s, m * dr.rsqrt(s + epsilon * epsilon) * corr
+
+
+def _step(st: _StepState, grads: dict, energy, lr_factor, cfg: _StepConfig) -> _StepState:
+    """One guarded Adam step, decided on the device (no host read):
+
+    * keep the state if it has the lowest energy so far;
+    * energy or a gradient not finite, or (with ``rise_tolerance``) an energy that far above
+      the best: restore the best state, reset the moments, halve the learning rates
+      (counted in ``failures`` or ``backtracks``);
+    * else step with learning rate ``lr · lr_scale · lr_factor`` and clamp to the bounds.
+    """
+    Float = type(st.t)
+    finite = dr.isfinite(energy)
+    for g in grads.values():
+        finite &= dr.all(dr.isfinite(g))
+    improved = finite & (energy < st.best_e)
+    rise = dr.zeros(type(finite), 1)
+    if cfg.rise_tolerance is not None:
+        rise = finite & ~improved & (energy > st.best_e * (1.0 + cfg.rise_tolerance))
+    ok = finite & ~rise
+    best_x = {k: dr.select(improved, st.x[k], st.best_x[k]) for k in st.x}
+    t = st.t + 1.0
+    lrs = dict(cfg.learning_rates)
+    x, m, s = {}, {}, {}
+    for k in st.x:
+        mk, sk, d = adam_direction(grads[k], st.m[k], st.s[k], t, cfg.beta_1, cfg.beta_2, cfg.epsilon)
+        new = dr.clip(st.x[k] - d * (lrs[k] * st.lr_scale * lr_factor), st.lo[k], st.hi[k])
+        x[k] = dr.select(ok, new, best_x[k])
+        m[k] = dr.select(ok, mk, 0.0)
+        s[k] = dr.select(ok, sk, 0.0)
+    return _StepState(x, m, s, dr.select(ok, t, 0.0), best_x, dr.select(improved, energy, st.best_e),
+                      dr.select(ok, st.lr_scale, st.lr_scale * 0.5), st.failures + dr.select(finite, 0.0, 1.0),
+                      st.backtracks + dr.select(rise, 1.0, 0.0), st.lo, st.hi)
+
+
+# ------------------------------------------------------------------ frozen functions
+FREEZE_LIMIT = 64
+"""Recordings kept per frozen function (least recently used dropped): a default fit makes
+about 10 (two per stage: Mitsuba discards the first, which allocates the film)."""
+
+def _scene_serials(views, *args, **kwargs):
+    """The frozen energy's extra key: a recording is replayed only on the scenes it was
+    traced with (Mitsuba allocates a film's image block inside the first render of a
+    scene, and kernels bake the image size; replaying on a new scene crashed)."""
+    return tuple(vw.renderer.serial for vw in views)
+
+
+_FROZEN_ENERGY = dr.freeze(_energy_and_backward, limit=FREEZE_LIMIT, auto_opaque=False, state_fn=_scene_serials)
+_FROZEN_STEP = dr.freeze(_step, limit=FREEZE_LIMIT, auto_opaque=False)
+
+
+def freezing_enabled() -> bool:
+    """Whether :func:`fit` runs its iterations as frozen functions (``MITSUFACE_FREEZE=0``
+    turns it off, e.g. to compare; the results agree to float rounding)."""
+    import os
+
+    return os.environ.get("MITSUFACE_FREEZE", "1").strip().lower() not in ("0", "false", "no", "off")
+
+
+def frozen_recordings() -> int:
+    """How often the frozen energy and step were traced so far in this process."""
+    return int(_FROZEN_ENERGY.n_recordings) + int(_FROZEN_STEP.n_recordings)
+
+
+def _owned(x):
+    """A copy of ``x`` in memory Dr.Jit allocated (arrays made from numpy may map its
+    memory; a change of its alignment between calls makes a frozen function re-trace)."""
+    y = x + dr.opaque(type(x), 0, 1) if dr.width(x) else x
+    dr.eval(y)
+    return y
 
 
 # ------------------------------------------------------------------ one stage
@@ -387,6 +554,7 @@ def _prepare_views(model, targets, state, stage, renderers, renderer_name):
                  else resize_image(tgt.valid.astype(np.float32), cam.width_px, cam.height_px))
         v = r.variables(p)
         Float = type(v["shape"])
+        UInt = dr.uint32_array_t(Float)
         s = cam.width_px / tgt.camera.width_px
         w = stage.weights
         depth = max(abs(float(p.pose.translation_mm[2])), 1.0)
@@ -397,7 +565,8 @@ def _prepare_views(model, targets, state, stage, renderers, renderer_name):
             lm = np.asarray(tgt.landmarks, np.float64) * s
             lw = np.ones(68, np.float32)
             lw[:17] = w.jaw_landmark_weight
-            lms = (Float(lm[:, 0]), Float(lm[:, 1]), Float(lw))
+            lms = (_owned(Float(lm[:, 0])), _owned(Float(lm[:, 1])), _owned(Float(lw)),
+                   UInt(np.asarray(model.ibug68, np.uint32)))
         target_px = r.image_to_pixels(img)
         sigma_i = w.sigma_image
         if w.adaptive_sigma or w.occlusion_threshold:
@@ -410,10 +579,11 @@ def _prepare_views(model, targets, state, stage, renderers, renderer_name):
             if w.occlusion_threshold:
                 valid = valid * occlusion_mask(rgb, img.reshape(-1, 3), sigma_i, w.occlusion_threshold,
                                                wgt).reshape(valid.shape)
-        valid_px = r.mask_to_pixels(valid)
-        start = {k: Float(np.array(v[k].numpy())) for k in v}
-        views.append(_View(r, target_px, valid_px, lms, p, start, sigma_i, sigma_lm))
-        dicts.append({k: Float(np.array(v[k].numpy())) for k in v})
+        valid_px = _owned(r.mask_to_pixels(valid))
+        start = {k: _owned(Float(np.array(v[k].numpy()))) for k in v}
+        views.append(_View(r, type(target_px)(*[_owned(c) for c in target_px]), valid_px, lms, start,
+                           _owned(Float(sigma_i)), _owned(Float(sigma_lm))))
+        dicts.append({k: _owned(Float(np.array(v[k].numpy()))) for k in v})
     return views, FitVariables.from_renderer_dicts(dicts)
 
 
@@ -430,83 +600,119 @@ def _stage_terms(model, views, stage: Stage, Float):
     """The stage's active-component masks and its expression prior (Dr.Jit)."""
     n_seg = views[0].renderer.n_segments
     sizes = views[0].renderer.dm.sizes
-    masks = {"shape": Float(_active_mask(sizes["shape"], stage.n_shape, n_seg)),
-             "color": Float(_active_mask(sizes["color"], stage.n_color, n_seg)),
-             "expression": Float(_active_mask(sizes["expression"], stage.n_expression, 0))}
+    masks = {"shape": _owned(Float(_active_mask(sizes["shape"], stage.n_shape, n_seg))),
+             "color": _owned(Float(_active_mask(sizes["color"], stage.n_color, n_seg))),
+             "expression": _owned(Float(_active_mask(sizes["expression"], stage.n_expression, 0)))}
     return masks, _expression_energy(model, sizes["expression"], stage, dr.uint32_array_t(Float))
 
 
+FLUSH_EVERY = 10
+"""Iterations between host reads of the energies (for the callback and the NaN check)."""
+
+
 def _run_stage(model, views, x0: FitVariables, stage: Stage, si: int, seed: int, callback, t_start,
-               history) -> tuple[FitVariables, float, float, int]:
-    """Adam over the stage's free variables with warm-up, backtracking and keep-the-best."""
+               history, *, freeze: bool = True) -> tuple[FitVariables, float, float, int]:
+    """Adam over the stage's free variables with warm-up, guards and keep-the-best.
+
+    Each iteration: the free variables are written into the scenes (:func:`write_views`;
+    the mesh and its BVH only when the geometry is free), then one call renders every
+    image, evaluates the energy and back-propagates (:func:`_energy_and_backward`), and
+    one call takes the guarded step (:func:`_step`).  With ``freeze`` both calls are
+    ``dr.freeze`` functions: traced on a stage's first iterations, replayed after.  The
+    energies are read every :data:`FLUSH_EVERY` iterations.
+    """
+    from ..render.face_renderer import VARIABLE_WRITES
+
     Float = type(x0.identity.shape)
     masks, expr_energy = _stage_terms(model, views, stage, Float)
-    bounds = {}
-    for name in x0.flat(stage.free):
+    cfg = _EnergyConfig.of(stage)
+    flat0 = x0.flat(stage.free)
+    lo, hi, lrs = {}, {}, []
+    for name, val in flat0.items():
         key = name.split(".")[-1]
         if key == "focal":
             f0 = float(x0.images[int(name.split(".")[0])].focal.numpy()[0])
-            bounds[name] = (0.2 * f0, 5.0 * f0)
+            b = (0.2 * f0, 5.0 * f0)
         else:
-            bounds[name] = _bounds(key, model, stage)
+            b = _bounds(key, model, stage)
+        lo[name], hi[name] = _owned(Float(b[0])), _owned(Float(b[1]))
+        lrs.append((name, stage.learning_rate(key)))
+    step_cfg = _StepConfig(tuple(lrs), stage.rise_tolerance)
 
-    opt = dr.opt.Adam(lr=1.0)
-    lr0 = {}
-    for name, val in x0.flat(stage.free).items():
-        opt[name] = val
-        lr0[name] = stage.learning_rate(name.split(".")[-1])
+    def zeros_like(v):
+        return _owned(dr.zeros(Float, dr.width(v)))
+
+    st = _StepState({k: _owned(v) for k, v in flat0.items()}, {k: zeros_like(v) for k, v in flat0.items()},
+                    {k: zeros_like(v) for k, v in flat0.items()}, _owned(Float(0.0)),
+                    {k: _owned(v) for k, v in flat0.items()}, _owned(Float(math.inf)), _owned(Float(1.0)),
+                    _owned(Float(0.0)), _owned(Float(0.0)), lo, hi)
+    energy_fn = _FROZEN_ENERGY if freeze else _energy_and_backward
+    step_fn = _FROZEN_STEP if freeze else _step
+    UInt = dr.uint32_array_t(Float)
     seed_base = mix_seed(seed, si)
-    best_e, best = math.inf, None
+    keys_free = frozenset(stage.free) & VARIABLE_WRITES
+    names = None
+    points = [None] * len(views)
+    pending: list = []
     start_e = None
-    failures = backtracks = 0
-    lr_scale = 1.0
 
-    def variables():
-        return x0.with_flat({k: opt[k] for k in opt.keys()})
-
-    def restore(state):
-        for k, val in state.items():
-            opt[k] = Float(val)
-        opt.reset()
+    def flush():
+        nonlocal start_e, names
+        for it, tv, elapsed in pending:
+            vals = tv.numpy()
+            energy = float(vals[0])
+            if not (math.isfinite(energy) and np.all(np.isfinite(vals))):
+                continue
+            if start_e is None:
+                start_e = energy
+            history.append(FitEvent(stage.name, si, it, stage.iterations, energy,
+                                    dict(zip(names, (float(t) for t in vals[1:]))), elapsed))
+            if callback is not None:
+                callback(history[-1])
+        pending.clear()
+        failures = float(st.failures.numpy()[0])
+        if failures >= MAX_NAN_RETRIES or (failures > 0 and not math.isfinite(float(st.best_e.numpy()[0]))):
+            raise FitDivergedError(f"stage {stage.name!r}: the energy or its gradient was NaN/inf {failures:.0f} times "
+                                   "(each time the best state was restored and the learning rates halved); "
+                                   "try smaller learning rates")
 
     for it in range(stage.iterations):
-        opt.set_learning_rate({k: lr0[k] * lr_scale * _lr_factor(stage, it) for k in opt.keys()})
-        total, terms = assemble_energy(model, views, variables(), stage, masks, expr_energy, seed_base, it)
-        dr.backward(total)
-        grads = [dr.grad(opt[k]) for k in opt.keys()]
-        dr.eval(total, *terms.values(), *grads)  # one launch, then cheap reads
-        energy = float(total.numpy()[0])
-        finite = math.isfinite(energy) and all(np.all(np.isfinite(g.numpy())) for g in grads)
-        if not finite:
-            failures += 1
-            if failures >= MAX_NAN_RETRIES or best is None:
-                raise FitDivergedError(f"stage {stage.name!r}, iteration {it}: the energy is {energy} "
-                                       "(NaN/inf) after retries; try smaller learning rates")
-            restore(best)
-            lr_scale *= 0.5
-            continue
-        if start_e is None:
-            start_e = energy
-        history.append(FitEvent(stage.name, si, it, stage.iterations, energy,
-                                {k: float(t.numpy()[0]) for k, t in terms.items()}, time.perf_counter() - t_start))
-        if callback is not None:
-            callback(history[-1])
-        if energy < best_e:
-            best_e, best = energy, {k: np.array(opt[k].numpy()) for k in opt.keys()}
-        elif stage.rise_tolerance is not None and energy > best_e * (1.0 + stage.rise_tolerance):
-            restore(best)
-            lr_scale *= 0.5
-            backtracks += 1
-            continue
-        opt.step()
-        for k in opt.keys():
-            lo, hi = bounds[k]
-            if math.isfinite(lo) or math.isfinite(hi):
-                opt[k] = dr.clip(opt[k], lo, hi)
-    if best is not None:
-        restore(best)
-    x = x0.with_flat({k: dr.detach(opt[k]) for k in opt.keys()})
-    return x, (start_e if start_e is not None else math.nan), best_e, backtracks
+        leaves = {k: dr.detach(v) for k, v in st.x.items()}
+        for v in leaves.values():
+            dr.enable_grad(v)
+        x = x0.with_flat(leaves)
+        written = write_views(views, x, masks, VARIABLE_WRITES if it == 0 else keys_free)
+        points = [p if p is not None else q for p, q in zip(written, points)]
+        seeds = tuple(dr.opaque(UInt, seed_base + it * len(views) + ti) for ti in range(len(views)))
+        if names is None:
+            # the term names, from a cheap trace (the frozen call returns only their values)
+            names = list(_term_names(views, cfg))
+        total, tv = energy_fn(tuple(views), x, tuple(points), cfg, masks, expr_energy, seeds)
+        grads = {k: dr.grad(v) for k, v in leaves.items()}
+        st = step_fn(st, grads, total, dr.opaque(Float, _lr_factor(stage, it)), step_cfg)
+        if not freeze:  # (a frozen function's outputs are evaluated)
+            dr.eval(tv, st)
+        pending.append((it, tv, time.perf_counter() - t_start))
+        if len(pending) >= FLUSH_EVERY:
+            flush()
+    flush()
+    best_e = float(st.best_e.numpy()[0])
+    x = x0.with_flat({k: dr.detach(v) for k, v in st.best_x.items()})
+    return x, (start_e if start_e is not None else math.nan), best_e, int(st.backtracks.numpy()[0])
+
+
+def _term_names(views, cfg: _EnergyConfig):
+    """The names of :func:`assemble_energy`'s terms, in its order."""
+    for ti, vw in enumerate(views):
+        yield f"image{ti}"
+        if vw.landmarks is not None and cfg.landmarks:
+            yield f"landmarks{ti}"
+        if "expression" in cfg.free:
+            yield f"expression_prior{ti}"
+        for key, _ in cfg.sigma_rho:
+            yield f"rho_{key}{ti}"
+    yield "shape_prior"
+    yield "color_prior"
 
 
 def stage_energy(model: MorphableModel, targets: Sequence[FitTarget], params: Sequence[RenderParameters],
@@ -516,13 +722,19 @@ def stage_energy(model: MorphableModel, targets: Sequence[FitTarget], params: Se
     Returns:
         (x0, energy): the stage's starting :class:`FitVariables` for ``params`` and
         ``energy(x, iteration=0) -> (total, terms)`` (Dr.Jit Floats; differentiable in
-        every entry of ``x``), exactly as :func:`fit` evaluates it in that stage.
+        every entry of ``x``), exactly as :func:`fit` evaluates it in that stage (unfrozen).
     """
+    from ..render.face_renderer import VARIABLE_WRITES
+
     views, x0 = _prepare_views(model, targets, tuple(params), stage, {}, renderer)
     masks, expr_energy = _stage_terms(model, views, stage, type(x0.identity.shape))
+    cfg = _EnergyConfig.of(stage)
+    base = mix_seed(seed, 0)
 
     def energy(x: FitVariables, iteration: int = 0):
-        return assemble_energy(model, views, x, stage, masks, expr_energy, mix_seed(seed, 0), iteration)
+        points = write_views(views, x, masks, VARIABLE_WRITES)
+        seeds = [base + iteration * len(views) + ti for ti in range(len(views))]
+        return assemble_energy(views, x, points, cfg, masks, expr_energy, seeds)
 
     return x0, energy
 
@@ -531,7 +743,7 @@ def stage_energy(model: MorphableModel, targets: Sequence[FitTarget], params: Se
 def fit(model: MorphableModel, targets: Sequence[FitTarget], initial: Sequence[RenderParameters],
         schedule: Schedule, *, renderer: str = "pbr", seed: int = 0,
         callback: Callable[[FitEvent], None] | None = None,
-        on_stage_end: Callable[[StageEnd], None] | None = None) -> FitResult:
+        on_stage_end: Callable[[StageEnd], None] | None = None, freeze: bool | None = None) -> FitResult:
     """Fit the model to the images.
 
     Args:
@@ -541,8 +753,11 @@ def fit(model: MorphableModel, targets: Sequence[FitTarget], initial: Sequence[R
         schedule: the stages.
         renderer: ``"pbr"`` or ``"phong"``.
         seed: seed of the Monte Carlo renders (any integer; mixed by :func:`mix_seed`).
-        callback: receives a :class:`FitEvent` per iteration.
+        callback: receives a :class:`FitEvent` per iteration (in batches of
+            :data:`FLUSH_EVERY`: the energies are read from the device that often).
         on_stage_end: receives a :class:`StageEnd` after each stage.
+        freeze: run the iterations as Dr.Jit frozen functions (default:
+            :func:`freezing_enabled`).
     Returns:
         A :class:`FitResult`.
     Raises:
@@ -557,6 +772,7 @@ def fit(model: MorphableModel, targets: Sequence[FitTarget], initial: Sequence[R
         seen_segmented |= st.segmented
     if seen_segmented and model.segments is None:
         raise ValueError("the schedule has a segmented stage but the model has no segments")
+    freeze = freezing_enabled() if freeze is None else bool(freeze)
 
     state = tuple(p.replace(model_id=model.id) for p in initial)
     history: list[FitEvent] = []
@@ -564,15 +780,18 @@ def fit(model: MorphableModel, targets: Sequence[FitTarget], initial: Sequence[R
     stage_times: dict[str, float] = {}
     t_start = time.perf_counter()
     renderers: dict[tuple, object] = {}
+    traces0 = frozen_recordings()
     for si, stage in enumerate(schedule.stages):
         t_stage = time.perf_counter()
         views, x0 = _prepare_views(model, targets, state, stage, renderers, renderer)
-        x, e0, e_best, backtracks = _run_stage(model, views, x0, stage, si, seed, callback, t_start, history)
-        state = tuple(vw.renderer.parameters(x.renderer_dict(ti), vw.base) for ti, vw in enumerate(views))
+        x, e0, e_best, backtracks = _run_stage(model, views, x0, stage, si, seed, callback, t_start, history,
+                                               freeze=freeze)
+        state = tuple(vw.renderer.parameters(x.renderer_dict(ti), base)
+                      for ti, (vw, base) in enumerate(zip(views, state)))
         stage_times[stage.name] = time.perf_counter() - t_stage
         end = StageEnd(stage, si, state, e0, e_best, backtracks, stage_times[stage.name])
         ends.append(end)
         if on_stage_end is not None:
             on_stage_end(end)
     return FitResult(state, tuple(history), stage_times, time.perf_counter() - t_start, schedule, renderer,
-                     tuple(ends))
+                     tuple(ends), frozen_recordings() - traces0 if freeze else 0)

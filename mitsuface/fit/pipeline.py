@@ -171,11 +171,13 @@ class PhotoFit:
 def fit_photos(model: MorphableModel, photos: Sequence[Photo], *, renderer: str = "pbr",
                schedule: Schedule | None = None, seed: int = 0,
                callback: Callable[[FitEvent], None] | None = None,
-               on_stage_end: Callable[[StageEnd], None] | None = None) -> PhotoFit:
+               on_stage_end: Callable[[StageEnd], None] | None = None,
+               freeze: bool | None = None) -> PhotoFit:
     """Fit the model to one or more photos of the same person (shared identity).
 
     ``on_stage_end`` receives each stage's :class:`~mitsuface.fit.optimize.StageEnd`, its
     parameters in the frame of the fit's face crops (``PhotoFit.crops`` says where they lie).
+    ``freeze``: see :func:`~mitsuface.fit.optimize.fit`.
     """
     schedule = schedule or default_schedule(256)
     inits, lfs = [], []
@@ -197,7 +199,7 @@ def fit_photos(model: MorphableModel, photos: Sequence[Photo], *, renderer: str 
         crop_inits.append(p.replace(camera=cam))
         boxes.append((x0, y0))
     res = fit(model, targets, crop_inits, schedule, renderer=renderer, seed=seed, callback=callback,
-              on_stage_end=on_stage_end)
+              on_stage_end=on_stage_end, freeze=freeze)
     params = tuple(p.replace(camera=_shift_camera(p.camera, x0, y0, ph.image.shape[1], ph.image.shape[0]))
                    for p, ph, (x0, y0) in zip(res.params, photos, boxes))
     res = dataclasses.replace(res, params=params)

@@ -14,6 +14,47 @@ from ..model.morphable import MorphableModel
 __all__ = ["DrLinear", "DrMorphableModel", "rotation_dr"]
 
 
+class _LinearMap(dr.CustomOp):
+    """``y = B c`` (``B`` of shape (dim, k) stored row-major, optionally blended over
+    segments) with an explicit transpose for the backward pass.
+
+    Dr.Jit's own derivative of ``block_sum(B * gather(c, col), k)`` scatter-adds all
+    dim x k products into k slots (1.5 M atomic adds for the default model's shape space,
+    6 ms per backward pass on two cores); ``Bᵀ g`` as a sum over contiguous rows of the
+    transposed basis is a plain reduction.
+    """
+
+    def eval(self, c, basis, basis_t, col, row_t, weights, weights_dim, k, dim):
+        self.args = (basis, basis_t, col, row_t, weights, weights_dim, k, dim)
+        return _apply(c, basis, col, weights, k)
+
+    def forward(self):
+        basis, _, col, _, weights, _, k, _ = self.args
+        self.set_grad_out(_apply(self.grad_in("c"), basis, col, weights, k))
+
+    def backward(self):
+        _, basis_t, _, row_t, _, weights, k, dim = self.args
+        g = self.grad_out()
+        if not weights:
+            self.set_grad_in("c", dr.block_sum(basis_t * dr.gather(mi.Float, g, row_t), dim))
+        else:
+            self.set_grad_in("c", dr.concat([dr.block_sum(basis_t * dr.gather(mi.Float, w * g, row_t), dim)
+                                             for w in weights]))
+
+    def name(self):
+        return "LinearMap"
+
+
+def _apply(c, basis, col, weights, k):
+    if not weights:
+        eff = dr.gather(mi.Float, c, col)
+    else:
+        eff = weights[0] * dr.gather(mi.Float, c, col)
+        for s in range(1, len(weights)):
+            eff += weights[s] * dr.gather(mi.Float, c, col + s * k)
+    return dr.block_sum(basis * eff, k)
+
+
 class DrLinear:
     """``mean + scaled_basis @ c`` in Dr.Jit, optionally blended over segments.
 
@@ -24,35 +65,37 @@ class DrLinear:
             row-major (segment s uses entries s*k .. s*k + k - 1).
     """
 
-    DRJIT_STRUCT = {"mean": object, "basis": object, "_col": object, "_w": list}
+    DRJIT_STRUCT = {"mean": object, "basis": object, "basis_t": object, "_col": object, "_row_t": object,
+                    "_w": list, "_w_dim": list}
 
     def __init__(self, mean, scaled_basis, segment_weights=None):
         B = np.ascontiguousarray(scaled_basis, dtype=np.float32)
         self.dim, self.k = B.shape
         self.mean = mi.Float(np.zeros(self.dim, np.float32) if mean is None else np.asarray(mean, np.float32))
         self.basis = mi.Float(B.reshape(-1))  # index d * k + j
+        self.basis_t = mi.Float(np.ascontiguousarray(B.T).reshape(-1))  # index j * dim + d
         self._col = dr.arange(mi.UInt32, self.dim * self.k) % max(self.k, 1)
+        self._row_t = dr.arange(mi.UInt32, self.dim * self.k) % max(self.dim, 1)
         self.n_segments = 0
-        self._w = []
+        self._w, self._w_dim = [], []
         if segment_weights is not None and self.k > 0:
             W = np.repeat(np.asarray(segment_weights, np.float32), 3, axis=1)  # (S, dim)
             self.n_segments = W.shape[0]
             row = dr.arange(mi.UInt32, self.dim * self.k) // self.k
-            self._w = [dr.gather(mi.Float, mi.Float(W[s]), row) for s in range(self.n_segments)]
+            self._w_dim = [mi.Float(W[s]) for s in range(self.n_segments)]
+            self._w = [dr.gather(mi.Float, w, row) for w in self._w_dim]
 
     def deviation(self, coefficients: mi.Float, segmented: bool = False) -> mi.Float:
         """``scaled_basis @ c`` (dim,) for a (k,) coefficient array (or (S*k,) when segmented)."""
         if self.k == 0:
             return dr.zeros(mi.Float, self.dim)
+        if segmented and self.n_segments == 0:
+            raise ValueError("segmented coefficients for a space without segments")
         if segmented:
-            if self.n_segments == 0:
-                raise ValueError("segmented coefficients for a space without segments")
-            eff = self._w[0] * dr.gather(mi.Float, coefficients, self._col)
-            for s in range(1, self.n_segments):
-                eff += self._w[s] * dr.gather(mi.Float, coefficients, self._col + s * self.k)
-        else:
-            eff = dr.gather(mi.Float, coefficients, self._col)
-        return dr.block_sum(self.basis * eff, self.k)
+            return dr.custom(_LinearMap, coefficients, self.basis, self.basis_t, self._col, self._row_t,
+                             self._w, self._w_dim, self.k, self.dim)
+        return dr.custom(_LinearMap, coefficients, self.basis, self.basis_t, self._col, self._row_t, [], [],
+                         self.k, self.dim)
 
     def instance(self, coefficients: mi.Float, segmented: bool = False) -> mi.Float:
         return self.mean + self.deviation(coefficients, segmented)

@@ -18,6 +18,7 @@ is black and the film's alpha channel is the face's coverage mask.
 """
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 
@@ -40,6 +41,7 @@ VARIABLE_WRITES = GEOMETRY_KEYS | {"color", "texture", "focal", "light", "direct
 """Every variable :meth:`FaceRenderer.update` writes into the scene."""
 PBR_INTEGRATORS = ("direct", "prb", "path", "direct_projective")
 MM = 1.0e-3  # metres per millimetre
+_SERIALS = itertools.count()
 AMBIENT_SAMPLING_WEIGHT = 1.0e-4
 """Emitter-sampling weight of the ambient light relative to the directed light (1)."""
 
@@ -151,6 +153,9 @@ class FaceRenderer:
         self.model = model
         self.camera = camera
         self.settings = settings
+        self.serial = next(_SERIALS)
+        """Unique in the process: frozen functions key their recordings on it (a recording
+        replayed on another scene, or at another resolution, would be wrong)."""
         self.albedo = VertexAlbedo() if albedo is None else albedo
         self.albedo.prepare(model)
         self._albedo_key = "face.bsdf.base_color" if settings.renderer == "pbr" else "face.bsdf.reflectance"
@@ -397,15 +402,18 @@ class FaceRenderer:
             raise ValueError(f"mask of shape {m.shape} for a {self.camera.width_px}x{self.camera.height_px} renderer")
         return mi.Float(m.reshape(-1))
 
-    def projected_vertices(self, v: dict[str, mi.Float], vertex_ids: np.ndarray):
+    def projected_vertices(self, v: dict[str, mi.Float], vertex_ids, points: mi.Point3f | None = None):
         """Image coordinates (u, v) of model vertices at this renderer's resolution.
 
-        Uses the points of the last :meth:`render` call when available (same iteration).
+        Args:
+            vertex_ids: model vertex indices (numpy or ``mi.UInt32``).
+            points: camera-frame vertex positions (mm); default those of the last
+                :meth:`update` that wrote the geometry, else computed from ``v``.
         """
-        P = getattr(self, "last_points_mm", None)
+        P = points if points is not None else getattr(self, "last_points_mm", None)
         if P is None:
             P = self.camera_points_mm(v)
-        ids = mi.UInt32(np.asarray(vertex_ids, np.uint32))
+        ids = vertex_ids if isinstance(vertex_ids, mi.UInt32) else mi.UInt32(np.asarray(vertex_ids, np.uint32))
         pts = mi.Point3f(dr.gather(mi.Float, P.x, ids), dr.gather(mi.Float, P.y, ids), dr.gather(mi.Float, P.z, ids))
         f = dr.gather(mi.Float, v["focal"], 0)
         cx, cy = self.camera.principal_point
