@@ -173,15 +173,21 @@ def test_local_pool_matches_sequential_fits_and_survives_a_killed_worker_and_a_c
 
 
 def test_a_rerun_skips_complete_jobs_and_checks_their_key(data, local_run):
+    """The rerun goes to a Dask scheduler by its address (``--scheduler tcp://...``): only delta runs."""
+    distributed = pytest.importorskip("distributed")
     from mitsuface.batch.jobs import FitOptions, is_complete, job_key
     from mitsuface.batch.manifest import read_manifest
 
     out = local_run["out"]
     before = {j: (out / j / "job.json").stat().st_mtime_ns for j in GOOD_JOBS}
-    r = run_cli("fit-batch", data["manifest"], "--out", out, "--workers", 1, "--schedule", data["schedule"],
-                *FIT_FLAGS, check=False)
-    assert r.returncode == 1  # delta still fails
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                  dashboard_address=None) as cluster:
+        assert cluster.scheduler_address.startswith("tcp://127.0.0.1:")
+        r = run_cli("fit-batch", data["manifest"], "--out", out, "--scheduler", cluster.scheduler_address,
+                    "--schedule", data["schedule"], *FIT_FLAGS, check=False)
+    assert r.returncode == 1, r.stderr  # delta still fails
     res = _results(out)
+    assert json.loads((out / "results.json").read_text())["executor"] == "dask"
     assert {j: res[j]["status"] for j in res} == {"alpha": "skipped", "beta": "skipped", "e": "skipped",
                                                   "delta": "failed"}
     assert {j: (out / j / "job.json").stat().st_mtime_ns for j in GOOD_JOBS} == before
