@@ -280,7 +280,7 @@ def test_report_html_renders_in_headless_chromium(local_run, tmp_path):
     assert img.shape == (900, 1200, 3)
     assert img.std() > 20  # not blank
     # the thumbnails were loaded: the photos' skin tones appear (a page of text alone is grey on white)
-    r_, g_, b_ = img[..., 0], img[..., 1], img[..., 2]
+    r_, b_ = img[..., 0], img[..., 2]
     assert ((r_ - b_ > 40) & (r_ > 120)).mean() > 0.01
 
 

@@ -113,9 +113,11 @@ class LocalPool:
         futures = [p.submit(identity) for p in pools]  # all start and warm up at once
         try:
             idents = [f.result() for f in futures]
-        except BaseException:
+        except BaseException as e:
             for p in pools:
                 _terminate(p)
+            if isinstance(e, Exception):
+                raise WorkerMismatchError(f"local worker set-up failed: {_line(e)}") from e
             raise
         self._slots = [_Slot(p, i) for p, i in zip(pools, idents)]
         return idents
@@ -238,6 +240,8 @@ class DaskExecutor:
             except (ImportError, AttributeError) as e:
                 raise WorkerMismatchError(f"Dask worker {w}: expected mitsuface installed (fit-batch installs "
                                           f"nothing on workers), found {_line(e)}") from None
+            except Exception as e:  # noqa: BLE001 -- e.g. a model file the worker cannot see
+                raise WorkerMismatchError(f"Dask worker {w}: set-up failed: {_line(e)}") from None
         self._idents = idents
         self._n_workers = len(workers)
         self._checked = time.monotonic()

@@ -75,8 +75,9 @@ def _set_up(setup: WorkerSetup) -> dict:
     if _STATE.get("setup") == setup:
         return _STATE["identity"]
     if _STATE:
-        raise RuntimeError(f"worker {socket.gethostname()}:{os.getpid()} was set up for {_STATE['setup']}, "
-                           f"not {setup}; use one batch per worker pool")
+        raise RuntimeError(f"this worker process was set up for another batch ({_STATE['setup']}, not {setup}): "
+                           "a process keeps one variant and thread mode; restart the workers (or use other ones) "
+                           "for a batch with another model, variant or --deterministic")
     from .. import __version__
     from ..data import load_default_model
     from ..io.formats import load_any_model
