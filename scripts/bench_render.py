@@ -164,6 +164,8 @@ def run_one(cfg: dict) -> dict:
     def med(xs):
         return 1e3 * statistics.median(xs[n_warm:])
 
+    loop = measure_loop(model, renderer, p, tgt_rgb, cfg) if cfg.get("loop") else {}
+
     return {
         "model": model_name, "n_vertices": int(model.n_vertices), "variant": variant,
         "integrator": integ, "res": res, "spp": spp,
@@ -174,7 +176,43 @@ def run_one(cfg: dict) -> dict:
         "kernels_launched_per_iter": int(statistics.median(launched[n_warm:])),
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "loss": float(loss.numpy().item() if hasattr(loss, "numpy") else loss),
+        **loop,
     }
+
+
+def measure_loop(model, renderer: str, p, tgt_rgb, cfg: dict) -> dict:
+    """The real fitting iteration (:func:`mitsuface.fit.optimize.fit`, frozen unless
+    ``MITSUFACE_FREEZE=0``) on the same target: one stage freeing shape, expression,
+    pose, colour and lights ("geometry"; its BVH is rebuilt every iteration), and one
+    freeing colour and lights only ("appearance"; the light and segment stages).  The time
+    per iteration is (t(warm-up + n) - t(warm-up)) / n over two fits of one stage, so that
+    the stage's set-up and recording cancel; likewise the kernels compiled per iteration."""
+    import drjit as dr
+
+    from mitsuface.fit.optimize import FitTarget, fit
+    from mitsuface.fit.schedule import Schedule, Stage
+
+    geo = ("shape", "expression", "rotation", "translation", "color", "ambient", "directed", "light", "offsets")
+    out = {}
+    tgt = FitTarget(tgt_rgb, None, p.camera)
+    for label, free in (("geometry", geo), ("appearance", ("color", "ambient", "directed", "light", "offsets"))):
+        times, compiled, traces = [], [], []
+        for n in (cfg["warmup"] + 3, cfg["warmup"] + 3 + cfg["loop_iterations"]):
+            st = Stage(label, iterations=n, resolution=cfg["res"], spp=cfg["spp"], free=free, n_shape=10,
+                       n_color=5, n_expression=12, landmarks=False)
+            dr.set_flag(dr.JitFlag.KernelHistory, True)
+            dr.kernel_history()
+            res = fit(model, [tgt], [p], Schedule((st,)), renderer=renderer, seed=5)
+            hist = [h for h in dr.kernel_history() if h.get("type") == dr.KernelType.JIT]
+            dr.set_flag(dr.JitFlag.KernelHistory, False)
+            times.append(res.stage_times_s[label])
+            compiled.append(sum(1 for h in hist if not h.get("cache_hit") or h.get("cache_disk")))
+            traces.append(res.traces)
+        n = cfg["loop_iterations"]
+        out[f"loop_{label}_ms"] = 1e3 * (times[1] - times[0]) / n
+        out[f"loop_{label}_compiled_per_iter"] = (compiled[1] - compiled[0]) / n
+        out[f"loop_{label}_traces"] = traces[1]
+    return out
 
 
 # ------------------------------------------------------------------ driver
@@ -218,6 +256,9 @@ def main(argv=None) -> int:
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--timeout", type=float, default=600.0, help="seconds per configuration")
     ap.add_argument("--json", default=str(ROOT / "out" / "bench_render.json"))
+    ap.add_argument("--loop", action="store_true",
+                    help="also time the real (frozen) fitting iteration, see measure_loop()")
+    ap.add_argument("--loop-iterations", type=int, default=30)
     ap.add_argument("--_one", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a._one:
@@ -232,7 +273,8 @@ def main(argv=None) -> int:
         for res in a.res:
             for spp in a.spp:
                 cfg = {"model": model, "integrator": integ, "res": res, "spp": spp,
-                       "iterations": a.iterations, "warmup": a.warmup}
+                       "iterations": a.iterations, "warmup": a.warmup, "loop": a.loop,
+                       "loop_iterations": a.loop_iterations}
                 rows.append(run_isolated(cfg, a.timeout))
                 r = rows[-1]
                 if "error" not in r:
@@ -243,6 +285,14 @@ def main(argv=None) -> int:
           f"median of {a.iterations} iterations after {a.warmup} warm-up; load average "
           f"{load_before[0]:.1f} before, {os.getloadavg()[0]:.1f} after (other processes slow it down)")
     print_table(rows)
+    looped = [r for r in ok if "loop_geometry_ms" in r]
+    if looped:
+        print("\nthe fitting iteration of mitsuface.fit.optimize (frozen unless MITSUFACE_FREEZE=0), ms per iteration:")
+        print(f"{'integrator':10s} {'res':>4s} {'spp':>3s} {'geometry':>9s} {'appearance':>10s} {'compiled/it':>11s} {'traces':>6s}")
+        for r in looped:
+            print(f"{r['integrator']:10s} {r['res']:4d} {r['spp']:3d} {r['loop_geometry_ms']:9.1f} "
+                  f"{r['loop_appearance_ms']:10.1f} {max(r['loop_geometry_compiled_per_iter'], r['loop_appearance_compiled_per_iter']):11.2f} "
+                  f"{r['loop_geometry_traces']:6d}")
     goal = [r for r in ok if r["integrator"] == "direct" and r["res"] == 256 and r["spp"] == 4]
     if goal:
         g = goal[0]

@@ -42,7 +42,7 @@ from .schedule import Schedule, Stage
 __all__ = ["FitTarget", "FitEvent", "StageEnd", "FitResult", "FitDivergedError", "fit", "BOUNDS",
            "IdentityVariables", "ImageVariables", "FitVariables", "assemble_energy", "stage_energy",
            "resize_image", "stage_camera", "mix_seed", "occlusion_mask", "write_views", "adam_direction",
-           "freezing_enabled", "frozen_recordings"]
+           "freezing_enabled", "frozen_recordings", "stage_gradient", "counting_window"]
 
 BOUNDS = {
     "shape": (-4.0, 4.0), "color": (-4.0, 4.0), "expression": (0.0, 1.0),
@@ -230,6 +230,21 @@ def resize_image(image: np.ndarray, width: int, height: int) -> np.ndarray:
     out = np.stack([np.asarray(Image.fromarray(np.ascontiguousarray(chans[..., c]), mode="F")
                                .resize((width, height), Image.BOX)) for c in range(chans.shape[-1])], -1)
     return out[..., 0] if img.ndim == 2 else out
+
+
+def counting_window(valid: np.ndarray, margin: int = 2) -> tuple[int, int, int, int]:
+    """The box ``(x0, y0, width, height)`` of the pixels that can count in E_I (``valid``
+    > 0), widened by ``margin`` px: the fit renders only this window (with the default
+    face crop about a third of the image: the rest has weight 0 and cost full rays).
+    The margin keeps the one-pixel erosion of the coverage (``interior``) exact at the
+    window's edge."""
+    ys, xs = np.nonzero(np.asarray(valid) > 0)
+    H, W = valid.shape
+    if not len(xs):
+        return (0, 0, W, H)
+    x0, y0 = max(0, int(xs.min()) - margin), max(0, int(ys.min()) - margin)
+    x1, y1 = min(W, int(xs.max()) + 1 + margin), min(H, int(ys.max()) + 1 + margin)
+    return (x0, y0, max(x1 - x0, 1), max(y1 - y0, 1))
 
 
 def _active_mask(k_total: int, k_active: int | None, n_segments: int):
@@ -511,8 +526,9 @@ def _scene_serials(views, *args, **kwargs):
     return tuple(vw.renderer.serial for vw in views)
 
 
-_FROZEN_ENERGY = dr.freeze(_energy_and_backward, limit=FREEZE_LIMIT, auto_opaque=False, state_fn=_scene_serials)
-_FROZEN_STEP = dr.freeze(_step, limit=FREEZE_LIMIT, auto_opaque=False)
+_FROZEN_ENERGY = dr.freeze(_energy_and_backward, limit=FREEZE_LIMIT, auto_opaque=False, state_fn=_scene_serials,
+                           warn_after=1 << 30)
+_FROZEN_STEP = dr.freeze(_step, limit=FREEZE_LIMIT, auto_opaque=False, warn_after=1 << 30)
 
 
 def freezing_enabled() -> bool:
@@ -543,15 +559,17 @@ def _prepare_views(model, targets, state, stage, renderers, renderer_name):
     views, dicts = [], []
     for ti, (tgt, p) in enumerate(zip(targets, state)):
         cam = stage_camera(tgt.camera, stage.resolution)
-        key = (ti, cam.width_px, cam.height_px, stage.spp, stage.segmented)
-        if key not in renderers:
-            renderers[key] = FaceRenderer(model, cam, RenderSettings(
-                renderer=renderer_name, integrator="direct", spp=stage.spp, segmented=stage.segmented))
-        r = renderers[key]
-        r.set_material(p)
         img = resize_image(tgt.image, cam.width_px, cam.height_px)
         valid = (np.ones(img.shape[:2], np.float32) if tgt.valid is None
                  else resize_image(tgt.valid.astype(np.float32), cam.width_px, cam.height_px))
+        window = counting_window(valid)
+        key = (ti, cam.width_px, cam.height_px, stage.spp, stage.segmented, window)
+        if key not in renderers:
+            renderers[key] = FaceRenderer(model, cam, RenderSettings(
+                renderer=renderer_name, integrator="direct", spp=stage.spp, segmented=stage.segmented, crop=window))
+        r = renderers[key]
+        r.set_material(p)
+        img, valid = r.to_window(img), r.to_window(valid)
         v = r.variables(p)
         Float = type(v["shape"])
         UInt = dr.uint32_array_t(Float)
@@ -737,6 +755,47 @@ def stage_energy(model: MorphableModel, targets: Sequence[FitTarget], params: Se
         return assemble_energy(views, x, points, cfg, masks, expr_energy, seeds)
 
     return x0, energy
+
+
+def stage_gradient(model: MorphableModel, targets: Sequence[FitTarget], params: Sequence[RenderParameters],
+                   stage: Stage, *, renderer: str = "pbr", seed: int = 0, freeze: bool = True,
+                   renderers: dict | None = None):
+    """One iteration of a stage exactly as :func:`fit` runs it, frozen or not, for checks.
+
+    Returns:
+        (x0, evaluate): the stage's free variables at ``params`` (numpy, by optimiser name)
+        and ``evaluate(values, iteration) -> (energy, terms, gradients)``: the energy and
+        its terms (floats) and the gradient of every free variable (numpy) at ``values``
+        (numpy arrays by optimiser name), with the iteration's sampler seeds.  Each call
+        of a frozen ``evaluate`` builds nothing anew, so calls after the first two replay.
+        ``renderers``: a cache shared between calls, as :func:`fit` shares it between stages
+        (same image size and samples: the same scene).
+    """
+    from ..render.face_renderer import VARIABLE_WRITES
+
+    views, x0 = _prepare_views(model, targets, tuple(params), stage, {} if renderers is None else renderers,
+                               renderer)
+    Float = type(x0.identity.shape)
+    UInt = dr.uint32_array_t(Float)
+    masks, expr_energy = _stage_terms(model, views, stage, Float)
+    cfg = _EnergyConfig.of(stage)
+    energy_fn = _FROZEN_ENERGY if freeze else _energy_and_backward
+    seed_base = mix_seed(seed, 0)
+    names = list(_term_names(views, cfg))
+
+    def evaluate(values: dict, iteration: int = 0):
+        leaves = {k: _owned(Float(np.asarray(v, np.float32))) for k, v in values.items()}
+        for v in leaves.values():
+            dr.enable_grad(v)
+        x = x0.with_flat(leaves)
+        points = write_views(views, x, masks, VARIABLE_WRITES)
+        seeds = tuple(dr.opaque(UInt, seed_base + iteration * len(views) + ti) for ti in range(len(views)))
+        total, tv = energy_fn(tuple(views), x, points, cfg, masks, expr_energy, seeds)
+        vals = tv.numpy()
+        return float(vals[0]), dict(zip(names, map(float, vals[1:]))), {k: np.array(dr.grad(v).numpy())
+                                                                          for k, v in leaves.items()}
+
+    return {k: np.array(v.numpy()) for k, v in x0.flat(stage.free).items()}, evaluate
 
 
 # ------------------------------------------------------------------ the loop

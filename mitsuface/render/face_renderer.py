@@ -60,6 +60,9 @@ class RenderSettings:
         pixel_filter: ``box`` (fitting) or ``gaussian``.
         n_shape, n_color, n_expression: components carried in Dr.Jit (None = all).
         segmented: per-segment shape and colour coefficients.
+        crop: ``(x0, y0, width, height)``: render only this window of the camera's image
+            (Mitsuba's film crop; the fit renders only the box of the pixels that count).
+            Images in and out of the renderer then have the window's size.
     """
 
     renderer: str = "pbr"
@@ -72,6 +75,7 @@ class RenderSettings:
     n_color: int | None = None
     n_expression: int | None = None
     segmented: bool = False
+    crop: tuple[int, int, int, int] | None = None
 
     def __post_init__(self) -> None:
         if self.renderer not in RENDERERS:
@@ -80,6 +84,8 @@ class RenderSettings:
             raise ValueError(f"integrator must be one of {PBR_INTEGRATORS}, got {self.integrator!r}")
         if self.spp < 1:
             raise ValueError(f"spp must be >= 1, got {self.spp}")
+        if self.crop is not None and (len(self.crop) != 4 or min(self.crop) < 0 or min(self.crop[2:]) < 1):
+            raise ValueError(f"crop must be (x0, y0, width, height) with width, height >= 1, got {self.crop}")
         if self.pixel_filter not in ("box", "gaussian"):
             raise ValueError(f"pixel_filter must be box or gaussian, got {self.pixel_filter!r}")
 
@@ -165,7 +171,12 @@ class FaceRenderer:
         self.scene = mi.load_dict(self._scene_dict())
         self.params = mi.traverse(self.scene)
         self._keys = self._parameter_keys()
-        self._pix = dr.arange(mi.UInt32, camera.width_px * camera.height_px)
+        x0, y0, w, h = settings.crop if settings.crop is not None else (0, 0, camera.width_px, camera.height_px)
+        if x0 + w > camera.width_px or y0 + h > camera.height_px:
+            raise ValueError(f"crop {settings.crop} exceeds the {camera.width_px}x{camera.height_px} image")
+        self.window = (x0, y0, w, h)
+        """The rendered window (x0, y0, width, height) of the camera's image."""
+        self._pix = dr.arange(mi.UInt32, w * h)
         ids = self.albedo.vertex_ids
         self._split_ids = None if ids is None else mi.UInt32(np.asarray(ids, np.uint32))
 
@@ -212,7 +223,7 @@ class FaceRenderer:
                 "to_world": mi.ScalarTransform4f().look_at(origin=[0, 0, 0], target=[0, 0, -1], up=[0, 1, 0]),
                 "film": {"type": "hdrfilm", "width": cam.width_px, "height": cam.height_px,
                          "pixel_format": "rgba", "sample_border": s.integrator == "direct_projective",
-                         "rfilter": {"type": s.pixel_filter}},
+                         "rfilter": {"type": s.pixel_filter}, **_crop_props(s.crop)},
                 "sampler": {"type": "independent", "sample_count": s.spp},
             },
             "face": self._mesh(),
@@ -354,11 +365,11 @@ class FaceRenderer:
         b = dr.gather(mi.Float, flat, i + 2)
         alpha = dr.detach(dr.gather(mi.Float, flat, i + 3))
         rgb = color_transform_dr(mi.Array3f(r, g, b), v["gains"], v["offsets"], v["contrast"])
-        return RenderedImage(rgb, alpha, self._interior(alpha), self.camera.width_px, self.camera.height_px)
+        return RenderedImage(rgb, alpha, self._interior(alpha), self.window[2], self.window[3])
 
     def _interior(self, alpha: mi.Float) -> mi.Float:
         """Erode the coverage by one pixel (4-neighbourhood), see :class:`RenderedImage`."""
-        W, H = self.camera.width_px, self.camera.height_px
+        W, H = self.window[2], self.window[3]
         x, y = self._pix % W, self._pix // W
         full = alpha > 0.999
         for dx, dy in ((-1, 0), (1, 0), (0, -1), (0, 1)):
@@ -388,18 +399,29 @@ class FaceRenderer:
 
 
     # ------------------------------------------------ numpy <-> Dr.Jit crossing
+    def to_window(self, image: np.ndarray) -> np.ndarray:
+        """The rendered window of a camera-sized (H, W[, C]) image (itself if already that size)."""
+        img = np.asarray(image)
+        x0, y0, w, h = self.window
+        if img.shape[:2] == (h, w):
+            return img
+        if img.shape[:2] != (self.camera.height_px, self.camera.width_px):
+            raise ValueError(f"image of shape {img.shape} for a {self.camera.width_px}x{self.camera.height_px} "
+                             f"renderer (window {w}x{h})")
+        return img[y0:y0 + h, x0:x0 + w]
+
     def image_to_pixels(self, image: np.ndarray) -> mi.Array3f:
-        """(H, W, 3) linear image at this renderer's size -> Array3f of pixels."""
-        img = np.asarray(image, np.float32)
-        if img.shape != (self.camera.height_px, self.camera.width_px, 3):
-            raise ValueError(f"image of shape {img.shape} for a {self.camera.width_px}x{self.camera.height_px} renderer")
+        """(H, W, 3) linear image at this renderer's size (or its window's) -> Array3f of pixels."""
+        img = self.to_window(np.asarray(image, np.float32))
+        if img.ndim != 3 or img.shape[2] != 3:
+            raise ValueError(f"image of shape {img.shape}: expected (H, W, 3)")
         flat = img.reshape(-1, 3)
         return mi.Array3f(mi.Float(flat[:, 0].copy()), mi.Float(flat[:, 1].copy()), mi.Float(flat[:, 2].copy()))
 
     def mask_to_pixels(self, mask: np.ndarray) -> mi.Float:
-        m = np.asarray(mask, np.float32)
-        if m.shape != (self.camera.height_px, self.camera.width_px):
-            raise ValueError(f"mask of shape {m.shape} for a {self.camera.width_px}x{self.camera.height_px} renderer")
+        m = self.to_window(np.asarray(mask, np.float32))
+        if m.ndim != 2:
+            raise ValueError(f"mask of shape {m.shape}: expected (H, W)")
         return mi.Float(m.reshape(-1))
 
     def projected_vertices(self, v: dict[str, mi.Float], vertex_ids, points: mi.Point3f | None = None):
@@ -419,6 +441,13 @@ class FaceRenderer:
         cx, cy = self.camera.principal_point
         z = dr.maximum(-pts.z, 1e-3)
         return cx + f * pts.x / z, cy - f * pts.y / z
+
+
+def _crop_props(crop) -> dict:
+    if crop is None:
+        return {}
+    x0, y0, w, h = (int(c) for c in crop)
+    return {"crop_offset_x": x0, "crop_offset_y": y0, "crop_width": w, "crop_height": h}
 
 
 def color_transform_dr(rgb: mi.Array3f, gains: mi.Float, offsets: mi.Float, contrast: mi.Float) -> mi.Array3f:
