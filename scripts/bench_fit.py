@@ -280,7 +280,11 @@ def run_face(model, renders: Renders, index: int, face_seed: int, renderer: str,
     init, fitted = pf.initial[0], pf.result.params[0]
     fv = face_vertices(model)
     mean_c = model.mean_coefficients()
+    import resource
+
     rec = {"index": index, "seed": face_seed, "renderer": renderer, "time_s": t_fit,
+           "traces": int(getattr(pf.result, "traces", -1)),
+           "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
            "yaw_deg": math.degrees(truth.pose.azimuth_rad),
            "target_clipped_fraction": clipped}
     for name, c in (("mean", mean_c), ("init", init.coefficients), ("fit", fitted.coefficients)):
@@ -354,7 +358,7 @@ def summarise(records: list[dict]) -> dict:
         s[f"color_{name}_scaled"] = _stats([r.get(f"color_{name}_scaled") for r in records])
     s["shape_fit_better_than_init"] = int(sum(r["shape_fit_mm"]["mean"] < r["shape_init_mm"]["mean"] for r in records))
     for k in ("landmarks_init_px", "landmarks_fit_px", "psnr", "psnr_ceiling", "psnr_own_renderer",
-              "psnr_facemask", "psnr_facemask_ceiling", "time_s",
+              "psnr_facemask", "psnr_facemask_ceiling", "time_s", "traces", "peak_rss_mb",
               "focal_fit_over_true", "depth_err_mm"):
         if any(k in r for r in records):
             s[k] = _stats([r.get(k) for r in records])
@@ -409,7 +413,9 @@ def print_summary(renderer: str, s: dict) -> None:
     print(f"  PSNR face region (dB):               fitted {ms('psnr')}  ceiling (truth, other seed) "
           f"{ms('psnr_ceiling')}" + (f"  own renderer {ms('psnr_own_renderer')}" if "psnr_own_renderer" in s else ""))
     print(f"  PSNR inside the landmark face mask:  fitted {ms('psnr_facemask')}  ceiling {ms('psnr_facemask_ceiling')}")
-    print(f"  time per fit (s):                    {ms('time_s', '{:.1f}')}")
+    print(f"  time per fit (s):                    {ms('time_s', '{:.1f}')}"
+          f"   traces (frozen recordings) per fit {ms('traces', '{:.0f}')}   peak RSS of the process (MB) "
+          f"{ms('peak_rss_mb', '{:.0f}')}")
     print(f"  shape error, face vertices only (mm): mean face {ms('shape_mean_face_mm')}  landmark-only "
           f"{ms('shape_init_face_mm')}  fitted {ms('shape_fit_face_mm')}")
     if "after_stage" in s:

@@ -42,7 +42,7 @@ from .schedule import Schedule, Stage
 __all__ = ["FitTarget", "FitEvent", "StageEnd", "FitResult", "FitDivergedError", "fit", "BOUNDS",
            "IdentityVariables", "ImageVariables", "FitVariables", "assemble_energy", "stage_energy",
            "resize_image", "stage_camera", "mix_seed", "occlusion_mask", "write_views", "adam_direction",
-           "freezing_enabled", "frozen_recordings", "stage_gradient", "counting_window"]
+           "freezing_enabled", "frozen_recordings", "stage_gradient", "counting_window", "level_of_detail"]
 
 BOUNDS = {
     "shape": (-4.0, 4.0), "color": (-4.0, 4.0), "expression": (0.0, 1.0),
@@ -230,6 +230,31 @@ def resize_image(image: np.ndarray, width: int, height: int) -> np.ndarray:
     out = np.stack([np.asarray(Image.fromarray(np.ascontiguousarray(chans[..., c]), mode="F")
                                .resize((width, height), Image.BOX)) for c in range(chans.shape[-1])], -1)
     return out[..., 0] if img.ndim == 2 else out
+
+
+LOD_VERTICES_PER_PIXEL = 0.5
+"""Vertices of the mesh a stage renders per pixel of its (square) resolution: at 64 px
+about 2,000 of the default model's 9,094 (see :func:`level_of_detail`)."""
+_LODS: dict = {}
+
+
+def level_of_detail(model: MorphableModel, resolution: int) -> MorphableModel:
+    """The model whose mesh a stage at ``resolution`` px renders: the full model, or below
+    about 100 px a decimated one (:func:`mitsuface.model.decimate.decimated`: a subset of
+    the vertices with the same coefficients and landmarks).  Its BVH rebuild and render
+    cost a fraction of the full mesh's; at 64 px the two render 0.0075 apart in mean
+    absolute sRGB (the image's mean 0.26; 2-spp noise is larger)."""
+    from ..model.decimate import decimated
+
+    n = int(LOD_VERTICES_PER_PIXEL * resolution * resolution)
+    if n >= 0.6 * model.n_vertices or not model.has_ibug68:
+        return model
+    key = (model.id, n)
+    if key not in _LODS:
+        if len(_LODS) > 8:
+            _LODS.clear()
+        _LODS[key] = decimated(model, n)
+    return _LODS[key]
 
 
 def counting_window(valid: np.ndarray, margin: int = 2) -> tuple[int, int, int, int]:
@@ -563,9 +588,10 @@ def _prepare_views(model, targets, state, stage, renderers, renderer_name):
         valid = (np.ones(img.shape[:2], np.float32) if tgt.valid is None
                  else resize_image(tgt.valid.astype(np.float32), cam.width_px, cam.height_px))
         window = counting_window(valid)
-        key = (ti, cam.width_px, cam.height_px, stage.spp, stage.segmented, window)
+        mesh_model = level_of_detail(model, stage.resolution)
+        key = (ti, cam.width_px, cam.height_px, stage.spp, stage.segmented, window, mesh_model.n_vertices)
         if key not in renderers:
-            renderers[key] = FaceRenderer(model, cam, RenderSettings(
+            renderers[key] = FaceRenderer(mesh_model, cam, RenderSettings(
                 renderer=renderer_name, integrator="direct", spp=stage.spp, segmented=stage.segmented, crop=window))
         r = renderers[key]
         r.set_material(p)
@@ -584,7 +610,7 @@ def _prepare_views(model, targets, state, stage, renderers, renderer_name):
             lw = np.ones(68, np.float32)
             lw[:17] = w.jaw_landmark_weight
             lms = (_owned(Float(lm[:, 0])), _owned(Float(lm[:, 1])), _owned(Float(lw)),
-                   UInt(np.asarray(model.ibug68, np.uint32)))
+                   UInt(np.asarray(mesh_model.ibug68, np.uint32)))
         target_px = r.image_to_pixels(img)
         sigma_i = w.sigma_image
         if w.adaptive_sigma or w.occlusion_threshold:

@@ -251,6 +251,13 @@ differently -- exactly the pixels that say where it is; masking them kept the li
 camera (measured on the real scan's yaw+30 view: PSNR 18.8 dB)."""
 
 
+_SPP_GRAD = 1
+"""Samples per pixel of the gradient pass in the default schedule (the primal renders keep
+2): the gradient pass is about 60 % of an iteration's render time, and on the 6-face
+synthetic benchmark spp_grad 1 gave shape 2.42 vs 2.36 mm, colour 0.057 vs 0.059, PSNR
+31.5 vs 31.6 dB (spp_grad 2) -- within the run-to-run spread."""
+
+
 def default_schedule(final_resolution: int = 256) -> Schedule:
     """The default coarse-to-fine schedule ending at ``final_resolution`` px.
 
@@ -268,15 +275,16 @@ def default_schedule(final_resolution: int = 256) -> Schedule:
     """
     r = final_resolution
     geo = ("shape", "expression", "rotation", "translation")
+    g = _SPP_GRAD
     return Schedule((
-        Stage("light", iterations=40, resolution=max(32, r // 4), spp=2, free=("color",) + _RHO, n_color=5,
-              learning_rates={"light": 0.06}, weights=_LIGHT_WEIGHTS),
-        Stage("coarse", iterations=50, resolution=max(32, r // 4), spp=2, free=geo + ("color",) + _RHO,
+        Stage("light", iterations=40, resolution=max(32, r // 4), spp=2, spp_grad=g, free=("color",) + _RHO,
+              n_color=5, learning_rates={"light": 0.06}, weights=_LIGHT_WEIGHTS),
+        Stage("coarse", iterations=50, resolution=max(32, r // 4), spp=2, spp_grad=g, free=geo + ("color",) + _RHO,
               n_shape=10, n_color=5, n_expression=12),
-        Stage("medium", iterations=50, resolution=max(48, r // 2), spp=2, free=geo + ("color",) + _RHO,
+        Stage("medium", iterations=50, resolution=max(48, r // 2), spp=2, spp_grad=g, free=geo + ("color",) + _RHO,
               n_shape=30, n_color=10),
-        Stage("fine", iterations=40, resolution=r, spp=2, free=geo + ("color",) + _RHO),
-        Stage("segments", iterations=30, resolution=r, spp=2, free=("color",), segmented=True,
+        Stage("fine", iterations=40, resolution=r, spp=2, spp_grad=g, free=geo + ("color",) + _RHO),
+        Stage("segments", iterations=30, resolution=r, spp=2, spp_grad=g, free=("color",), segmented=True,
               learning_rates={"color": 0.03}),
     ))
 
