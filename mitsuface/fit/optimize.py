@@ -11,15 +11,37 @@ every image once (one primal render), evaluates (:func:`assemble_energy`)
 with E_I a robust (Cauchy) mean error over the face's pixels, σ_I estimated from the
 residual at each stage's start (:class:`~mitsuface.fit.schedule.EnergyWeights`), E_γ the
 :class:`~mitsuface.model.expressions.ExpressionPrior`, and takes one guarded Adam step
-on the free variables of the stage (:func:`_guarded_step`).  Nothing is printed or
-written here: ``callback(event)`` receives every iteration's energies and
-``on_stage_end(StageEnd)`` every stage's result.
+on the free variables of the stage (:func:`_step`).  Nothing is printed or written here:
+``callback(event)`` receives every iteration's energies and ``on_stage_end(StageEnd)``
+every stage's result.
 
-Guards: every energy is checked for NaN/infinity (the step is undone, the learning rates
-halved, and after three failures in a stage :class:`FitDivergedError` is raised); the
-learning rates ramp up over ``Stage.warmup`` iterations and decay to ``Stage.final_lr``
-at the stage's end; optionally, an energy more than ``Stage.rise_tolerance`` above the
-stage's best restores the best state and halves the learning rates; every variable is clamped to :data:`BOUNDS` after each step; the
+The iteration is frozen (``dr.freeze``, Dr.Jit 1.5 with Mitsuba 3.9):
+
+1. the free variables are written into each image's scene (:func:`write_views`, eager:
+   a new mesh needs its BVH rebuilt by Embree on the host, which a recording cannot
+   replay), the mesh only in stages that free the geometry;
+2. one frozen call renders every image, evaluates the energy and back-propagates
+   (:func:`_energy_and_backward`; the gradient flows on through the eager model
+   evaluation of step 1);
+3. one frozen call takes the guarded Adam step and keeps the best state, with every
+   decision on the device (:func:`_step`); the energies are read every
+   :data:`FLUSH_EVERY` iterations, not every iteration.
+
+Each function is traced on a stage's first iterations and replayed after (Mitsuba
+discards the first recording on a scene, so two per stage); recordings are keyed on the
+renderers' serial numbers, so a stage at another resolution, with other free variables
+or in another fit records anew instead of replaying kernels made for other inputs.
+``MITSUFACE_FREEZE=0`` (or ``fit(..., freeze=False)``) runs the same functions eagerly;
+:func:`stage_gradient` evaluates one iteration either way (they agree to float rounding).
+Stages render only the window of pixels that can count (:func:`counting_window`) and,
+below about 100 px, a decimated mesh with the same coefficients (:func:`level_of_detail`).
+
+Guards: every energy and gradient is checked for NaN/infinity (the step is undone, the
+learning rates halved, and after three failures in a stage :class:`FitDivergedError` is
+raised at the next read); the learning rates ramp up over ``Stage.warmup`` iterations and
+decay to ``Stage.final_lr`` at the stage's end; optionally, an energy more than
+``Stage.rise_tolerance`` above the stage's best restores the best state and halves the
+learning rates; every variable is clamped to :data:`BOUNDS` after each step; the
 lowest-energy state of each stage is kept, so no stage ends above its start.
 """
 from __future__ import annotations
