@@ -265,9 +265,14 @@ def level_of_detail(model: MorphableModel, resolution: int) -> MorphableModel:
     about 100 px a decimated one (:func:`mitsuface.model.decimate.decimated`: a subset of
     the vertices with the same coefficients and landmarks).  Its BVH rebuild and render
     cost a fraction of the full mesh's; at 64 px the two render 0.0075 apart in mean
-    absolute sRGB (the image's mean 0.26; 2-spp noise is larger)."""
+    absolute sRGB (the image's mean 0.26; 2-spp noise is larger).  ``MITSUFACE_LOD=0``
+    turns it off."""
+    import os
+
     from ..model.decimate import decimated
 
+    if os.environ.get("MITSUFACE_LOD", "1").strip().lower() in ("0", "false", "no", "off"):
+        return model
     n = int(LOD_VERTICES_PER_PIXEL * resolution * resolution)
     if n >= 0.6 * model.n_vertices or not model.has_ibug68:
         return model

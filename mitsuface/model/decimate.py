@@ -28,7 +28,8 @@ __all__ = ["cluster_vertices", "decimated"]
 
 def _cells(points: np.ndarray, h: float) -> np.ndarray:
     q = np.floor((points - points.min(axis=0)) / h).astype(np.int64)
-    _, cell = np.unique(q, axis=0, return_inverse=True)
+    key = (q[:, 0] * (q[:, 1].max() + 1) + q[:, 1]) * (q[:, 2].max() + 1) + q[:, 2]
+    _, cell = np.unique(key, return_inverse=True)
     return cell.reshape(-1)
 
 
@@ -52,7 +53,7 @@ def cluster_vertices(points: np.ndarray, triangles: np.ndarray, n_target: int,
         return np.arange(n), np.asarray(triangles, np.int64)
     extent = float(np.max(P.max(axis=0) - P.min(axis=0)))
     lo, hi = extent * 1e-4, extent
-    for _ in range(40):  # bisection on the cell size (occupied cells fall as it grows)
+    for _ in range(24):  # bisection on the cell size (occupied cells fall as it grows)
         h = np.sqrt(lo * hi)
         if len(np.unique(_cells(P, h))) > n_target:
             lo = h
@@ -91,36 +92,19 @@ def cluster_vertices(points: np.ndarray, triangles: np.ndarray, n_target: int,
 
 
 def _geodesic_regions(P: np.ndarray, T: np.ndarray, seeds: np.ndarray) -> np.ndarray:
-    """For every vertex, the seed nearest along the mesh's edges (itself for a seed)."""
-    import heapq
+    """For every vertex, the seed nearest along the mesh's edges (itself where no seed
+    reaches it: a separate piece of the mesh)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import dijkstra
 
     n = len(P)
     e = np.concatenate([T[:, [0, 1]], T[:, [1, 2]], T[:, [2, 0]]])
     e = np.unique(np.sort(e, axis=1), axis=0)
-    w = np.linalg.norm(P[e[:, 0]] - P[e[:, 1]], axis=1)
-    order = np.argsort(np.concatenate([e[:, 0], e[:, 1]]), kind="stable")
-    nbr = np.concatenate([e[:, 1], e[:, 0]])[order]
-    wt = np.concatenate([w, w])[order]
-    start = np.searchsorted(np.concatenate([e[:, 0], e[:, 1]])[order], np.arange(n + 1))
-    dist = np.full(n, np.inf)
-    owner = np.arange(n)
-    heap = [(0.0, int(s), int(s)) for s in seeds]
-    dist[seeds] = 0.0
-    heapq.heapify(heap)
-    done = np.zeros(n, bool)
-    while heap:
-        d, v, o = heapq.heappop(heap)
-        if done[v]:
-            continue
-        done[v] = True
-        owner[v] = o
-        for k in range(start[v], start[v + 1]):
-            u = nbr[k]
-            nd = d + wt[k]
-            if nd < dist[u]:
-                dist[u] = nd
-                heapq.heappush(heap, (nd, int(u), o))
-    return owner  # vertices no seed reaches (a separate piece) keep themselves
+    w = np.maximum(np.linalg.norm(P[e[:, 0]] - P[e[:, 1]], axis=1), 1e-9)
+    graph = coo_matrix((w, (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
+    _, _, source = dijkstra(graph, directed=False, indices=np.asarray(seeds), min_only=True,
+                            return_predecessors=True)
+    return np.where(source >= 0, source, np.arange(n))
 
 
 def _rows(vertex_ids: np.ndarray) -> np.ndarray:
