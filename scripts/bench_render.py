@@ -44,6 +44,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -182,36 +184,48 @@ def run_one(cfg: dict) -> dict:
 
 def measure_loop(model, renderer: str, p, tgt_rgb, cfg: dict) -> dict:
     """The real fitting iteration (:func:`mitsuface.fit.optimize.fit`, frozen unless
-    ``MITSUFACE_FREEZE=0``) on the same target: one stage freeing shape, expression,
-    pose, colour and lights ("geometry"; its BVH is rebuilt every iteration), and one
-    freeing colour and lights only ("appearance"; the light and segment stages).  The time
-    per iteration is (t(warm-up + n) - t(warm-up)) / n over two fits of one stage, so that
-    the stage's set-up and recording cancel; likewise the kernels compiled per iteration."""
+    ``MITSUFACE_FREEZE=0``, with its level of detail) on the same target: one stage
+    freeing shape, expression, pose, colour and lights ("geometry": the BVH is rebuilt every
+    iteration), one freeing colour and lights only ("appearance": the light and segment
+    stages).  The energies are read every iteration here (``FLUSH_EVERY = 1``, a sync per
+    iteration that the fit itself does every 10), so that the time between two callbacks is
+    one iteration's wall time; the median over the iterations after the first
+    ``warmup + 3`` (tracing, recording) is reported, and the kernels compiled after them."""
     import drjit as dr
 
+    from mitsuface.fit import optimize
     from mitsuface.fit.optimize import FitTarget, fit
     from mitsuface.fit.schedule import Schedule, Stage
 
     geo = ("shape", "expression", "rotation", "translation", "color", "ambient", "directed", "light", "offsets")
     out = {}
     tgt = FitTarget(tgt_rgb, None, p.camera)
-    for label, free in (("geometry", geo), ("appearance", ("color", "ambient", "directed", "light", "offsets"))):
-        times, compiled, traces = [], [], []
-        for n in (cfg["warmup"] + 3, cfg["warmup"] + 3 + cfg["loop_iterations"]):
-            st = Stage(label, iterations=n, resolution=cfg["res"], spp=cfg["spp"], free=free, n_shape=10,
-                       n_color=5, n_expression=12, landmarks=False)
-            dr.set_flag(dr.JitFlag.KernelHistory, True)
-            dr.kernel_history()
-            res = fit(model, [tgt], [p], Schedule((st,)), renderer=renderer, seed=5)
-            hist = [h for h in dr.kernel_history() if h.get("type") == dr.KernelType.JIT]
+    skip = cfg["warmup"] + 3
+    flush = optimize.FLUSH_EVERY
+    optimize.FLUSH_EVERY = 1
+    try:
+        for label, free in (("geometry", geo), ("appearance", ("color", "ambient", "directed", "light", "offsets"))):
+            st = Stage(label, iterations=skip + cfg["loop_iterations"], resolution=cfg["res"], spp=cfg["spp"],
+                       free=free, n_shape=10, n_color=5, n_expression=12, landmarks=False)
+            stamps, compiled = [], []
+
+            def cb(ev):
+                stamps.append(time.perf_counter())
+                if ev.iteration == skip - 1:
+                    dr.set_flag(dr.JitFlag.KernelHistory, True)
+                    dr.kernel_history()
+                elif ev.iteration >= skip:
+                    hist = [h for h in dr.kernel_history() if h.get("type") == dr.KernelType.JIT]
+                    compiled.append(sum(1 for h in hist if not h.get("cache_hit") or h.get("cache_disk")))
+
+            res = fit(model, [tgt], [p], Schedule((st,)), renderer=renderer, seed=5, callback=cb)
             dr.set_flag(dr.JitFlag.KernelHistory, False)
-            times.append(res.stage_times_s[label])
-            compiled.append(sum(1 for h in hist if not h.get("cache_hit") or h.get("cache_disk")))
-            traces.append(res.traces)
-        n = cfg["loop_iterations"]
-        out[f"loop_{label}_ms"] = 1e3 * (times[1] - times[0]) / n
-        out[f"loop_{label}_compiled_per_iter"] = (compiled[1] - compiled[0]) / n
-        out[f"loop_{label}_traces"] = traces[1]
+            dt = np.diff(stamps)[skip:]
+            out[f"loop_{label}_ms"] = 1e3 * float(np.median(dt))
+            out[f"loop_{label}_compiled_per_iter"] = max(compiled) if compiled else 0
+            out[f"loop_{label}_traces"] = res.traces
+    finally:
+        optimize.FLUSH_EVERY = flush
     return out
 
 

@@ -893,17 +893,23 @@ def fit(model: MorphableModel, targets: Sequence[FitTarget], initial: Sequence[R
     t_start = time.perf_counter()
     renderers: dict[tuple, object] = {}
     traces0 = frozen_recordings()
-    for si, stage in enumerate(schedule.stages):
-        t_stage = time.perf_counter()
-        views, x0 = _prepare_views(model, targets, state, stage, renderers, renderer)
-        x, e0, e_best, backtracks = _run_stage(model, views, x0, stage, si, seed, callback, t_start, history,
-                                               freeze=freeze)
-        state = tuple(vw.renderer.parameters(x.renderer_dict(ti), base)
-                      for ti, (vw, base) in enumerate(zip(views, state)))
-        stage_times[stage.name] = time.perf_counter() - t_stage
-        end = StageEnd(stage, si, state, e0, e_best, backtracks, stage_times[stage.name])
-        ends.append(end)
-        if on_stage_end is not None:
-            on_stage_end(end)
+    try:
+        for si, stage in enumerate(schedule.stages):
+            t_stage = time.perf_counter()
+            views, x0 = _prepare_views(model, targets, state, stage, renderers, renderer)
+            x, e0, e_best, backtracks = _run_stage(model, views, x0, stage, si, seed, callback, t_start, history,
+                                                   freeze=freeze)
+            state = tuple(vw.renderer.parameters(x.renderer_dict(ti), base)
+                          for ti, (vw, base) in enumerate(zip(views, state)))
+            stage_times[stage.name] = time.perf_counter() - t_stage
+            end = StageEnd(stage, si, state, e0, e_best, backtracks, stage_times[stage.name])
+            ends.append(end)
+            if on_stage_end is not None:
+                on_stage_end(end)
+        traces = frozen_recordings() - traces0 if freeze else 0
+    finally:
+        # the energy's recordings are keyed on this fit's scenes and serve no later fit;
+        # each holds about 0.5 MB (measured: +5 MB per fit without this, flat with it)
+        _FROZEN_ENERGY.frozen.clear()
     return FitResult(state, tuple(history), stage_times, time.perf_counter() - t_start, schedule, renderer,
-                     tuple(ends), frozen_recordings() - traces0 if freeze else 0)
+                     tuple(ends), traces)

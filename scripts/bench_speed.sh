@@ -1,0 +1,35 @@
+#!/usr/bin/env bash
+# Speed of the fit, before and after a change, each beside the plain-Mitsuba floor, in one run.
+#
+#   bash scripts/bench_speed.sh BEFORE_CHECKOUT [N_FACES] [OUT_DIR]
+#
+# BEFORE_CHECKOUT is a second work tree of the code to compare with (e.g.
+# `git worktree add /tmp/before <commit>`); both run with this checkout's .venv.  Prints
+# and writes (OUT_DIR, default out/speed):
+#   floor_{64,256}_*.txt         ../shared/bench/mitsuba_floor.py, before and after each part
+#   render_{before,after}.json   scripts/bench_render.py (after: with --loop, the real iteration)
+#   fit_{before,after}.json      scripts/bench_fit.py --renderer pbr --n N_FACES
+# The machine may be shared: compare ratios to the floor measured in the same run.
+set -euo pipefail
+BEFORE=$(cd "$1" && pwd)
+N=${2:-20}
+ROOT=$(cd "$(dirname "$0")/.." && pwd)
+OUT=$(mkdir -p "${3:-$ROOT/out/speed}" && cd "${3:-$ROOT/out/speed}" && pwd)
+PY="$ROOT/.venv/bin/python"
+FLOOR="$ROOT/../shared/bench/mitsuba_floor.py"
+floor() {  # floor LABEL
+  for r in 64 256; do "$PY" "$FLOOR" --res "$r" | tee "$OUT/floor_${r}_$1.txt" | tail -1; done
+}
+echo "== load $(cut -d' ' -f1-3 /proc/loadavg)"; floor start
+echo "== bench_render, before"
+(cd "$BEFORE" && "$PY" scripts/bench_render.py --res 64 256 --spp 2 4 --integrators direct --json "$OUT/render_before.json" | tail -8)
+echo "== bench_render, after"
+(cd "$ROOT" && "$PY" scripts/bench_render.py --res 64 256 --spp 2 4 --integrators direct --loop --json "$OUT/render_after.json" | tail -14)
+floor render
+echo "== bench_fit, after ($N faces)"
+(cd "$ROOT" && "$PY" scripts/bench_fit.py --renderer pbr --n "$N" --json "$OUT/fit_after.json" | tail -12)
+floor fit_after
+echo "== bench_fit, before ($N faces)"
+(cd "$BEFORE" && "$PY" scripts/bench_fit.py --renderer pbr --n "$N" --json "$OUT/fit_before.json" | tail -12)
+floor fit_before
+echo "== load $(cut -d' ' -f1-3 /proc/loadavg)"
