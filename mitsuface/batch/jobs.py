@@ -125,6 +125,7 @@ def fit_summary(model, pf, seconds: float) -> dict:
             "schedule": pf.result.schedule.to_dict(), "stages": stages,
             "seconds": round(seconds, 2), "renderer": pf.result.renderer,
             "stage_seconds": {k: round(v, 2) for k, v in pf.result.stage_times_s.items()},
+            "frozen_traces": int(getattr(pf.result, "traces", 0)),
             "final_energy": None if last is None else last.energy,
             "final_terms": None if last is None else last.terms, "images": per_image}
 

@@ -251,11 +251,12 @@ differently -- exactly the pixels that say where it is; masking them kept the li
 camera (measured on the real scan's yaw+30 view: PSNR 18.8 dB)."""
 
 
-_SPP_GRAD = 1
-"""Samples per pixel of the gradient pass in the default schedule (the primal renders keep
-2): the gradient pass is about 60 % of an iteration's render time, and on the 6-face
-synthetic benchmark spp_grad 1 gave shape 2.42 vs 2.36 mm, colour 0.057 vs 0.059, PSNR
-31.5 vs 31.6 dB (spp_grad 2) -- within the run-to-run spread."""
+_SPP_GRAD = None
+"""Samples per pixel of the gradient pass in the default schedule (None: the primal's 2).
+1 would save about 12 % of a fit (measured on the bundled photo, quiet machine: 6.4-7.1 s
+vs 7.4-8.0 s per fit), but on the 20-face synthetic benchmark, together with the render
+window and the level of detail, the fitted shape error rose by 0.035 mm on average over
+the faces (12 of 20 worse); kept at 2 while the fit is inside its 10 s."""
 
 
 def default_schedule(final_resolution: int = 256) -> Schedule:
