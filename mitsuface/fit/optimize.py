@@ -760,7 +760,8 @@ def _run_stage(model, views, x0: FitVariables, stage: Stage, si: int, seed: int,
             names = list(_term_names(views, cfg))
         total, tv = energy_fn(tuple(views), x, tuple(points), cfg, masks, expr_energy, seeds)
         grads = {k: dr.grad(v) for k, v in leaves.items()}
-        st = step_fn(st, grads, total, dr.opaque(Float, _lr_factor(stage, it)), step_cfg)
+        dr.make_opaque(grads)  # (a gradient that is a literal changes the recording's key)
+        st = step_fn(st, grads, dr.detach(total), dr.opaque(Float, _lr_factor(stage, it)), step_cfg)
         if not freeze:  # (a frozen function's outputs are evaluated)
             dr.eval(tv, st)
         pending.append((it, tv, time.perf_counter() - t_start))
