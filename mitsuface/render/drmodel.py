@@ -21,20 +21,22 @@ class _LinearMap(dr.CustomOp):
     Dr.Jit's own derivative of ``block_sum(B * gather(c, col), k)`` scatter-adds all
     dim x k products into k slots (1.5 M atomic adds for the default model's shape space,
     6 ms per backward pass on two cores); ``Bᵀ g`` as a sum over contiguous rows of the
-    transposed basis is a plain reduction.
+    transposed basis is a plain reduction (2.5 ms for forward and backward together).
+    Index arrays are computed inside the kernels, not stored.
     """
 
-    def eval(self, c, basis, basis_t, col, row_t, weights, weights_dim, k, dim):
-        self.args = (basis, basis_t, col, row_t, weights, weights_dim, k, dim)
-        return _apply(c, basis, col, weights, k)
+    def eval(self, c, basis, basis_t, weights, k, dim):
+        self.args = (basis, basis_t, weights, k, dim)
+        return _apply(c, basis, weights, k, dim)
 
     def forward(self):
-        basis, _, col, _, weights, _, k, _ = self.args
-        self.set_grad_out(_apply(self.grad_in("c"), basis, col, weights, k))
+        basis, _, weights, k, dim = self.args
+        self.set_grad_out(_apply(self.grad_in("c"), basis, weights, k, dim))
 
     def backward(self):
-        _, basis_t, _, row_t, _, weights, k, dim = self.args
+        _, basis_t, weights, k, dim = self.args
         g = self.grad_out()
+        row_t = dr.arange(mi.UInt32, dim * k) % dim  # entry j * dim + d of Bᵀ belongs to row d
         if not weights:
             self.set_grad_in("c", dr.block_sum(basis_t * dr.gather(mi.Float, g, row_t), dim))
         else:
@@ -45,13 +47,16 @@ class _LinearMap(dr.CustomOp):
         return "LinearMap"
 
 
-def _apply(c, basis, col, weights, k):
+def _apply(c, basis, weights, k, dim):
+    idx = dr.arange(mi.UInt32, dim * k)
+    col = idx % k  # entry d * k + j of B belongs to column j
     if not weights:
         eff = dr.gather(mi.Float, c, col)
     else:
-        eff = weights[0] * dr.gather(mi.Float, c, col)
+        row = idx // k
+        eff = dr.gather(mi.Float, weights[0], row) * dr.gather(mi.Float, c, col)
         for s in range(1, len(weights)):
-            eff += weights[s] * dr.gather(mi.Float, c, col + s * k)
+            eff += dr.gather(mi.Float, weights[s], row) * dr.gather(mi.Float, c, col + s * k)
     return dr.block_sum(basis * eff, k)
 
 
@@ -65,8 +70,7 @@ class DrLinear:
             row-major (segment s uses entries s*k .. s*k + k - 1).
     """
 
-    DRJIT_STRUCT = {"mean": object, "basis": object, "basis_t": object, "_col": object, "_row_t": object,
-                    "_w": list, "_w_dim": list}
+    DRJIT_STRUCT = {"mean": object, "basis": object, "basis_t": object, "_w_dim": list}
 
     def __init__(self, mean, scaled_basis, segment_weights=None):
         B = np.ascontiguousarray(scaled_basis, dtype=np.float32)
@@ -74,16 +78,12 @@ class DrLinear:
         self.mean = mi.Float(np.zeros(self.dim, np.float32) if mean is None else np.asarray(mean, np.float32))
         self.basis = mi.Float(B.reshape(-1))  # index d * k + j
         self.basis_t = mi.Float(np.ascontiguousarray(B.T).reshape(-1))  # index j * dim + d
-        self._col = dr.arange(mi.UInt32, self.dim * self.k) % max(self.k, 1)
-        self._row_t = dr.arange(mi.UInt32, self.dim * self.k) % max(self.dim, 1)
         self.n_segments = 0
-        self._w, self._w_dim = [], []
+        self._w_dim = []
         if segment_weights is not None and self.k > 0:
             W = np.repeat(np.asarray(segment_weights, np.float32), 3, axis=1)  # (S, dim)
             self.n_segments = W.shape[0]
-            row = dr.arange(mi.UInt32, self.dim * self.k) // self.k
             self._w_dim = [mi.Float(W[s]) for s in range(self.n_segments)]
-            self._w = [dr.gather(mi.Float, w, row) for w in self._w_dim]
 
     def deviation(self, coefficients: mi.Float, segmented: bool = False) -> mi.Float:
         """``scaled_basis @ c`` (dim,) for a (k,) coefficient array (or (S*k,) when segmented)."""
@@ -91,10 +91,7 @@ class DrLinear:
             return dr.zeros(mi.Float, self.dim)
         if segmented and self.n_segments == 0:
             raise ValueError("segmented coefficients for a space without segments")
-        if segmented:
-            return dr.custom(_LinearMap, coefficients, self.basis, self.basis_t, self._col, self._row_t,
-                             self._w, self._w_dim, self.k, self.dim)
-        return dr.custom(_LinearMap, coefficients, self.basis, self.basis_t, self._col, self._row_t, [], [],
+        return dr.custom(_LinearMap, coefficients, self.basis, self.basis_t, self._w_dim if segmented else [],
                          self.k, self.dim)
 
     def instance(self, coefficients: mi.Float, segmented: bool = False) -> mi.Float:

@@ -165,8 +165,7 @@ class FaceRenderer:
         self.albedo = VertexAlbedo() if albedo is None else albedo
         self.albedo.prepare(model)
         self._albedo_key = "face.bsdf.base_color" if settings.renderer == "pbr" else "face.bsdf.reflectance"
-        self.dm = DrMorphableModel(model, n_shape=settings.n_shape, n_color=settings.n_color,
-                                   n_expression=settings.n_expression, segmented=settings.segmented)
+        self.dm = _device_model(model, settings)
         self.n_segments = self.dm.n_segments if settings.segmented else 0
         self.scene = mi.load_dict(self._scene_dict())
         self.params = mi.traverse(self.scene)
@@ -441,6 +440,26 @@ class FaceRenderer:
         cx, cy = self.camera.principal_point
         z = dr.maximum(-pts.z, 1e-3)
         return cx + f * pts.x / z, cy - f * pts.y / z
+
+
+_DEVICE_MODELS: "weakref.WeakKeyDictionary" = None
+
+
+def _device_model(model: MorphableModel, s: RenderSettings) -> DrMorphableModel:
+    """The model's arrays on the device, shared by every renderer of the same model object
+    and components (a fit builds one renderer per image size: 37 MB each for the default
+    model otherwise); released with the model."""
+    import weakref
+
+    global _DEVICE_MODELS
+    if _DEVICE_MODELS is None:
+        _DEVICE_MODELS = weakref.WeakKeyDictionary()
+    per_model = _DEVICE_MODELS.setdefault(model, {})
+    key = (s.n_shape, s.n_color, s.n_expression, s.segmented)
+    if key not in per_model:
+        per_model[key] = DrMorphableModel(model, n_shape=s.n_shape, n_color=s.n_color,
+                                          n_expression=s.n_expression, segmented=s.segmented)
+    return per_model[key]
 
 
 def _crop_props(crop) -> dict:
