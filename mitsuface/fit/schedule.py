@@ -251,12 +251,14 @@ differently -- exactly the pixels that say where it is; masking them kept the li
 camera (measured on the real scan's yaw+30 view: PSNR 18.8 dB)."""
 
 
-_SPP_GRAD = None
-"""Samples per pixel of the gradient pass in the default schedule (None: the primal's 2).
-1 would save about 12 % of a fit (measured on the bundled photo, quiet machine: 6.4-7.1 s
-vs 7.4-8.0 s per fit), but on the 20-face synthetic benchmark, together with the render
-window and the level of detail, the fitted shape error rose by 0.035 mm on average over
-the faces (12 of 20 worse); kept at 2 while the fit is inside its 10 s."""
+_SPP_GRAD_FULL = 1
+"""Samples per pixel of the gradient pass in the default schedule's full-resolution stages
+(fine, segments; the primal renders keep 2, the other stages 2 and 2).  Their gradient
+pass is most of their render time; on the 20-face synthetic benchmark (with the render
+window and the level of detail) spp_grad 1 there left the fits where spp_grad 2 did
+(shape error vs the earlier loop +0.001 vs -0.002 mm on average over the faces, PSNR
+-0.23 dB both, colour +0.0019 vs +0.0012) and the median fit time went from 10.9 to 9.9 s.
+1 in every stage cost 0.035 mm of shape error on average."""
 
 
 def default_schedule(final_resolution: int = 256) -> Schedule:
@@ -276,13 +278,13 @@ def default_schedule(final_resolution: int = 256) -> Schedule:
     """
     r = final_resolution
     geo = ("shape", "expression", "rotation", "translation")
-    g = _SPP_GRAD
+    g = _SPP_GRAD_FULL
     return Schedule((
-        Stage("light", iterations=40, resolution=max(32, r // 4), spp=2, spp_grad=g, free=("color",) + _RHO,
+        Stage("light", iterations=40, resolution=max(32, r // 4), spp=2, free=("color",) + _RHO,
               n_color=5, learning_rates={"light": 0.06}, weights=_LIGHT_WEIGHTS),
-        Stage("coarse", iterations=50, resolution=max(32, r // 4), spp=2, spp_grad=g, free=geo + ("color",) + _RHO,
+        Stage("coarse", iterations=50, resolution=max(32, r // 4), spp=2, free=geo + ("color",) + _RHO,
               n_shape=10, n_color=5, n_expression=12),
-        Stage("medium", iterations=50, resolution=max(48, r // 2), spp=2, spp_grad=g, free=geo + ("color",) + _RHO,
+        Stage("medium", iterations=50, resolution=max(48, r // 2), spp=2, free=geo + ("color",) + _RHO,
               n_shape=30, n_color=10),
         Stage("fine", iterations=40, resolution=r, spp=2, spp_grad=g, free=geo + ("color",) + _RHO),
         Stage("segments", iterations=30, resolution=r, spp=2, spp_grad=g, free=("color",), segmented=True,
