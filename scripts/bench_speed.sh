@@ -9,6 +9,9 @@
 #   floor_{64,256}_*.txt         ../shared/bench/mitsuba_floor.py, before and after each part
 #   render_{before,after}.json   scripts/bench_render.py (after: with --loop, the real iteration)
 #   fit_{before,after}.json      scripts/bench_fit.py --renderer pbr --n N_FACES
+#   real_{before,after}.json     scripts/bench_real.py (the real scan and einstein; needs ../shared
+#                                beside each checkout), and the peak RSS of one `mitsuface fit`
+#                                of the bundled photo (/usr/bin/time -v)
 # The machine may be shared: compare ratios to the floor measured in the same run.
 set -euo pipefail
 BEFORE=$(cd "$1" && pwd)
@@ -32,4 +35,14 @@ floor fit_after
 echo "== bench_fit, before ($N faces)"
 (cd "$BEFORE" && "$PY" scripts/bench_fit.py --renderer pbr --n "$N" --json "$OUT/fit_before.json" | tail -12)
 floor fit_before
+for side in after before; do
+  dir=$ROOT; [ "$side" = before ] && dir=$BEFORE
+  echo "== bench_real, $side"
+  (cd "$dir" && "$PY" scripts/bench_real.py --json "$OUT/real_$side.json" | tail -25)
+  echo "== peak RSS of one mitsuface fit, $side"
+  rm -rf "$OUT/rss_fit_$side"
+  (cd "$dir" && /usr/bin/time -v "$PY" -m mitsuface.cli fit mitsuface/data/astronaut.png \
+     --landmarks mitsuface/data/astronaut.pts --out "$OUT/rss_fit_$side" 2>&1 | grep -E "Maximum resident|Elapsed")
+done
+floor real
 echo "== load $(cut -d' ' -f1-3 /proc/loadavg)"
