@@ -77,6 +77,7 @@ expression bounds are replaced by the stage's expression prior bounds for blends
 (the same as the landmark fit's) and lifted for an expression PCA."""
 
 RHO_KEYS = ("ambient", "directed", "gains", "offsets", "contrast")
+_GEOMETRY = frozenset({"shape", "expression", "rotation", "translation"})
 IDENTITY_KEYS = ("shape", "color")
 IMAGE_KEYS = ("expression", "rotation", "translation", "focal", "ambient", "directed", "light",
               "gains", "offsets", "contrast")
@@ -615,7 +616,10 @@ def _prepare_views(model, targets, state, stage, renderers, renderer_name):
         valid = (np.ones(img.shape[:2], np.float32) if tgt.valid is None
                  else resize_image(tgt.valid.astype(np.float32), cam.width_px, cam.height_px))
         window = counting_window(valid)
-        mesh_model = level_of_detail(model, stage.resolution)
+        # the decimated mesh only where it saves the BVH rebuilds: with the geometry fixed
+        # it saves little, and the light stage's estimate on it cost 0.2 dB of PSNR
+        mesh_model = (level_of_detail(model, stage.resolution) if set(stage.free) & _GEOMETRY
+                      else model)
         key = (ti, cam.width_px, cam.height_px, stage.spp, stage.segmented, window, mesh_model.n_vertices)
         if key not in renderers:
             renderers[key] = FaceRenderer(mesh_model, cam, RenderSettings(
