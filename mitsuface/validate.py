@@ -32,7 +32,7 @@ from .io.errors import InputFileError
 __all__ = ["ArgumentError", "MissingExtraError", "Limits", "LIMITS", "SEED_LIMIT", "validate",
            "check_int", "check_float", "check_input_file", "check_output_folder", "check_output_file",
            "require_extra", "check_model_arg", "load_params", "check_fit_inputs", "check_schedule_limits",
-           "OUTPUT_KINDS", "FIT_OUTPUT_BYTES", "check_fit_dir"]
+           "OUTPUT_KINDS", "FIT_OUTPUT_BYTES", "check_fit_dir", "sha256_file"]
 
 
 class ArgumentError(ValueError):
@@ -373,7 +373,8 @@ def load_params(path, model=None, arg: str = "face"):
     return params
 
 
-def _digest(path) -> str:
+def sha256_file(path) -> str:
+    """Hex SHA-256 of a file's bytes (read in 1 MB blocks)."""
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
@@ -403,12 +404,12 @@ def check_fit_inputs(images: Sequence, landmarks: Sequence | None, *, no_limits:
     if len(lms) == 1:
         lms = lms * len(images)
     # one landmark file (or identical contents) for two different photos: a silent wrong fit
-    img_digest = [_digest(i) for i in images]
+    img_digest = [sha256_file(i) for i in images]
     by_pts: dict[str, tuple[int, str]] = {}
     for i, lm in enumerate(lms):
         if lm == "auto":
             continue
-        key = _digest(lm)
+        key = sha256_file(lm)
         if key in by_pts:
             j, first = by_pts[key]
             if img_digest[i] != img_digest[j]:

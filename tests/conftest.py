@@ -19,6 +19,18 @@ SHARED = Path(os.environ.get("MITSUFACE_SHARED", Path(__file__).resolve().parent
 SHARED_DATA = SHARED / "data"
 
 
+QUICK_COARSE_STAGE = """
+[[stage]]
+name = "coarse"
+iterations = 6
+resolution = 48
+spp = 1
+free = ["shape", "expression", "rotation", "translation", "ambient", "directed", "gains"]
+n_shape = 5
+"""
+"""A one-stage schedule (TOML) for fast CLI fits in tests."""
+
+
 def shared_file(rel: str) -> Path:
     """A file under ../shared/data, or skip the test saying why."""
     p = SHARED_DATA / rel

@@ -23,19 +23,11 @@ from PIL import Image
 
 from mitsuface.data import data_path, default_model_path
 
-from conftest import run_cli
+from conftest import QUICK_COARSE_STAGE, run_cli
 
 pytestmark = pytest.mark.skipif(not default_model_path().exists(), reason="default model not built")
 
-SCHEDULE = """
-[[stage]]
-name = "coarse"
-iterations = 6
-resolution = 48
-spp = 1
-free = ["shape", "expression", "rotation", "translation", "ambient", "directed", "gains"]
-n_shape = 5
-"""
+SCHEDULE = QUICK_COARSE_STAGE
 FIT_FLAGS = ["--renderer", "phong", "--spp", "1", "--deterministic"]
 CROPS = {"a": (0, 0, 512, 512), "b": (100, 20, 356, 276), "c": (120, 0, 340, 220), "e": (80, 40, 400, 360)}
 GOOD_JOBS = {"alpha": ["a"], "beta": ["b", "c"], "e": ["e"]}

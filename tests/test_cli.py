@@ -10,7 +10,7 @@ from PIL import Image
 
 from mitsuface.data import data_path, default_model_path
 
-from conftest import run_cli
+from conftest import QUICK_COARSE_STAGE, run_cli
 
 pytestmark = pytest.mark.skipif(not default_model_path().exists(), reason="default model not built")
 
@@ -47,15 +47,7 @@ def test_edit_and_caricature(tmp_path):
     assert r.returncode == 2 and "wings" in r.stderr
 
 
-SCHEDULE = """
-[[stage]]
-name = "coarse"
-iterations = 6
-resolution = 48
-spp = 1
-free = ["shape", "expression", "rotation", "translation", "ambient", "directed", "gains"]
-n_shape = 5
-[[stage]]
+SCHEDULE = QUICK_COARSE_STAGE + """[[stage]]
 name = "segments"
 iterations = 3
 resolution = 64

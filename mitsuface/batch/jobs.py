@@ -10,7 +10,6 @@ id, fit options (the schedule in full) and the SHA-256 of every input file -- un
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import time
 from dataclasses import dataclass
@@ -18,6 +17,8 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
+
+from ..validate import sha256_file
 
 __all__ = ["FitOptions", "Job", "fit_schedule", "load_photos", "fit_summary", "fit_and_write", "job_key",
            "is_complete", "JOB_FILE", "JOB_FORMAT", "sha256_file", "result_fields"]
@@ -162,14 +163,6 @@ def fit_and_write(model, photos, images: Sequence, out, options: FitOptions, sch
 
 
 # ------------------------------------------------------------------ job keys and validity
-def sha256_file(path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def job_key(job: Job, model_id: str, options_key: dict) -> dict[str, Any]:
     """Model id, options and input checksums of a job (raises OSError for an unreadable input)."""
     inputs = [{"image_sha256": sha256_file(img), "landmarks": "auto" if lm == "auto" else sha256_file(lm)}

@@ -77,7 +77,6 @@ expression bounds are replaced by the stage's expression prior bounds for blends
 (the same as the landmark fit's) and lifted for an expression PCA."""
 
 RHO_KEYS = ("ambient", "directed", "gains", "offsets", "contrast")
-_GEOMETRY = frozenset({"shape", "expression", "rotation", "translation"})
 IDENTITY_KEYS = ("shape", "color")
 IMAGE_KEYS = ("expression", "rotation", "translation", "focal", "ambient", "directed", "light",
               "gains", "offsets", "contrast")
@@ -543,7 +542,6 @@ def _step(st: _StepState, grads: dict, energy, lr_factor, cfg: _StepConfig) -> _
       (counted in ``failures`` or ``backtracks``);
     * else step with learning rate ``lr · lr_scale · lr_factor`` and clamp to the bounds.
     """
-    Float = type(st.t)
     finite = dr.isfinite(energy)
     for g in grads.values():
         finite &= dr.all(dr.isfinite(g))
@@ -607,7 +605,7 @@ def _owned(x):
 
 # ------------------------------------------------------------------ one stage
 def _prepare_views(model, targets, state, stage, renderers, renderer_name):
-    from ..render.face_renderer import FaceRenderer, RenderSettings
+    from ..render.face_renderer import GEOMETRY_KEYS, FaceRenderer, RenderSettings
 
     views, dicts = [], []
     for ti, (tgt, p) in enumerate(zip(targets, state)):
@@ -618,7 +616,7 @@ def _prepare_views(model, targets, state, stage, renderers, renderer_name):
         window = counting_window(valid)
         # the decimated mesh only where it saves the BVH rebuilds: with the geometry fixed
         # it saves little, and the light stage's estimate on it cost 0.2 dB of PSNR
-        mesh_model = (level_of_detail(model, stage.resolution) if set(stage.free) & _GEOMETRY
+        mesh_model = (level_of_detail(model, stage.resolution) if set(stage.free) & GEOMETRY_KEYS
                       else model)
         key = (ti, cam.width_px, cam.height_px, stage.spp, stage.segmented, window, mesh_model.n_vertices)
         if key not in renderers:
@@ -681,6 +679,29 @@ def _stage_terms(model, views, stage: Stage, Float):
     return masks, _expression_energy(model, sizes["expression"], stage, dr.uint32_array_t(Float))
 
 
+def _iteration_energy(energy_fn, views, x0: FitVariables, leaves: dict, masks: dict, keys, points,
+                      cfg: _EnergyConfig, expr_energy, seed_base: int, it: int):
+    """One iteration up to its gradient: the variables ``keys`` of ``x0`` with ``leaves``
+    (made differentiable here) written into the scenes, then ``energy_fn`` (the frozen or
+    eager :func:`_energy_and_backward`) with iteration ``it``'s sampler seeds.
+
+    Args:
+        points: per image, the vertex positions to use where this iteration does not write
+            the geometry.
+    Returns:
+        (total, terms vector, points).
+    """
+    for v in leaves.values():
+        dr.enable_grad(v)
+    x = x0.with_flat(leaves)
+    written = write_views(views, x, masks, keys)
+    points = tuple(p if p is not None else q for p, q in zip(written, points))
+    UInt = dr.uint32_array_t(type(x0.identity.shape))
+    seeds = tuple(dr.opaque(UInt, seed_base + it * len(views) + ti) for ti in range(len(views)))
+    total, tv = energy_fn(tuple(views), x, points, cfg, masks, expr_energy, seeds)
+    return total, tv, points
+
+
 FLUSH_EVERY = 10
 """Iterations between host reads of the energies (for the callback and the NaN check)."""
 
@@ -723,16 +744,15 @@ def _run_stage(model, views, x0: FitVariables, stage: Stage, si: int, seed: int,
                     _owned(Float(0.0)), _owned(Float(0.0)), lo, hi)
     energy_fn = _FROZEN_ENERGY if freeze else _energy_and_backward
     step_fn = _FROZEN_STEP if freeze else _step
-    UInt = dr.uint32_array_t(Float)
     seed_base = mix_seed(seed, si)
     keys_free = frozenset(stage.free) & VARIABLE_WRITES
-    names = None
-    points = [None] * len(views)
+    names = list(_term_names(views, cfg))  # (the energy returns only the terms' values)
+    points = (None,) * len(views)
     pending: list = []
     start_e = None
 
     def flush():
-        nonlocal start_e, names
+        nonlocal start_e
         for it, tv, elapsed in pending:
             vals = tv.numpy()
             energy = float(vals[0])
@@ -753,16 +773,9 @@ def _run_stage(model, views, x0: FitVariables, stage: Stage, si: int, seed: int,
 
     for it in range(stage.iterations):
         leaves = {k: dr.detach(v) for k, v in st.x.items()}
-        for v in leaves.values():
-            dr.enable_grad(v)
-        x = x0.with_flat(leaves)
-        written = write_views(views, x, masks, VARIABLE_WRITES if it == 0 else keys_free)
-        points = [p if p is not None else q for p, q in zip(written, points)]
-        seeds = tuple(dr.opaque(UInt, seed_base + it * len(views) + ti) for ti in range(len(views)))
-        if names is None:
-            # the term names, from a cheap trace (the frozen call returns only their values)
-            names = list(_term_names(views, cfg))
-        total, tv = energy_fn(tuple(views), x, tuple(points), cfg, masks, expr_energy, seeds)
+        total, tv, points = _iteration_energy(energy_fn, views, x0, leaves, masks,
+                                              VARIABLE_WRITES if it == 0 else keys_free, points, cfg,
+                                              expr_energy, seed_base, it)
         grads = {k: dr.grad(v) for k, v in leaves.items()}
         dr.make_opaque(grads)  # (a gradient that is a literal changes the recording's key)
         st = step_fn(st, grads, dr.detach(total), dr.opaque(Float, _lr_factor(stage, it)), step_cfg)
@@ -834,7 +847,6 @@ def stage_gradient(model: MorphableModel, targets: Sequence[FitTarget], params: 
     views, x0 = _prepare_views(model, targets, tuple(params), stage, {} if renderers is None else renderers,
                                renderer)
     Float = type(x0.identity.shape)
-    UInt = dr.uint32_array_t(Float)
     masks, expr_energy = _stage_terms(model, views, stage, Float)
     cfg = _EnergyConfig.of(stage)
     energy_fn = _FROZEN_ENERGY if freeze else _energy_and_backward
@@ -843,12 +855,8 @@ def stage_gradient(model: MorphableModel, targets: Sequence[FitTarget], params: 
 
     def evaluate(values: dict, iteration: int = 0):
         leaves = {k: _owned(Float(np.asarray(v, np.float32))) for k, v in values.items()}
-        for v in leaves.values():
-            dr.enable_grad(v)
-        x = x0.with_flat(leaves)
-        points = write_views(views, x, masks, VARIABLE_WRITES)
-        seeds = tuple(dr.opaque(UInt, seed_base + iteration * len(views) + ti) for ti in range(len(views)))
-        total, tv = energy_fn(tuple(views), x, points, cfg, masks, expr_energy, seeds)
+        total, tv, _ = _iteration_energy(energy_fn, views, x0, leaves, masks, VARIABLE_WRITES,
+                                         (None,) * len(views), cfg, expr_energy, seed_base, iteration)
         vals = tv.numpy()
         return float(vals[0]), dict(zip(names, map(float, vals[1:]))), {k: np.array(dr.grad(v).numpy())
                                                                           for k, v in leaves.items()}

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import weakref
 from dataclasses import dataclass
 
 import drjit as dr
@@ -442,18 +443,13 @@ class FaceRenderer:
         return cx + f * pts.x / z, cy - f * pts.y / z
 
 
-_DEVICE_MODELS: "weakref.WeakKeyDictionary" = None
+_DEVICE_MODELS: "weakref.WeakKeyDictionary[MorphableModel, dict]" = weakref.WeakKeyDictionary()
 
 
 def _device_model(model: MorphableModel, s: RenderSettings) -> DrMorphableModel:
     """The model's arrays on the device, shared by every renderer of the same model object
     and components (a fit builds one renderer per image size: 37 MB each for the default
     model otherwise); released with the model."""
-    import weakref
-
-    global _DEVICE_MODELS
-    if _DEVICE_MODELS is None:
-        _DEVICE_MODELS = weakref.WeakKeyDictionary()
     per_model = _DEVICE_MODELS.setdefault(model, {})
     key = (s.n_shape, s.n_color, s.n_expression, s.segmented)
     if key not in per_model:
