@@ -54,10 +54,12 @@ def bench_james(model, methods, out: Path) -> dict:
         m["wall_s"] = round(time.perf_counter() - t0, 2)
         res[method] = m
         r, s = m["registered"]["reg_to_scan"], m["registered"]["scan_to_reg"]
+        o = m["registered"]["reg_to_scan_outer"]
         lm = m["landmark_error_mm"]
         print(f"james [{method}]: scan->registered median {s['median']:.3f} mm p90 {s['p90']:.3f} mm "
-              f"({s['count']} scan vertices); registered->scan median {r['median']:.3f} mm p90 {r['p90']:.3f} mm "
-              f"({r['count']} vertices); landmarks mean {lm['registered_mean']:.2f} mm (inner "
+              f"({s['count']} scan vertices); registered->scan median {o['median']:.3f} mm p90 {o['p90']:.3f} mm "
+              f"({o['count']} outer-surface vertices; all {r['count']} face-region vertices, inner lips, nostrils "
+              f"and eye sockets included: median {r['median']:.3f} p90 {r['p90']:.3f}); landmarks mean {lm['registered_mean']:.2f} mm (inner "
               f"{lm['registered_inner_mean']:.2f}, jaw {lm['registered_jaw_mean']:.2f}; model fit "
               f"{lm['model_fit_mean']:.2f}); {m['times_s']['total_s']:.1f} s registration, {m['wall_s']:.1f} s "
               f"with reading and writing -> {files['report.png']}", flush=True)

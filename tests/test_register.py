@@ -21,9 +21,9 @@ from mitsuface.io.scan import (ScanWarning, check_landmarks_on_scan, detect_unit
                                load_scan_landmarks)
 from mitsuface.model.morphable import FaceCoefficients
 from mitsuface.model.registration import (FitSettings, RegistrationSettings, bootstrap_model, face_region,
-                                          register_scan)
+                                          outer_face_region, register_scan)
 from mitsuface.model.rigid import Similarity, umeyama
-from mitsuface.model.surface import SurfaceQuery, closest_on_triangles
+from mitsuface.model.surface import SurfaceQuery, closest_on_triangles, view_directions, visible_vertices
 from mitsuface.model.synthetic_scans import scan_grid, synthetic_scan
 
 
@@ -67,6 +67,34 @@ def test_closest_points_match_brute_force():
     d = np.min(np.linalg.norm(q - P[:, None], axis=2), axis=1)
     assert np.allclose(c.distance, d, atol=1e-9)
     assert np.allclose(np.abs(np.linalg.norm(c.points, axis=1)), 50.0, atol=0.6)  # on the sphere (chords)
+
+
+def test_visible_vertices_hide_inner_and_back_surfaces(model):
+    import trimesh
+
+    outer = trimesh.creation.icosphere(subdivisions=3, radius=50.0)
+    inner = trimesh.creation.icosphere(subdivisions=2, radius=30.0)
+    V = np.vstack([outer.vertices, inner.vertices])
+    T = np.vstack([outer.faces, inner.faces + len(outer.vertices)])
+    # views at most 52 degrees from +z (yaw 45, pitch 30)
+    seen = visible_vertices(V, T, view_directions(max_yaw_deg=45.0, max_pitch_deg=30.0, step_deg=15.0))
+    n = len(outer.vertices)
+    front = outer.vertices[:, 2] > 5.0
+    back = outer.vertices[:, 2] < -42.0  # normals more than 90 degrees from every view
+    assert seen[:n][front].all()  # the front of the ball is seen
+    assert not seen[:n][back].any()  # the back is not
+    assert not seen[n:].any()  # a surface inside another is never seen
+    # the default model: the outer face region keeps the visible skin and drops the inner
+    # lips, nostrils and eye sockets (a few hundred vertices, all near the mouth, nose or eyes)
+    region, outer_region = face_region(model), outer_face_region(model)
+    assert not np.any(outer_region & ~region)
+    hidden = region & ~outer_region
+    assert 100 < hidden.sum() < 0.15 * region.sum()
+    mean = model.shape.mean.reshape(-1, 3)
+    L = mean[model.ibug68]
+    nearest = np.argmin(np.linalg.norm(mean[hidden][:, None] - L[None], axis=2), axis=1)
+    assert np.all(nearest >= 27)  # nose, eyes, mouth: never the jaw line or the brows
+    assert not np.any(nearest[:, None] == np.arange(17, 27))
 
 
 # ---------------------------------------------------------------- reading scans and landmarks
@@ -154,8 +182,11 @@ def test_registration_recovers_correspondence_on_synthetic_scans(model):
 def test_bootstrapped_model_recovers_the_generating_subspace(model):
     """Scans from K components of the default model, registered to the whole model (its 56
     components free in the model fit) and bootstrapped one round: the rebuilt model's K
-    components span the generating ones, and the registrations stay within 1 mm of the truth.
+    components span the generating ones, and the registrations lie close to the truth.
 
+    The bounds catch the similarity drifting during the model fit: with the similarity
+    re-estimated by Umeyama from closest-point pairs (before the joint Gauss-Newton step)
+    this case gave 0.30 mm and 9.2 degrees; with it, 0.17 mm and 4.6 degrees.
     (Bootstrapping from the mean face alone does not reach this: see scripts/bench_register.py
     --from-mean and the issue report.)"""
     from scipy.linalg import subspace_angles
@@ -171,12 +202,12 @@ def test_bootstrapped_model_recovers_the_generating_subspace(model):
     assert built.id != model.id and built.has_ibug68
     region = face_region(model)
     err = [np.median(np.linalg.norm(r.vertices_in_scan() - s.truth, axis=1)[region]) for r, s in zip(results, syn)]
-    assert np.median(err) <= 1.0, err
+    assert np.median(err) <= 0.25, err
     angles = np.rad2deg(subspace_angles(built.shape.basis[:, :K], model.shape.basis[:, :K]))
     assert angles.max() < BOOTSTRAP_MAX_ANGLE_DEG, angles
 
 
-BOOTSTRAP_MAX_ANGLE_DEG = 15.0
+BOOTSTRAP_MAX_ANGLE_DEG = 7.0
 
 
 # ---------------------------------------------------------------- the real scan, through the CLI
@@ -185,7 +216,7 @@ def test_cli_registers_the_real_scan(tmp_path):
     lms = shared_file("scans/james/james.ljson")
     out = tmp_path / "james"
     r = subprocess.run([sys.executable, "-m", "mitsuface.cli", "register", str(scan), "--landmarks", str(lms),
-                        "--method", "flow", "--texture-size", "256", "--quiet", "--out", str(out)],
+                        "--texture-size", "256", "--quiet", "--out", str(out)],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
     for name in ("registered.ply", "registered.obj", "registered.png", "coefficients.json", "residual.txt",
@@ -196,6 +227,10 @@ def test_cli_registers_the_real_scan(tmp_path):
     assert info["format"] == "mitsuface-registration" and info["version"] == 1 and info["model_id"] == model.id
     reg = info["metrics"]["registered"]
     assert reg["scan_to_reg"]["median"] < 0.5 and reg["scan_to_reg"]["p90"] < 1.5
+    # the issue's targets, on the face region's outer surface (bench_register: 0.020 / 0.265 mm)
+    outer = reg["reg_to_scan_outer"]
+    assert outer["median"] < 0.5 and outer["p90"] < 1.5
+    assert 0.85 * reg["reg_to_scan"]["count"] < outer["count"] < reg["reg_to_scan"]["count"]
     assert info["metrics"]["landmark_error_mm"]["registered_inner_mean"] < 8.0
     coeffs = json.loads((out / "coefficients.json").read_text())
     assert coeffs["model_id"] == model.id

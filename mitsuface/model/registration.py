@@ -34,10 +34,10 @@ import numpy as np
 from .morphable import FaceCoefficients, MorphableModel
 from .nicp import NicpSettings, nicp
 from .rigid import Similarity, umeyama
-from .surface import SurfaceQuery, vertex_normals
+from .surface import SurfaceQuery, vertex_normals, view_directions, visible_vertices
 
 __all__ = ["FitSettings", "RegistrationSettings", "Registration", "register_scan", "fit_model_to_surface",
-           "face_region", "surface_distances", "transfer_colors", "uv_texture", "bootstrap_model",
+           "face_region", "outer_face_region", "surface_distances", "transfer_colors", "uv_texture", "bootstrap_model",
            "METHODS", "REGISTRATION_FORMAT", "REGISTRATION_VERSION"]
 
 REGISTRATION_FORMAT = "mitsuface-registration"
@@ -58,7 +58,8 @@ class FitSettings:
         landmark_sigma_mm: noise of a 3D landmark.
         max_distance_mm: closest-point matches farther than this are rejected, at the end
             of the schedule (the first rounds accept up to 3x this).
-        update_similarity: re-estimate the similarity from the matches each round.
+        update_similarity: solve a rigid move of the similarity jointly with the
+            coefficients each round.
         estimate_scale: let the similarity scale the model (default: rigid; the scan is
             converted to mm first, and a face's size is shape, which a model built from
             registered scans must keep).
@@ -163,12 +164,33 @@ def face_region(model: MorphableModel) -> np.ndarray:
     return out
 
 
+_OUTER_CACHE: dict = {}
+
+
+def outer_face_region(model: MorphableModel) -> np.ndarray:
+    """(n,) bool: the face region's outer surface, the part a face scanner can record.
+
+    :func:`face_region` less the vertices that no view from the front half of the head
+    sees on the mean face (:func:`~mitsuface.model.surface.visible_vertices` from ear to
+    ear and 45 degrees up and down): the inner surfaces of the lips, the insides of the
+    nostrils and the eye sockets behind the lids.  A scan has no data there, so distances
+    from those vertices to the scan measure how deep they lie, not how well they are
+    registered.  Cached per model id.
+    """
+    key = model.id or id(model)
+    if key not in _OUTER_CACHE:
+        mean = model.shape.mean.astype(np.float64).reshape(-1, 3)
+        seen = visible_vertices(mean, model.triangles, view_directions(), pixel_mm=1.0, tolerance_mm=1.0)
+        _OUTER_CACHE[key] = face_region(model) & seen
+    return _OUTER_CACHE[key].copy()
+
+
 def _sub_triangles(triangles, keep) -> np.ndarray:
     T = np.asarray(triangles, np.int64)
     return T[np.all(keep[T], axis=1)]
 
 
-def surface_distances(registered, triangles, region, scan_vertices, scan_triangles) -> dict:
+def surface_distances(registered, triangles, region, scan_vertices, scan_triangles, outer=None) -> dict:
     """Distances between a registered mesh (inside a region) and a scan, both ways, mm.
 
     * registered -> scan: every region vertex to the scan surface, except those whose
@@ -176,9 +198,13 @@ def surface_distances(registered, triangles, region, scan_vertices, scan_triangl
     * scan -> registered: every scan vertex to the region's surface, except those whose
       closest point lies on the region's border (scan parts outside the face region).
 
+    * registered -> scan on the outer surface (``outer``, optional, e.g.
+      :func:`outer_face_region`): the region's vertices a scanner can see.
+
     Returns:
-        dict with ``reg_to_scan`` and ``scan_to_reg`` (each: median, p90, mean, max, count)
-        and ``per_vertex`` (n,) registered -> scan distances (NaN where excluded).
+        dict with ``reg_to_scan`` and ``scan_to_reg`` (each: median, p90, mean, max, count),
+        ``reg_to_scan_outer`` when ``outer`` is given, and ``per_vertex`` (n,) registered ->
+        scan distances (NaN where excluded).
     """
     R = np.asarray(registered, np.float64)
     region = np.asarray(region, bool)
@@ -197,7 +223,10 @@ def surface_distances(registered, triangles, region, scan_vertices, scan_triangl
         return {"median": float(np.median(d)), "p90": float(np.percentile(d, 90)), "mean": float(d.mean()),
                 "max": float(d.max()), "count": int(d.size)}
 
-    return {"reg_to_scan": stats(d1), "scan_to_reg": stats(d2), "per_vertex": per_vertex}
+    out = {"reg_to_scan": stats(d1), "scan_to_reg": stats(d2), "per_vertex": per_vertex}
+    if outer is not None:
+        out["reg_to_scan_outer"] = stats(per_vertex[np.asarray(outer, bool) & np.isfinite(per_vertex)])
+    return out
 
 
 # ---------------------------------------------------------------- step 2: the model fit
@@ -216,6 +245,49 @@ def _basis(model: MorphableModel, settings: FitSettings):
     return Bm, np.concatenate(std), ks, ke
 
 
+def _plane_rows(B, mean, a, n, q, sim: Similarity, nr: int):
+    """Point-to-plane rows ``n . (s R (mean + B c) + t - q)`` linear in the coefficients c
+    (absolute) and, when ``nr``, in a small rigid move (rotation w, translation d and, for
+    ``nr == 7``, a relative scale change) about the current similarity; ``a`` is s R v
+    at the current coefficients.  Returns (A (k, c + nr), b (k,)) with ``A x ~ b``."""
+    nR = sim.scale * n @ sim.rotation  # (k, 3): s R^T n
+    A = np.einsum("kj,kjc->kc", nR, B)
+    b = np.einsum("kj,kj->k", n, q - sim.translation) - np.einsum("kj,kj->k", nR, mean)
+    if nr:
+        cols = [np.cross(a, n), n]  # d/dw of n . (w x a) = (a x n) . w;  d/dd = n
+        if nr == 7:
+            cols.append(np.einsum("kj,kj->k", n, a)[:, None])
+        A = np.hstack([A] + cols)
+    return A, b
+
+
+def _point_rows(B, mean, a, L, sim: Similarity, nr: int):
+    """Point-to-point rows (3 per point) ``s R (mean + B c) + t ~ L``, as :func:`_plane_rows`."""
+    k = L.shape[0]
+    A = sim.scale * np.einsum("ij,ljc->lic", sim.rotation, B)  # (k, 3, c)
+    b = L - sim.apply(mean)
+    if nr:
+        skew = np.zeros((k, 3, 3))  # w x a = -[a]x w
+        skew[:, 0, 1], skew[:, 0, 2] = a[:, 2], -a[:, 1]
+        skew[:, 1, 0], skew[:, 1, 2] = -a[:, 2], a[:, 0]
+        skew[:, 2, 0], skew[:, 2, 1] = a[:, 1], -a[:, 0]
+        blocks = [A, skew, np.broadcast_to(np.eye(3), (k, 3, 3))]
+        if nr == 7:
+            blocks.append(a[:, :, None])
+        A = np.concatenate(blocks, axis=2)
+    return A.reshape(3 * k, -1), b.reshape(-1)
+
+
+def _moved(sim: Similarity, x) -> Similarity:
+    """The similarity after the small rigid move x = (w, d[, scale change]) of :func:`_plane_rows`."""
+    w = np.asarray(x[:3], np.float64)
+    th = float(np.linalg.norm(w))
+    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    Rw = np.eye(3) if th < 1e-12 else np.eye(3) + np.sin(th) / th * K + (1 - np.cos(th)) / th ** 2 * K @ K
+    scale = sim.scale * (1.0 + float(x[6])) if len(x) == 7 else sim.scale
+    return Similarity(scale, Rw @ sim.rotation, sim.translation + np.asarray(x[3:6], np.float64))
+
+
 def fit_model_to_surface(model: MorphableModel, target: SurfaceQuery, similarity: Similarity, *,
                          scan_landmarks=None, settings: FitSettings = FitSettings(), region=None,
                          use_landmarks=None, progress: Callable[[str, float], None] | None = None):
@@ -228,8 +300,11 @@ def fit_model_to_surface(model: MorphableModel, target: SurfaceQuery, similarity
         min_c  sum_i w |n_i . (s R v_i(c) + t - q_i)|^2 / sigma^2 + |L(c) - L_scan|^2 / sigma_L^2
                + |c / std_prior|^2
 
-    (linear in c for a fixed similarity; the similarity is then re-estimated from the
-    matches by Umeyama).
+    for the coefficients c and, jointly (``update_similarity``), a small rigid move of the
+    similarity: the point-to-plane residuals linearised in the rotation and translation,
+    one Gauss-Newton step per round.  (Re-estimating the similarity by Umeyama from the
+    closest-point pairs, as before, let it drift: those pairs are biased along the
+    surface, and on synthetic scans of model faces the drift tripled the vertex error.)
 
     Returns:
         (FaceCoefficients, Similarity, (n, 3) model-frame vertices of the fit).
@@ -253,58 +328,55 @@ def fit_model_to_surface(model: MorphableModel, target: SurfaceQuery, similarity
         pick = rng.choice(sv.shape[0], min(s.scan_samples, sv.shape[0]), replace=False)
         samples = sv[pick]
         sample_normals = target.normals[pick]
+    nc = Bm.shape[2]
+    nr = (7 if s.estimate_scale else 6) if s.update_similarity else 0
     for it in range(s.iterations):
         V = mean + Bm @ c
         Vs = sim.apply(V)
+        a_all = Vs - sim.translation  # s R v: the model points about the model origin, scan frame
         N = vertex_normals(Vs, tri)
-        cl = target.query(Vs[region])
         frac = it / max(s.iterations - 1, 1)
         dmax = s.max_distance_mm * (3.0 - 2.0 * frac)
+        H = np.zeros((nc + nr, nc + nr))
+        g = np.zeros(nc + nr)
+        H[:nc, :nc] = np.diag(1.0 / pstd ** 2)
+        if nr:
+            H[nc:, nc:] = np.eye(nr) * 1e-6
+        cl = target.query(Vs[region])
         ok = (~cl.on_border) & (cl.distance < dmax) & (np.sum(N[region] * cl.normal, axis=1) > 0.5)
         idx = np.nonzero(region)[0][ok]
-        q = cl.points[ok]
-        nrm = cl.normal[ok]
-        # residual n . (s R (mean + B c) + t - q): rows a = s n^T R B_i, b = n . (q - t - s R mean_i)
-        nR = sim.scale * nrm @ sim.rotation  # (k, 3): s R^T n
-        A = np.einsum("kj,kjc->kc", nR, Bm[idx])
-        b = np.einsum("kj,kj->k", nrm, q - sim.translation) - np.einsum("kj,kj->k", nR, mean[idx])
-        wd = s.model_to_scan_weight * (s.effective_points / max(len(idx), 1)) / s.sigma_mm ** 2
-        H = wd * A.T @ A + np.diag(1.0 / pstd ** 2)
-        g = wd * A.T @ b
+        if s.model_to_scan_weight > 0 and idx.size:
+            q, nrm = cl.points[ok], cl.normal[ok]
+            A, b = _plane_rows(Bm[idx], mean[idx], a_all[idx], nrm, q, sim, nr)
+            wd = s.model_to_scan_weight * (s.effective_points / idx.size) / s.sigma_mm ** 2
+            H += wd * A.T @ A
+            g += wd * A.T @ b
         if s.scan_to_model:
             # scan -> model: each scan sample against its closest point on the current
             # model surface (no hidden-surface bias: every scan point sees the model)
             mq = SurfaceQuery(Vs, tri)
             cm = mq.query(samples)
             okm = (~cm.on_border) & (cm.distance < dmax) & (np.sum(cm.normal * sample_normals, axis=1) > 0.5)
-            tri_m = tri[cm.triangle[okm]]
-            w3 = cm.bary[okm]
-            nm = cm.normal[okm]
-            Bp = np.einsum("kj,kjdc->kdc", w3, Bm[tri_m])  # (k, 3, c) basis at the matched points
-            mp = np.einsum("kj,kjd->kd", w3, mean[tri_m])
-            nRm = sim.scale * nm @ sim.rotation
-            A2 = np.einsum("kj,kjc->kc", nRm, Bp)
-            b2 = np.einsum("kj,kj->k", nm, samples[okm] - sim.translation) - np.einsum("kj,kj->k", nRm, mp)
-            w2 = (s.effective_points / max(int(okm.sum()), 1)) / s.sigma_mm ** 2
-            H += w2 * A2.T @ A2
-            g += w2 * A2.T @ b2
+            if okm.any():
+                tri_m = tri[cm.triangle[okm]]
+                w3 = cm.bary[okm]
+                Bp = np.einsum("kj,kjdc->kdc", w3, Bm[tri_m])  # (k, 3, c) basis at the matched points
+                mp = np.einsum("kj,kjd->kd", w3, mean[tri_m])
+                ap = np.einsum("kj,kjd->kd", w3, a_all[tri_m])
+                A, b = _plane_rows(Bp, mp, ap, cm.normal[okm], samples[okm], sim, nr)
+                w2 = (s.effective_points / int(okm.sum())) / s.sigma_mm ** 2
+                H += w2 * A.T @ A
+                g += w2 * A.T @ b
         if lv is not None:
             L = np.asarray(scan_landmarks, np.float64)
-            BL = Bm[lv]  # (68, 3, k)
-            AL = sim.scale * np.einsum("ij,ljc->lic", sim.rotation, BL).reshape(3 * len(lv), Bm.shape[2])
-            bL = (L - sim.apply(mean[lv])).reshape(-1)
+            A, b = _point_rows(Bm[lv], mean[lv], a_all[lv], L, sim, nr)
             wl = 1.0 / s.landmark_sigma_mm ** 2
-            H += wl * AL.T @ AL
-            g += wl * AL.T @ bL
-        c = np.linalg.solve(H, g) if c.size else c
-        if s.update_similarity:
-            V = mean + Bm @ c
-            src = [V[idx]]
-            dst = [q]
-            if lv is not None:
-                src.append(V[lv])
-                dst.append(np.asarray(scan_landmarks, np.float64))
-            sim = umeyama(np.vstack(src), np.vstack(dst), with_scale=s.estimate_scale)
+            H += wl * A.T @ A
+            g += wl * A.T @ b
+        x = np.linalg.solve(H, g)
+        c = x[:nc]
+        if nr:
+            sim = _moved(sim, x[nc:])
         if progress:
             progress("model fit", (it + 1) / s.iterations)
     V = mean + Bm @ c
@@ -449,8 +521,9 @@ def register_scan(model: MorphableModel, scan, landmarks, *,
     if model.color.n_components and np.any(valid):
         coeffs = coeffs.replace(color=_project_colors(model, colors, valid))
     times["texture_s"] = time.perf_counter() - t3
-    dist = surface_distances(reg_s, model.triangles, region, scan_mm.vertices, scan_mm.triangles)
-    dfit = surface_distances(fitted_s, model.triangles, region, scan_mm.vertices, scan_mm.triangles)
+    outer = outer_face_region(model)
+    dist = surface_distances(reg_s, model.triangles, region, scan_mm.vertices, scan_mm.triangles, outer)
+    dfit = surface_distances(fitted_s, model.triangles, region, scan_mm.vertices, scan_mm.triangles, outer)
     times["total_s"] = time.perf_counter() - t0
     lm_err = np.linalg.norm(reg_s[lv_all] - L, axis=1)
     lm_fit = np.linalg.norm(fitted_s[lv_all] - L, axis=1)
@@ -460,9 +533,10 @@ def register_scan(model: MorphableModel, scan, landmarks, *,
         "units_to_mm": f,
         "scale_model_to_scan_mm": sim.scale,
         "face_region_vertices": int(region.sum()),
+        "outer_face_region_vertices": int(outer.sum()),
         "landmarks_used": int(use.sum()),
-        "registered": {k: dist[k] for k in ("reg_to_scan", "scan_to_reg")},
-        "model_fit": {k: dfit[k] for k in ("reg_to_scan", "scan_to_reg")},
+        "registered": {k: dist[k] for k in ("reg_to_scan", "reg_to_scan_outer", "scan_to_reg")},
+        "model_fit": {k: dfit[k] for k in ("reg_to_scan", "reg_to_scan_outer", "scan_to_reg")},
         "landmark_error_mm": {"registered_mean": float(lm_err.mean()), "registered_median": float(np.median(lm_err)),
                               "model_fit_mean": float(lm_fit.mean()), "mean_face_similarity_mean": float(lm_init.mean()),
                               "registered_inner_mean": float(lm_err[17:].mean()),

@@ -148,3 +148,49 @@ class SurfaceQuery:
         n = np.einsum("kj,kji->ki", b, self._normals[T[tid]])
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
         return Closest(q[r, best], np.sqrt(d2[r, best]), tid, b, n, self._border_tri[tid])
+
+
+def view_directions(max_yaw_deg: float = 90.0, max_pitch_deg: float = 45.0, step_deg: float = 22.5) -> np.ndarray:
+    """(k, 3) unit directions towards the viewer on a yaw x pitch grid around +z (the face's front).
+
+    The default grid covers where a face scanner's cameras sit: the front half of the head
+    from ear to ear, and 45 degrees above and below.
+    """
+    yaw = np.deg2rad(np.arange(-max_yaw_deg, max_yaw_deg + 1e-9, step_deg))
+    pitch = np.deg2rad(np.arange(-max_pitch_deg, max_pitch_deg + 1e-9, step_deg))
+    Y, P = np.meshgrid(yaw, pitch, indexing="ij")
+    d = np.stack([np.sin(Y) * np.cos(P), np.sin(P), np.cos(Y) * np.cos(P)], axis=-1)
+    return d.reshape(-1, 3)
+
+
+def visible_vertices(vertices, triangles, directions, *, pixel_mm: float = 0.5,
+                     tolerance_mm: float = 0.75) -> np.ndarray:
+    """(n,) bool: vertices seen by an orthographic view along at least one of ``directions``.
+
+    For every direction the mesh is z-buffered on a grid of ``pixel_mm`` pixels; a vertex
+    is seen when it faces the viewer and lies no more than ``tolerance_mm`` behind the
+    nearest surface at its pixel.  Surfaces that no scanner records (the inner lips, the
+    insides of the nostrils, the eye sockets behind the lids) come out unseen.
+    """
+    from .preview import rasterize
+
+    V = np.asarray(vertices, np.float64)
+    T = np.asarray(triangles, np.int64)
+    N = vertex_normals(V, T)
+    seen = np.zeros(V.shape[0], bool)
+    for d in np.asarray(directions, np.float64).reshape(-1, 3):
+        d = d / np.linalg.norm(d)
+        u = np.cross([0.0, 1.0, 0.0], d)
+        u = u / np.linalg.norm(u) if np.linalg.norm(u) > 1e-9 else np.array([1.0, 0.0, 0.0])
+        v = np.cross(d, u)
+        x, y, z = V @ u, V @ v, V @ d
+        px = (x - x.min()) / pixel_mm + 0.5
+        py = (y.max() - y) / pixel_mm + 0.5
+        w, h = int(np.ceil(px.max())) + 1, int(np.ceil(py.max())) + 1
+        tri, bary = rasterize(np.stack([px, py], axis=1), z, T, w, h)
+        ix = np.clip(px.astype(np.int64), 0, w - 1)
+        iy = np.clip(py.astype(np.int64), 0, h - 1)
+        t = tri[iy, ix]
+        zbuf = np.where(t >= 0, np.einsum("kj,kj->k", bary[iy, ix], z[T[np.maximum(t, 0)]]), -np.inf)
+        seen |= (np.sum(N * d, axis=1) > 0.0) & (z >= zbuf - tolerance_mm)
+    return seen
