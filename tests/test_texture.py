@@ -301,3 +301,46 @@ def test_mouth_cavity_follows_the_fitted_lips(model):
         assert np.linalg.norm(cav[:, :2].mean(0) - lips[:, :2].mean(0)) < 6.0  # centred on the mouth (mm)
     assert np.ptp(cav1[:, 1]) > np.ptp(cav0[:, 1]) + 3.0  # opens with the jaw
     assert np.allclose(col0, MOUTH_INTERIOR) and max(MOUTH_INTERIOR) < 0.05
+
+
+def _open_mouth(model, jaw):
+    e = np.zeros(model.n_expressions, np.float32)
+    e[list(model.expressions.names).index("jawOpen")] = jaw
+    return FaceCoefficients(np.zeros(model.shape.n_components, np.float32),
+                            np.zeros(model.color.n_components, np.float32), e)
+
+
+def test_teeth_sit_behind_the_lips_and_show_when_the_mouth_opens(variant, model):
+    """Upper and lower teeth are placed from the fitted lips: behind them, inside the mouth's
+    width, closed mouth hiding them; a path-traced open mouth shows bright teeth where the
+    cavity alone shows a dark hole."""
+    from mitsuface.model.geometry import inside_polygon
+    from mitsuface.params import project_points
+    from mitsuface.render.relight import render_textured
+    from mitsuface.render.scene_file import TOOTH_ENAMEL, teeth_mesh
+    from mitsuface.texture.extract import model_albedo_texture
+
+    for jaw in (0.0, 0.6):
+        V = np.asarray(model.vertices(_open_mouth(model, jaw)), np.float64)
+        lips = V[model.ibug68][60:68]
+        tv, tt, tc = teeth_mesh(lips)
+        assert tt.max() < tv.shape[0] and np.all(np.isfinite(tv))
+        assert np.all(tv[:, 2] < min(lips[2, 2], lips[6, 2]) - 2.0)  # behind the middle of the lips
+        ends = np.abs(tv[:, 0] - lips[:, 0].mean()) > 0.99 * np.abs(tv[:, 0] - lips[:, 0].mean()).max()
+        assert np.all(tv[ends, 2] < max(lips[0, 2], lips[4, 2]))  # the arch curves back past the corners
+        assert np.ptp(tv[:, 0]) < np.ptp(lips[:, 0]) + 2.0  # no wider than the mouth
+        assert np.isclose(tc, TOOTH_ENAMEL).all(axis=1).mean() > 0.5  # mostly enamel
+    # a path-traced frontal view of the open mouth: the opening shows teeth
+    c = _open_mouth(model, 0.6)
+    p = RenderParameters(c, Pose(0.0, 0.0, 0.0, (0.0, 0.0, -600.0)), Camera(160, 160, 600.0),
+                         Illumination((0.4, 0.4, 0.4), (2.0, 2.0, 2.0), 0.0, 0.2), model_id=model.id)
+    img, _ = render_textured(model, p, model_albedo_texture(model, c, 128), spp=16)
+    V = np.asarray(model.vertices(c), np.float64)
+    cam_pts = V @ p.pose.rotation.T + np.asarray(p.pose.translation_mm)
+    xy = project_points(cam_pts[model.ibug68][60:68], p.camera)
+    yy, xx = np.mgrid[0:160, 0:160] + 0.5
+    inside = inside_polygon(np.stack([xx.ravel(), yy.ravel()], 1), xy).reshape(160, 160)
+    assert inside.sum() > 30, inside.sum()
+    lum = img.mean(axis=2)[inside]
+    assert np.mean(lum > 0.15) > 0.4, np.percentile(lum, [10, 50, 90])  # teeth, not a dark hole
+    assert np.mean(lum < 0.1) > 0.05  # with the dark gap between the rows and the cavity

@@ -84,7 +84,7 @@ def _palette(texture: np.ndarray, colours: np.ndarray) -> tuple[np.ndarray, np.n
 def textured_head(model: MorphableModel, coefficients, texture: np.ndarray, *, extras: bool = True) -> TexturedHead:
     """The textured face mesh (model frame) with eyeballs and mouth cavity (``extras``)."""
     from ..texture.layout import UVLayout
-    from .scene_file import add_eyeballs, add_mouth_cavity
+    from .scene_file import add_eyeballs, add_mouth_interior
     from .texture_queries import vertex_normals
 
     lay = UVLayout.from_model(model)
@@ -98,7 +98,7 @@ def textured_head(model: MorphableModel, coefficients, texture: np.ndarray, *, e
         return TexturedHead(Vf, T, uv, Nf, tex, Vf.shape[0])
     n = model.n_vertices
     Ve, Te, Ce = add_eyeballs(model, V, np.zeros((0, 3), np.int64), np.zeros((n, 3)))
-    Ve, Te, Ce = add_mouth_cavity(model, Ve, Te, Ce)
+    Ve, Te, Ce = add_mouth_interior(model, Ve, Te, Ce)
     Vx, Cx, Tx = Ve[n:], Ce[n:], Te - n
     # quantise the extra colours to a small palette
     q = np.round(np.clip(Cx, 0, 1) * 63).astype(np.int64)

@@ -54,7 +54,7 @@ from ..model.morphable import MorphableModel
 from ..params import RenderParameters
 
 __all__ = ["render_in_scene", "load_face_scene", "write_face_ply", "add_eyeballs", "eyeball_mesh", "FACE_ID",
-           "mouth_cavity_mesh", "add_mouth_cavity",
+           "mouth_cavity_mesh", "add_mouth_cavity", "teeth_mesh", "add_mouth_interior",
            "SCENE_PARAMETERS"]
 
 FACE_ID = "face"
@@ -208,6 +208,104 @@ def add_mouth_cavity(model: MorphableModel, V_mm, T, C):
     return np.concatenate([V_mm, v]), np.concatenate([T, t + n]), np.concatenate([C, c])
 
 
+TOOTH_ENAMEL = (0.44, 0.40, 0.33)
+"""Linear albedo of the teeth; their gaps and the gum line are darker (:func:`teeth_mesh`)."""
+TOOTH_GAP = (0.16, 0.13, 0.10)
+GUM = (0.33, 0.10, 0.09)
+_UPPER_TEETH_MM = (8.5, 6.5, 7.5, 7.0, 7.0, 9.0)  # central incisor to first molar, along the arch
+_LOWER_TEETH_MM = (5.5, 6.0, 7.0, 7.0, 7.0, 10.0)
+
+
+def _tooth_row(centre, x_axis, y_axis, z_axis, *, half_width, arch_depth, front, top, bottom, widths,
+               thickness: float = 6.0, n_arch: int = 96, gum_at_top: bool = True):
+    """One row of teeth as a closed band along a parabolic arch (see :func:`teeth_mesh`)."""
+    s = np.linspace(-1.0, 1.0, n_arch)
+    x = s * half_width
+    z = front - arch_depth * s ** 2
+    # along-arch distance from the midline, for the gaps between the teeth
+    dz = np.gradient(z, x)
+    arc = np.concatenate([[0.0], np.cumsum(np.hypot(np.diff(x), np.diff(z)))])
+    arc = np.abs(arc - np.interp(0.0, x, arc))
+    bounds = np.concatenate([[0.0], np.cumsum(widths)])
+    gap = np.min(np.abs(arc[:, None] - bounds[None, 1:]), axis=1) < 0.45
+    gap |= arc < 0.3  # the midline
+    # the inward horizontal normal of the arch at each sample (towards the tongue)
+    back = np.stack([dz, -np.ones_like(dz)], 1)
+    back /= np.linalg.norm(back, axis=1, keepdims=True)
+    # cross-section: front face from the gum edge to the biting edge, then the back face
+    heights = np.array([top, top + 0.25 * (bottom - top), bottom, bottom, top])
+    depths = np.array([0.0, 0.0, 0.0, thickness, thickness])
+    k = len(heights)
+    P = (centre + (x[:, None, None] + back[:, None, 0:1] * depths[None, :, None]) * x_axis
+         + heights[None, :, None] * y_axis
+         + (z[:, None, None] + back[:, None, 1:2] * depths[None, :, None]) * z_axis)
+    V = P.reshape(-1, 3)
+    C = np.tile(np.asarray(TOOTH_ENAMEL, np.float64), (V.shape[0], 1)).reshape(n_arch, k, 3)
+    C[gap] = TOOTH_GAP
+    if gum_at_top:
+        C[:, 0] = GUM
+        C[:, 4] = GUM
+    tris = []
+    for i in range(n_arch - 1):
+        for j in range(k - 1):
+            a, b, c, d = i * k + j, i * k + j + 1, (i + 1) * k + j, (i + 1) * k + j + 1
+            tris += [[a, b, c], [c, b, d]]
+    T = np.asarray(tris, np.int64)
+    # going down the profile (top > bottom) and along +x, the front faces +z_axis (the
+    # lips) and the back -z_axis: outwards; a row built upwards is flipped to match
+    if top < bottom:
+        T = T[:, ::-1]
+    return V, T, C.reshape(-1, 3)
+
+
+def teeth_mesh(inner_lips_mm: np.ndarray):
+    """Upper and lower teeth behind the inner lip line, placed from the fitted lips.
+
+    The rows follow a parabolic arch (half-width 0.42 x the mouth width, 0.55 x that deep)
+    whose front lies 2.5 mm behind the inner lips; the lower row sits 1.5 mm behind the
+    upper one (overjet).  The upper row hangs from behind the upper lip and shows at most
+    10 mm below it, about two thirds of the opening; the lower row shows about a quarter.
+    A closed mouth hides both.  Tooth gaps (incisor to molar widths) and the gum line are
+    darker vertex colours.
+
+    Args:
+        inner_lips_mm: (8, 3) iBUG-68 points 60-67 of the fitted face (model frame).
+    Returns:
+        ((n, 3) vertices mm, (F, 3) triangles facing out of the teeth, (n, 3) linear colours).
+    """
+    L = np.asarray(inner_lips_mm, np.float64)
+    centre = L.mean(axis=0)
+    width = float(np.linalg.norm(L[0] - L[4]))
+    x_axis = (L[4] - L[0]) / max(width, 1e-9)
+    z_axis = np.array([0.0, 0.0, 1.0]) - x_axis * x_axis[2]
+    z_axis /= np.linalg.norm(z_axis)
+    y_axis = np.cross(z_axis, x_axis)
+    y_up = float((L[2] - centre) @ y_axis)
+    y_lo = float((L[6] - centre) @ y_axis)
+    opening = max(y_up - y_lo, 0.0)
+    z_lips = float(min((L[2] - centre) @ z_axis, (L[6] - centre) @ z_axis))
+    half = 0.42 * width
+    edge_up = y_up - min(0.65 * opening, 10.0)
+    edge_lo = min(y_lo + min(0.25 * opening, 6.0), edge_up - 0.5)
+    Vu, Tu, Cu = _tooth_row(centre, x_axis, y_axis, z_axis, half_width=half, arch_depth=0.55 * half,
+                            front=z_lips - 2.5, top=y_up + 4.0, bottom=edge_up, widths=_UPPER_TEETH_MM)
+    Vl, Tl, Cl = _tooth_row(centre, x_axis, y_axis, z_axis, half_width=0.92 * half, arch_depth=0.5 * half,
+                            front=z_lips - 4.0, top=y_lo - 4.0, bottom=edge_lo, widths=_LOWER_TEETH_MM)
+    return np.concatenate([Vu, Vl]), np.concatenate([Tu, Tl + Vu.shape[0]]), np.concatenate([Cu, Cl])
+
+
+def add_mouth_interior(model: MorphableModel, V_mm, T, C):
+    """Append the mouth cavity (:func:`add_mouth_cavity`) and the teeth (:func:`teeth_mesh`),
+    both placed from the fitted face's inner lips.  Models without iBUG-68 landmarks are
+    returned unchanged."""
+    if not model.has_ibug68:
+        return V_mm, T, C
+    V_mm, T, C = add_mouth_cavity(model, V_mm, T, C)
+    v, t, c = teeth_mesh(np.asarray(V_mm)[model.ibug68][60:68])
+    n = V_mm.shape[0]
+    return np.concatenate([V_mm, v]), np.concatenate([T, t + n]), np.concatenate([C, c])
+
+
 def _face_geometry(model: MorphableModel | None, face, eyes: bool = False):
     """(vertices mm, triangles, linear colours) of the face to place."""
     if isinstance(face, RenderParameters):
@@ -220,7 +318,7 @@ def _face_geometry(model: MorphableModel | None, face, eyes: bool = False):
             return V, T, C
         V, T, C = add_eyeballs(model, V, T, C)
         n_face = model.n_vertices
-        Vm, Tm, Cm = add_mouth_cavity(model, V[:n_face], T[:0], C[:0])  # cavity of the face's own lips
+        Vm, Tm, Cm = add_mouth_interior(model, V[:n_face], T[:0], C[:0])  # from the face's own lips
         return np.concatenate([V, Vm[n_face:]]), np.concatenate([T, Tm + V.shape[0] - n_face]), np.concatenate([C, Cm])
     from ..io.mesh import load_mesh
 
