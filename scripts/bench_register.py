@@ -1,9 +1,11 @@
 """Benchmark of scan registration and bootstrapping (issue 11).
 
 1. The real scan ``../shared/data/scans/james``: registered by each method; median and
-   90th-percentile distances scan -> registered and registered -> scan inside the face
-   region, landmark error of the registered landmark vertices, time; outputs (report
-   picture included) in ``OUT/james_<method>/``.
+   90th-percentile distances scan -> registered inside the face region, and registered ->
+   scan over the face region's outer surface (``outer_face_region``: the inner lips,
+   nostrils and eye sockets, which no scanner records, left out; the all-vertex figure is
+   printed beside it), landmark error of the registered landmark vertices, time; outputs
+   (report picture included) in ``OUT/james_<method>/``.
 2. Synthetic bootstrapping: ``--n`` scans of random faces of the default model (first
    ``--k`` shape components), each re-meshed by a cylindrical scan (own vertex count,
    shuffled order), with radius noise, noisy landmarks and a random frame; registered to
