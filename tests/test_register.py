@@ -54,7 +54,7 @@ def test_umeyama_recovers_a_similarity():
     assert rigid.scale == 1.0
 
 
-def test_closest_points_match_brute_force():
+def test_closest_points_match_brute_force(monkeypatch):
     rng = np.random.default_rng(1)
     import trimesh
 
@@ -67,6 +67,13 @@ def test_closest_points_match_brute_force():
     d = np.min(np.linalg.norm(q - P[:, None], axis=2), axis=1)
     assert np.allclose(c.distance, d, atol=1e-9)
     assert np.allclose(np.abs(np.linalg.norm(c.points, axis=1)), 50.0, atol=0.6)  # on the sphere (chords)
+    # large queries run in blocks: the same answer
+    import mitsuface.model.surface as surface
+
+    monkeypatch.setattr(surface, "_QUERY_CHUNK", 64)
+    cb = SurfaceQuery(V, T).query(P)
+    for f in ("points", "distance", "triangle", "bary", "normal", "on_border"):
+        assert np.array_equal(getattr(cb, f), getattr(c, f)), f
 
 
 def test_visible_vertices_hide_inner_and_back_surfaces(model):
