@@ -66,6 +66,7 @@ import numpy as np
 from ..model.expressions import EXPRESSION_BOUNDS, Blendshapes, ExpressionPrior
 from ..model.geometry import inside_polygon, vertex_normals
 from ..model.morphable import FaceCoefficients, MorphableModel
+from ..model.rigid import rodrigues, skew
 from ..params import Camera, Pose, project_points
 
 __all__ = ["LandmarkFit", "estimate_pose", "fit_landmarks", "default_camera_for_image",
@@ -194,22 +195,6 @@ def validate_landmarks(points, camera: Camera | None = None, *, n: int = N_LANDM
 
 
 # ------------------------------------------------------------- rotations
-def _skew(v: np.ndarray) -> np.ndarray:
-    """Cross-product matrices of (..., 3) vectors, (..., 3, 3)."""
-    z = np.zeros(v.shape[:-1])
-    return np.stack([np.stack([z, -v[..., 2], v[..., 1]], -1),
-                     np.stack([v[..., 2], z, -v[..., 0]], -1),
-                     np.stack([-v[..., 1], v[..., 0], z], -1)], -2)
-
-
-def _rodrigues(w: np.ndarray) -> np.ndarray:
-    th = float(np.linalg.norm(w))
-    K = _skew(np.asarray(w, np.float64))
-    if th < 1e-12:
-        return np.eye(3) + K
-    return np.eye(3) + math.sin(th) / th * K + (1 - math.cos(th)) / th**2 * (K @ K)
-
-
 def _angles_from_rotation(R: np.ndarray) -> tuple[float, float, float]:
     """(azimuth, elevation, roll) with ``R = Rz(roll) Rx(elevation) Ry(azimuth)``."""
     el = math.asin(float(np.clip(R[2, 1], -1.0, 1.0)))
@@ -294,7 +279,7 @@ def _refine_pose(X, x, camera: Camera, w, R, t, *, fit_focal=False, iterations=P
     n_par = 7 if fit_focal else 6
     for _ in range(iterations):
         q = P - t  # R X
-        Jw = -np.einsum("lij,ljk->lik", J, _skew(q))       # d proj / d omega, (L, 2, 3)
+        Jw = -np.einsum("lij,ljk->lik", J, skew(q))       # d proj / d omega, (L, 2, 3)
         cols = [Jw, J]                                    # d proj / d t = J
         if fit_focal:
             cols.append((proj - np.asarray(c))[:, :, None])  # d proj / d log f
@@ -306,7 +291,7 @@ def _refine_pose(X, x, camera: Camera, w, R, t, *, fit_focal=False, iterations=P
         improved = False
         for _try in range(8):
             step = np.linalg.solve(H + lam * np.diag(np.diag(H) + 1e-9), g)
-            R2 = _rodrigues(step[:3]) @ R
+            R2 = rodrigues(step[:3]) @ R
             t2 = t + step[3:6]
             f2 = float(np.clip(f * math.exp(step[6]), fmin, fmax)) if fit_focal else f
             P2, proj2, J2, e2 = residual(R2, t2, f2)
@@ -519,7 +504,7 @@ def _joint_refine(x, w, M, B, coef, R, t, camera: Camera, prior, lo, hi, sigma_m
     reg[n_pose:, n_pose:] = Q
     for _ in range(steps):
         P, proj, J, wl, e, cost = state
-        cols = [-np.einsum("lij,ljk->lik", J, _skew(P - t)), J]
+        cols = [-np.einsum("lij,ljk->lik", J, skew(P - t)), J]
         if fit_focal:
             cols.append((proj - np.asarray(c))[:, :, None])
         cols.append(np.einsum("lij,jm,lmk->lik", J, R, B))
@@ -534,7 +519,7 @@ def _joint_refine(x, w, M, B, coef, R, t, camera: Camera, prior, lo, hi, sigma_m
             # solve for the new values (pose increments from 0, coefficients absolute)
             new = _bounded_quadratic(Hd, g + Hd @ cur, lo_all, hi_all)
             step = new - cur
-            R2 = _rodrigues(step[:3]) @ R
+            R2 = rodrigues(step[:3]) @ R
             t2 = t + step[3:6]
             f2 = float(np.clip(f * math.exp(step[6]), fmin, fmax)) if fit_focal else f
             coef2 = new[n_pose:]

@@ -33,7 +33,7 @@ import numpy as np
 
 from .morphable import FaceCoefficients, MorphableModel
 from .nicp import NicpSettings, nicp
-from .rigid import Similarity, umeyama
+from .rigid import Similarity, rodrigues, skew, umeyama
 from .surface import SurfaceQuery, vertex_normals, view_directions, visible_vertices
 
 __all__ = ["FitSettings", "RegistrationSettings", "Registration", "register_scan", "fit_model_to_surface",
@@ -177,12 +177,14 @@ def outer_face_region(model: MorphableModel) -> np.ndarray:
     from those vertices to the scan measure how deep they lie, not how well they are
     registered.  Cached per model id.
     """
-    key = model.id or id(model)
-    if key not in _OUTER_CACHE:
-        mean = model.shape.mean.astype(np.float64).reshape(-1, 3)
-        seen = visible_vertices(mean, model.triangles, view_directions(), pixel_mm=1.0, tolerance_mm=1.0)
-        _OUTER_CACHE[key] = face_region(model) & seen
-    return _OUTER_CACHE[key].copy()
+    if model.id in _OUTER_CACHE:
+        return _OUTER_CACHE[model.id].copy()
+    mean = model.shape.mean.astype(np.float64).reshape(-1, 3)
+    outer = face_region(model) & visible_vertices(mean, model.triangles, view_directions(), pixel_mm=1.0,
+                                                  tolerance_mm=1.0)
+    if model.id:  # a model without an id is not cached (an object id could be reused)
+        _OUTER_CACHE[model.id] = outer.copy()
+    return outer
 
 
 def _sub_triangles(triangles, keep) -> np.ndarray:
@@ -267,11 +269,7 @@ def _point_rows(B, mean, a, L, sim: Similarity, nr: int):
     A = sim.scale * np.einsum("ij,ljc->lic", sim.rotation, B)  # (k, 3, c)
     b = L - sim.apply(mean)
     if nr:
-        skew = np.zeros((k, 3, 3))  # w x a = -[a]x w
-        skew[:, 0, 1], skew[:, 0, 2] = a[:, 2], -a[:, 1]
-        skew[:, 1, 0], skew[:, 1, 2] = -a[:, 2], a[:, 0]
-        skew[:, 2, 0], skew[:, 2, 1] = a[:, 1], -a[:, 0]
-        blocks = [A, skew, np.broadcast_to(np.eye(3), (k, 3, 3))]
+        blocks = [A, -skew(a), np.broadcast_to(np.eye(3), (k, 3, 3))]  # w x a = -[a]x w
         if nr == 7:
             blocks.append(a[:, :, None])
         A = np.concatenate(blocks, axis=2)
@@ -280,12 +278,8 @@ def _point_rows(B, mean, a, L, sim: Similarity, nr: int):
 
 def _moved(sim: Similarity, x) -> Similarity:
     """The similarity after the small rigid move x = (w, d[, scale change]) of :func:`_plane_rows`."""
-    w = np.asarray(x[:3], np.float64)
-    th = float(np.linalg.norm(w))
-    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
-    Rw = np.eye(3) if th < 1e-12 else np.eye(3) + np.sin(th) / th * K + (1 - np.cos(th)) / th ** 2 * K @ K
     scale = sim.scale * (1.0 + float(x[6])) if len(x) == 7 else sim.scale
-    return Similarity(scale, Rw @ sim.rotation, sim.translation + np.asarray(x[3:6], np.float64))
+    return Similarity(scale, rodrigues(x[:3]) @ sim.rotation, sim.translation + np.asarray(x[3:6], np.float64))
 
 
 def fit_model_to_surface(model: MorphableModel, target: SurfaceQuery, similarity: Similarity, *,

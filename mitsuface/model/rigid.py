@@ -10,7 +10,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Similarity", "umeyama"]
+__all__ = ["Similarity", "umeyama", "skew", "rodrigues"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -95,3 +95,22 @@ def umeyama(source, target, weights=None, *, with_scale: bool = True) -> Similar
         raise ValueError("umeyama: the source points coincide")
     s = float(np.trace(np.diag(D) @ S) / var_x) if with_scale else 1.0
     return Similarity(s, R, my - s * R @ mx)
+
+
+def skew(v) -> np.ndarray:
+    """Cross-product matrices of (..., 3) vectors, (..., 3, 3): ``skew(v) @ x == v x x``."""
+    v = np.asarray(v, np.float64)
+    z = np.zeros(v.shape[:-1])
+    return np.stack([np.stack([z, -v[..., 2], v[..., 1]], -1),
+                     np.stack([v[..., 2], z, -v[..., 0]], -1),
+                     np.stack([-v[..., 1], v[..., 0], z], -1)], -2)
+
+
+def rodrigues(w) -> np.ndarray:
+    """The (3, 3) rotation by angle |w| about w (Rodrigues' formula)."""
+    w = np.asarray(w, np.float64)
+    th = float(np.linalg.norm(w))
+    K = skew(w)
+    if th < 1e-12:
+        return np.eye(3) + K
+    return np.eye(3) + np.sin(th) / th * K + (1 - np.cos(th)) / th ** 2 * (K @ K)

@@ -146,6 +146,17 @@ MOUTH_INTERIOR = (0.035, 0.012, 0.012)
 """Linear albedo of the mouth cavity (a dark, slightly red interior)."""
 
 
+def _mouth_frame(L: np.ndarray):
+    """Centre, width (corner to corner) and axes of the mouth from the inner lip points 60-67:
+    x from corner 60 to corner 64, z towards the front (+z made orthogonal to x), y up."""
+    centre = L.mean(axis=0)
+    width = float(np.linalg.norm(L[0] - L[4]))
+    x_axis = (L[4] - L[0]) / max(width, 1e-9)
+    z_axis = np.array([0.0, 0.0, 1.0]) - x_axis * x_axis[2]
+    z_axis /= np.linalg.norm(z_axis)
+    return centre, width, x_axis, np.cross(z_axis, x_axis), z_axis
+
+
 def mouth_cavity_mesh(inner_lips_mm: np.ndarray, *, depth_mm: float | None = None, n_rings: int = 10,
                       n_segments: int = 24):
     """A dark half-ellipsoid bag behind the inner lip line, open towards the lips.
@@ -161,16 +172,11 @@ def mouth_cavity_mesh(inner_lips_mm: np.ndarray, *, depth_mm: float | None = Non
         looks into the bag --, (n, 3) linear colours).
     """
     L = np.asarray(inner_lips_mm, np.float64)
-    centre = L.mean(axis=0)
-    width = float(np.linalg.norm(L[0] - L[4]))
+    centre, width, x_axis, y_axis, z_axis = _mouth_frame(L)
     opening = float(np.linalg.norm(L[2] - L[6]))
     a = 0.5 * width + 1.0
     b = max(0.5 * opening + 1.0, 2.0)
     depth = 0.9 * width if depth_mm is None else float(depth_mm)
-    x_axis = (L[4] - L[0]) / max(width, 1e-9)
-    z_axis = np.array([0.0, 0.0, 1.0]) - x_axis * x_axis[2]
-    z_axis /= np.linalg.norm(z_axis)
-    y_axis = np.cross(z_axis, x_axis)
     th = 0.5 * np.pi * np.arange(0, n_rings + 1) / n_rings  # 0 at the rim, pi/2 at the back
     ph = 2.0 * np.pi * np.arange(n_segments) / n_segments
     T_, P_ = np.meshgrid(th[:-1], ph, indexing="ij")
@@ -217,8 +223,10 @@ _LOWER_TEETH_MM = (5.5, 6.0, 7.0, 7.0, 7.0, 10.0)
 
 
 def _tooth_row(centre, x_axis, y_axis, z_axis, *, half_width, arch_depth, front, top, bottom, widths,
-               thickness: float = 6.0, n_arch: int = 96, gum_at_top: bool = True):
-    """One row of teeth as a closed band along a parabolic arch (see :func:`teeth_mesh`)."""
+               thickness: float = 6.0, n_arch: int = 96):
+    """One row of teeth along a parabolic arch (see :func:`teeth_mesh`): a band whose profile
+    runs down the front from the gum side ``top`` to the biting edge ``bottom``, across the
+    edge and back up behind; the gum side is hidden inside the lips and left open."""
     s = np.linspace(-1.0, 1.0, n_arch)
     x = s * half_width
     z = front - arch_depth * s ** 2
@@ -242,9 +250,8 @@ def _tooth_row(centre, x_axis, y_axis, z_axis, *, half_width, arch_depth, front,
     V = P.reshape(-1, 3)
     C = np.tile(np.asarray(TOOTH_ENAMEL, np.float64), (V.shape[0], 1)).reshape(n_arch, k, 3)
     C[gap] = TOOTH_GAP
-    if gum_at_top:
-        C[:, 0] = GUM
-        C[:, 4] = GUM
+    C[:, 0] = GUM
+    C[:, 4] = GUM
     tris = []
     for i in range(n_arch - 1):
         for j in range(k - 1):
@@ -274,12 +281,7 @@ def teeth_mesh(inner_lips_mm: np.ndarray):
         ((n, 3) vertices mm, (F, 3) triangles facing out of the teeth, (n, 3) linear colours).
     """
     L = np.asarray(inner_lips_mm, np.float64)
-    centre = L.mean(axis=0)
-    width = float(np.linalg.norm(L[0] - L[4]))
-    x_axis = (L[4] - L[0]) / max(width, 1e-9)
-    z_axis = np.array([0.0, 0.0, 1.0]) - x_axis * x_axis[2]
-    z_axis /= np.linalg.norm(z_axis)
-    y_axis = np.cross(z_axis, x_axis)
+    centre, width, x_axis, y_axis, z_axis = _mouth_frame(L)
     y_up = float((L[2] - centre) @ y_axis)
     y_lo = float((L[6] - centre) @ y_axis)
     opening = max(y_up - y_lo, 0.0)
