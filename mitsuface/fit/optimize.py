@@ -679,6 +679,11 @@ def _stage_terms(model, views, stage: Stage, Float):
     return masks, _expression_energy(model, sizes["expression"], stage, dr.uint32_array_t(Float))
 
 
+def _sampler_seeds(seed_base: int, iteration: int, n_views: int) -> list[int]:
+    """Iteration ``iteration``'s sampler seed of each image: distinct across iterations and images."""
+    return [seed_base + iteration * n_views + ti for ti in range(n_views)]
+
+
 def _iteration_energy(energy_fn, views, x0: FitVariables, leaves: dict, masks: dict, keys, points,
                       cfg: _EnergyConfig, expr_energy, seed_base: int, it: int):
     """One iteration up to its gradient: the variables ``keys`` of ``x0`` with ``leaves``
@@ -697,7 +702,7 @@ def _iteration_energy(energy_fn, views, x0: FitVariables, leaves: dict, masks: d
     written = write_views(views, x, masks, keys)
     points = tuple(p if p is not None else q for p, q in zip(written, points))
     UInt = dr.uint32_array_t(type(x0.identity.shape))
-    seeds = tuple(dr.opaque(UInt, seed_base + it * len(views) + ti) for ti in range(len(views)))
+    seeds = tuple(dr.opaque(UInt, sd) for sd in _sampler_seeds(seed_base, it, len(views)))
     total, tv = energy_fn(tuple(views), x, points, cfg, masks, expr_energy, seeds)
     return total, tv, points
 
@@ -822,7 +827,7 @@ def stage_energy(model: MorphableModel, targets: Sequence[FitTarget], params: Se
 
     def energy(x: FitVariables, iteration: int = 0):
         points = write_views(views, x, masks, VARIABLE_WRITES)
-        seeds = [base + iteration * len(views) + ti for ti in range(len(views))]
+        seeds = _sampler_seeds(base, iteration, len(views))
         return assemble_energy(views, x, points, cfg, masks, expr_energy, seeds)
 
     return x0, energy
