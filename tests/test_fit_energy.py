@@ -129,13 +129,14 @@ def test_full_energy_with_priors_matches_finite_differences(variant, tiny_model)
 
     x0 = x0.with_flat({"0.ambient": mi.Float([0.4, 0.35, 0.3]), "0.directed": mi.Float([2.3, 2.0, 1.8])})
     total, terms = energy(x0)
-    assert {"image0", "landmarks0", "expression_prior0", "rho_ambient0", "rho_directed0",
+    assert {"image0", "landmarks0", "expression_prior0", "rho_ambient0", "rho_directed0", "light_chroma0",
             "shape_prior", "color_prior"} <= set(terms)
     entries = [("color", 0, 0.02), ("0.expression", 0, 0.01), ("0.expression", 1, 0.01), ("0.ambient", 0, 0.005),
                ("0.directed", 1, 0.01), ("shape", 0, 0.01)]
     _fd_check(x0, energy, entries, 0.02)
-    # the priors alone, exactly
-    _fd_check(x0, energy, entries, 1e-3, only_terms=("expression_prior", "rho_", "shape_prior", "color_prior"))
+    # the priors alone, exactly (smaller steps: the light chroma prior is a ratio, curved)
+    _fd_check(x0, energy, [(k, i, h / 5) for k, i, h in entries], 1e-3,
+              only_terms=("expression_prior", "rho_", "light_chroma", "shape_prior", "color_prior"))
 
 
 def test_expression_prior_symmetry_and_sparsity():
@@ -255,3 +256,25 @@ def test_occluder_leaves_the_shape_close_to_the_unoccluded_fit(variant, default_
     # measured: 3.2 mm clean, 3.0 mm occluded (the occluder's pixels leave E_I by the
     # occlusion mask); without the mask and with plain least squares 3.5 and 5.2 mm
     assert e_occ < e_clean * 1.3 + 0.3, (e_clean, e_occ)
+
+
+def test_light_chroma_prior_draws_the_ambient_colour_to_the_lights(variant):
+    """A grey ambient under a white light costs nothing, whatever the intensities; the
+    green ambient the bundled photo's fit found without the prior costs ~(1.4 / 0.1)^2;
+    a prior of 0 in the weights removes the term from the stage."""
+    import mitsuba as mi
+
+    from mitsuface.fit.energy import light_chroma_prior
+    from mitsuface.fit.optimize import _EnergyConfig
+
+    def e(a, d):
+        return float(light_chroma_prior(mi.Float(a), mi.Float(d), 0.1).numpy()[0])
+
+    assert e([0.3, 0.3, 0.3], [2.0, 2.0, 2.0]) == pytest.approx(0.0, abs=1e-6)
+    assert e([0.1, 0.1, 0.1], [5.0, 5.0, 5.0]) == pytest.approx(0.0, abs=1e-6)
+    assert e([0.2, 0.18, 0.16], [4.0, 3.6, 3.2]) == pytest.approx(0.0, abs=1e-4)  # the same warm colour
+    assert e([0.015, 0.093, 0.024], [4.87, 5.50, 6.46]) > 150.0  # 193
+    on = Stage("s", 1, RES, 1, free=("ambient", "directed"))
+    off = Stage("s", 1, RES, 1, free=("ambient", "directed"), weights=EnergyWeights(sigma_light_chroma=0.0))
+    assert _EnergyConfig.of(on).light_chroma == 0.1 and _EnergyConfig.of(off).light_chroma == 0.0
+    assert _EnergyConfig.of(Stage("s", 1, RES, 1, free=("directed",))).light_chroma == 0.0

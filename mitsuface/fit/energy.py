@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import drjit as dr
 
-__all__ = ["image_error", "robust_image_error", "landmark_error", "sum_of_squares", "rho_prior"]
+__all__ = ["image_error", "robust_image_error", "landmark_error", "sum_of_squares", "rho_prior",
+           "light_chroma_prior"]
 
 
 def image_error(rgb, target, weight):
@@ -58,3 +59,19 @@ def rho_prior(x, mean, sigma: float):
     """Σ (x − ρ̄)² / σ² for a rendering variable."""
     d = x - mean
     return dr.sum(d * d) / (sigma * sigma)
+
+
+def light_chroma_prior(ambient, directed, sigma: float):
+    """Σ_c (a_c / ā − d_c / d̄)² / σ²: the ambient light's chromaticity drawn towards the
+    directed light's (ā, d̄ the channel means).
+
+    One illuminant lights most photographs, and the camera's white balance is in the colour
+    transform; a free ambient colour instead soaks up what the colour model cannot hold in
+    the shadows (hair, stubble): on the bundled photo the fit's ambient came out
+    (0.015, 0.093, 0.024), a green that every relit shadow then showed.
+    """
+    ca = ambient / (dr.sum(ambient) / 3.0 + 1e-6)
+    cd = directed / (dr.sum(directed) / 3.0 + 1e-6)
+    d = ca - cd
+    return dr.sum(d * d) / (sigma * sigma)
+

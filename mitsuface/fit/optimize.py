@@ -58,7 +58,7 @@ import numpy as np
 from ..model.expressions import Blendshapes, symmetric_pairs
 from ..model.morphable import MorphableModel
 from ..params import Camera, RenderParameters
-from .energy import landmark_error, rho_prior, robust_image_error, sum_of_squares
+from .energy import light_chroma_prior, landmark_error, rho_prior, robust_image_error, sum_of_squares
 from .schedule import Schedule, Stage
 
 __all__ = ["FitTarget", "FitEvent", "StageEnd", "FitResult", "FitDivergedError", "fit", "BOUNDS",
@@ -412,13 +412,16 @@ class _EnergyConfig:
     color_prior: float
     spp_grad: int | None
     landmarks: bool
+    light_chroma: float       # σ of the light chroma prior; 0: off (or the ambient is not free)
 
     @staticmethod
     def of(stage: Stage) -> "_EnergyConfig":
         w = stage.weights
         rho = tuple((k, float(w.sigma_rho[k])) for k in RHO_KEYS if k in stage.free and k in w.sigma_rho)
+        chroma = float(w.sigma_light_chroma) if "ambient" in stage.free else 0.0
         return _EnergyConfig(tuple(stage.free), float(w.image_pixels), float(w.robust_scale), rho,
-                             float(w.shape_prior), float(w.color_prior), stage.spp_grad, bool(stage.landmarks))
+                             float(w.shape_prior), float(w.color_prior), stage.spp_grad, bool(stage.landmarks),
+                             chroma)
 
 
 def _masked(x: FitVariables, ti: int, masks: dict) -> dict:
@@ -450,7 +453,8 @@ def assemble_energy(views: Sequence[_View], x: FitVariables, points: Sequence, c
         seeds: per image, the sampler seed (``mi.UInt32`` inside a frozen function).
     Returns:
         (total, terms): Dr.Jit Floats of width 1; ``terms`` by name (``image0``,
-        ``landmarks0``, ``expression_prior0``, ``rho_<key>0``, ``shape_prior``, ``color_prior``).
+        ``landmarks0``, ``expression_prior0``, ``rho_<key>0``, ``light_chroma0``, ``shape_prior``,
+        ``color_prior``).
     """
     terms: dict[str, object] = {}
     n_seg = views[0].renderer.n_segments
@@ -468,6 +472,8 @@ def assemble_energy(views: Sequence[_View], x: FitVariables, points: Sequence, c
             terms[f"expression_prior{ti}"] = expr_energy(v["expression"])
         for key, sigma in cfg.sigma_rho:
             terms[f"rho_{key}{ti}"] = rho_prior(v[key], vw.start[key], sigma)
+        if cfg.light_chroma > 0:
+            terms[f"light_chroma{ti}"] = light_chroma_prior(v["ambient"], v["directed"], cfg.light_chroma)
     # per-segment coefficients: the prior is averaged over the segments, so that equal
     # coefficients in every segment cost what the global face costs
     seg_norm = 1.0 / max(n_seg, 1)
@@ -805,6 +811,8 @@ def _term_names(views, cfg: _EnergyConfig):
             yield f"expression_prior{ti}"
         for key, _ in cfg.sigma_rho:
             yield f"rho_{key}{ti}"
+        if cfg.light_chroma > 0:
+            yield f"light_chroma{ti}"
     yield "shape_prior"
     yield "color_prior"
 

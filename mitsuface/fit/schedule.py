@@ -36,6 +36,12 @@ from .landmark_fit import JAW_SIGMA_FACTOR, LANDMARK_SIGMA_MM
 
 _EP = ExpressionPrior()
 
+LIGHT_CHROMA_SIGMA = 0.1
+"""σ of :func:`~mitsuface.fit.energy.light_chroma_prior` (chromaticity units: a channel over
+the mean of the three).  The benchmark's lights differ from their ambient by up to 0.17
+(``scripts/bench_real.py``'s warm yaw+30 light), which costs ~5 against an image term of
+~200; the bundled photo's fit without it had a green ambient 1.4 away from its light (a cost of 193)."""
+
 __all__ = ["EnergyWeights", "Stage", "Schedule", "default_schedule", "quick_schedule",
            "load_schedule", "FREE_KEYS", "DEFAULT_LEARNING_RATES"]
 
@@ -86,6 +92,12 @@ class EnergyWeights:
             for shape and colour; the :class:`~mitsuface.model.expressions.ExpressionPrior`).
         expression_std, expression_symmetry, expression_sparsity: that expression prior.
         sigma_rho: σ_ρ per rendering variable, around the stage's starting values ρ̄.
+            Offsets 0.02 (a black level): with 0.1 the bundled photo's fit added a red
+            offset of 0.13 everywhere, which its texture then subtracted from the dark hair
+            (cyan streaks) and its relit shadows lacked.
+        sigma_light_chroma: σ of the ambient light's chromaticity around the directed
+            light's (:func:`~mitsuface.fit.energy.light_chroma_prior`), in stages that free
+            the ambient light; 0 leaves the ambient's colour free.
     """
 
     sigma_image: float = 0.05
@@ -103,7 +115,8 @@ class EnergyWeights:
     expression_symmetry: float = _EP.symmetry
     expression_sparsity: float = _EP.sparsity
     sigma_rho: Mapping[str, float] = field(default_factory=lambda: MappingProxyType({
-        "gains": 0.5, "offsets": 0.1, "contrast": 0.5, "ambient": 2.0, "directed": 4.0}))
+        "gains": 0.5, "offsets": 0.02, "contrast": 0.5, "ambient": 2.0, "directed": 4.0}))
+    sigma_light_chroma: float = LIGHT_CHROMA_SIGMA
 
     def __post_init__(self) -> None:
         for k in ("sigma_image", "image_pixels", "sigma_landmark_mm", "robust_scale", "expression_std"):
@@ -112,7 +125,7 @@ class EnergyWeights:
                 raise ValueError(f"EnergyWeights.{k} must be a number > 0, got {v!r}")
         if self.sigma_landmark_px is not None and not self.sigma_landmark_px > 0:
             raise ValueError(f"EnergyWeights.sigma_landmark_px must be > 0, got {self.sigma_landmark_px!r}")
-        for k in ("occlusion_threshold", "jaw_landmark_weight", "shape_prior", "color_prior", "expression_prior",
+        for k in ("occlusion_threshold", "sigma_light_chroma", "jaw_landmark_weight", "shape_prior", "color_prior", "expression_prior",
                   "expression_symmetry", "expression_sparsity"):
             v = getattr(self, k)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0:
