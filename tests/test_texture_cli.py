@@ -46,10 +46,11 @@ def fit_dir(tmp_path_factory):
 def test_texture_relight_edit(fit_dir, tmp_path):
     run("texture", fit_dir, "--texture-size", 128, "--ambient-spp", 8)
     for name in ("albedo.exr", "albedo.png", "confidence.png", "lit.png", "face.obj", "face.mtl", "face.png",
-                 "face.glb", "scene.xml", "texture.json", "params.json"):
+                 "face.glb", "scene.xml", "texture.json", "params.json", "extras.exr"):
         assert (fit_dir / name).is_file(), name
     meta = json.loads((fit_dir / "texture.json").read_text())
     assert meta["resolution"] == 128 and meta["confident_fraction"] > 0.05
+    assert meta["extras"]["vertices"] > 1000  # eyeballs, mouth cavity and teeth
     out = tmp_path / "relit"
     run("relight", fit_dir, "--out", out, "--light", "60,20", "--light=-40,10,1,0.5,0.3",
         "--pose", "yaw=30,pitch=5", "--turntable", 2, "--spp", 4)
@@ -91,6 +92,16 @@ def test_bad_fit_dir_is_a_clear_error(tmp_path, fit_dir):
     (bad / "albedo.exr").write_bytes(b"garbage")
     r = run("relight", bad, "--out", tmp_path / "o3", check=False)
     assert r.returncode == 2 and "albedo.exr" in r.stderr and not (tmp_path / "o3").exists()
+    # the eyes' and teeth's colours of another model (or a truncated file): a clear error
+    import shutil
+
+    from mitsuface.io.image import write_exr
+
+    shutil.copy(fit_dir / "albedo.exr", bad / "albedo.exr")
+    write_exr(bad / "extras.exr", np.full((1, 10, 3), 0.5, np.float32))
+    r = run("relight", bad, "--out", tmp_path / "o4", check=False)
+    assert r.returncode == 2 and "extras.exr" in r.stderr and "10 colours" in r.stderr, r.stderr
+    assert not (tmp_path / "o4").exists()
 
 
 def test_edit_json_form_still_works(tmp_path):

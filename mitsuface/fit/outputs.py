@@ -118,6 +118,22 @@ def write_fit_outputs(model: MorphableModel, pf: PhotoFit, out, *, renderer: str
     written: dict[str, str] = {}
     with atomic_folder(out) as tmp:
         integ = final_integrator if renderer == "pbr" else "direct"
+        p0 = pf.result.params[0]
+        V = model.vertices(p0.coefficients)
+        C = model.colors(p0.coefficients)
+        save_mesh(tmp / "face.ply", V, model.triangles, colors=C)
+        save_mesh(tmp / "face.obj", V, model.triangles, colors=C, texcoords=model.texcoords,
+                  face_texcoords=model.face_texcoords)  # replaced by the textured one below, if any
+        written["face.ply"] = "face.ply"
+        written["face.obj"] = "face.obj"
+        tex = extra = None
+        if model.texcoords is not None:  # albedo/confidence/lit textures, textured OBJ and GLB, scene.xml
+            from ..texture.outputs import read_extras, read_texture, write_fit_texture
+
+            tfiles = write_fit_texture(model, pf, tmp, renderer=renderer)
+            tex = read_texture(tfiles["albedo.exr"])
+            if "extras.exr" in tfiles:
+                extra = read_extras(tfiles["extras.exr"], model)
         for i, (photo, p) in enumerate(zip(pf.photos, pf.result.params)):
             sfx = "" if i == 0 else f"_{i}"
             h, w = photo.image.shape[:2]
@@ -139,12 +155,21 @@ def write_fit_outputs(model: MorphableModel, pf: PhotoFit, out, *, renderer: str
             extent = float(np.ptp(model.vertices(p.coefficients)[:, 1]))
             f_view = 0.85 * 256 * abs(p.pose.translation_mm[2]) / max(extent, 1.0)
             vcam = dataclasses.replace(cam, width_px=256, height_px=256, focal_px=f_view, principal_point_px=None)
-            vr = FaceRenderer(model, vcam, RenderSettings(renderer=renderer, integrator=integ, spp=spp,
-                                                          pixel_filter="gaussian", segmented=p.coefficients.segmented))
             views = []
-            for az in (-math.pi / 4, 0.0, math.pi / 4):
-                v_rgb, v_alpha = vr.render_numpy(novel_view(p, az).replace(camera=vcam), spp=spp)
-                views.append(v_rgb * v_alpha[..., None] + BACKGROUND * (1.0 - v_alpha[..., None]))
+            if tex is not None:  # the reconstruction: extracted texture, eyes, mouth and teeth, path traced
+                from ..render.relight import render_textured
+
+                for az in (-math.pi / 4, 0.0, math.pi / 4):
+                    v_rgb, v_alpha = render_textured(model, novel_view(p, az).replace(camera=vcam), tex, camera=vcam,
+                                                     spp=spp, seed=i, extra_colors=extra)
+                    views.append(v_rgb * v_alpha[..., None] + BACKGROUND * (1.0 - v_alpha[..., None]))
+            else:
+                vr = FaceRenderer(model, vcam, RenderSettings(renderer=renderer, integrator=integ, spp=spp,
+                                                              pixel_filter="gaussian",
+                                                              segmented=p.coefficients.segmented))
+                for az in (-math.pi / 4, 0.0, math.pi / 4):
+                    v_rgb, v_alpha = vr.render_numpy(novel_view(p, az).replace(camera=vcam), spp=spp)
+                    views.append(v_rgb * v_alpha[..., None] + BACKGROUND * (1.0 - v_alpha[..., None]))
             files = {
                 f"params{sfx}.json": lambda path, p=p: p.save(path),
                 f"landmarks{sfx}.pts": lambda path, p=p: write_pts(path, fitted_landmarks_px(model, p)),
@@ -160,18 +185,6 @@ def write_fit_outputs(model: MorphableModel, pf: PhotoFit, out, *, renderer: str
             for name, writer in files.items():
                 writer(tmp / name)
                 written[name] = name
-        p0 = pf.result.params[0]
-        V = model.vertices(p0.coefficients)
-        C = model.colors(p0.coefficients)
-        save_mesh(tmp / "face.ply", V, model.triangles, colors=C)
-        save_mesh(tmp / "face.obj", V, model.triangles, colors=C, texcoords=model.texcoords,
-                  face_texcoords=model.face_texcoords)
-        written["face.ply"] = "face.ply"
-        written["face.obj"] = "face.obj"
-        if model.texcoords is not None:  # albedo/confidence/lit textures, textured OBJ and GLB, scene.xml
-            from ..texture.outputs import write_fit_texture
-
-            write_fit_texture(model, pf, tmp, renderer=renderer)
         for name, writer in (extra_files or {}).items():
             writer(tmp / name)
         names = sorted(e.name for e in tmp.iterdir())

@@ -2,10 +2,10 @@
 
 The face is the fitted mesh split along its UV seams (the unsplit surface's normals) with
 the extracted albedo texture on a principled BSDF (the fitted roughness and specular
-level), plus eyeballs and a dark mouth cavity placed from the fitted shape and expression
-(:mod:`.scene_file`).  Their colours live in a small palette strip that
-:func:`textured_head` paints into the texture's unused bottom rows (the default model's
-layout leaves v < 0.06 empty), so one textured mesh carries all of it.
+level).  Eyeballs, the mouth cavity and the teeth, placed from the fitted shape and
+expression (:func:`.scene_file.head_extras`), are a second mesh whose albedo is a vertex
+colour: their default colours, or those taken from the photo
+(:mod:`mitsuface.texture.extras`, the fit folder's ``extras.exr``).
 
 Lighting: directed lights (azimuth/elevation in degrees, camera frame as in
 :mod:`mitsuface.params`, optional RGB irradiance), an environment map (lat-long EXR), or
@@ -25,11 +25,12 @@ import numpy as np
 from ..model.morphable import MorphableModel
 from ..params import Camera, RenderParameters, light_direction
 
-__all__ = ["Light", "textured_head", "render_textured", "render_textured_in_scene", "PALETTE_ROWS"]
+__all__ = ["Light", "textured_head", "render_textured", "render_textured_in_scene", "EXTRAS_MATERIAL"]
 
 MM = 1.0e-3
-PALETTE_ROWS = 0.04
-"""Fraction of the texture's height (at the bottom) used for the eye/mouth palette."""
+EXTRAS_MATERIAL = (0.25, 0.5)
+"""Roughness and specular level of the eyeballs and teeth (wet, glossier than skin: the
+eyes get their corneal highlight)."""
 
 
 @dataclass(frozen=True)
@@ -56,35 +57,33 @@ class Light:
 
 @dataclass(frozen=True, eq=False)
 class TexturedHead:
-    """Vertices (mm, model frame), triangles, Mitsuba UVs (v down), normals, texture."""
+    """The textured face (vertices mm in the model frame, triangles, Mitsuba UVs with v
+    down, normals, texture) and its extras (eyeballs, mouth cavity, teeth: vertices mm,
+    triangles, normals and linear vertex colours; empty for models without landmarks)."""
 
     vertices_mm: np.ndarray
     triangles: np.ndarray
     uv: np.ndarray
     normals: np.ndarray
     texture: np.ndarray
-    n_face: int = field(default=0)
+    extra_vertices_mm: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    extra_triangles: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int64))
+    extra_normals: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    extra_colors: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 
 
-def _palette(texture: np.ndarray, colours: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Paint ``colours`` (k, 3) as blocks in the bottom strip; returns (texture, (k, 2) Mitsuba UVs
-    of the block centres)."""
-    tex = np.array(texture, np.float32, copy=True)
-    R = tex.shape[0]
-    rows = max(2, int(PALETTE_ROWS * R))
-    k = colours.shape[0]
-    width = max(1, R // max(k, 1))
-    uv = np.zeros((k, 2), np.float32)
-    for i, c in enumerate(colours):
-        tex[R - rows:, i * width:(i + 1) * width] = c
-        uv[i] = ((i + 0.5) * width / R, 1.0 - 0.5 * rows / R)  # Mitsuba v down: row = v * R
-    return tex, uv
+def textured_head(model: MorphableModel, coefficients, texture: np.ndarray, *, extras: bool = True,
+                  extra_colors: np.ndarray | None = None) -> TexturedHead:
+    """The textured face mesh (model frame) with eyeballs, mouth cavity and teeth (``extras``).
 
-
-def textured_head(model: MorphableModel, coefficients, texture: np.ndarray, *, extras: bool = True) -> TexturedHead:
-    """The textured face mesh (model frame) with eyeballs and mouth cavity (``extras``)."""
+    Args:
+        extra_colors: (k, 3) linear colours of the extras' vertices (as
+            :func:`mitsuface.texture.extras.extract_extras` makes them); None: their defaults.
+    Raises:
+        ValueError: ``extra_colors`` of another length than this model's extras.
+    """
     from ..texture.layout import UVLayout
-    from .scene_file import add_eyeballs, add_mouth_interior
+    from .scene_file import head_extras
     from .texture_queries import vertex_normals
 
     lay = UVLayout.from_model(model)
@@ -92,24 +91,18 @@ def textured_head(model: MorphableModel, coefficients, texture: np.ndarray, *, e
     N = vertex_normals(V, model.triangles)
     Vf, Nf = V[lay.uv_vertex], N[lay.uv_vertex]
     uv = np.stack([lay.uv[:, 0], 1.0 - lay.uv[:, 1]], 1).astype(np.float32)
-    T = lay.triangles
     tex = np.asarray(texture, np.float32)
-    if not extras or not model.has_ibug68:
-        return TexturedHead(Vf, T, uv, Nf, tex, Vf.shape[0])
-    n = model.n_vertices
-    Ve, Te, Ce = add_eyeballs(model, V, np.zeros((0, 3), np.int64), np.zeros((n, 3)))
-    Ve, Te, Ce = add_mouth_interior(model, Ve, Te, Ce)
-    Vx, Cx, Tx = Ve[n:], Ce[n:], Te - n
-    # quantise the extra colours to a small palette
-    q = np.round(np.clip(Cx, 0, 1) * 63).astype(np.int64)
-    keys, inv = np.unique(q[:, 0] * 4096 + q[:, 1] * 64 + q[:, 2], return_inverse=True)
-    pal = np.stack([keys // 4096, (keys // 64) % 64, keys % 64], 1) / 63.0
-    if pal.shape[0] > 256:
-        raise ValueError("too many extra colours for the palette")
-    tex, puv = _palette(tex, pal.astype(np.float32))
-    Nx = vertex_normals(Vx, Tx)
-    return TexturedHead(np.concatenate([Vf, Vx]), np.concatenate([T, Tx + Vf.shape[0]]),
-                        np.concatenate([uv, puv[inv.reshape(-1)]]), np.concatenate([Nf, Nx]), tex, Vf.shape[0])
+    if not extras:
+        return TexturedHead(Vf, lay.triangles, uv, Nf, tex)
+    Vx, Tx, Cx, _ = head_extras(model, V)
+    if extra_colors is not None:
+        extra_colors = np.asarray(extra_colors, np.float64)
+        if extra_colors.shape != Cx.shape:
+            raise ValueError(f"extra_colors: expected {Cx.shape} (this model's eyes, mouth and teeth), "
+                             f"got {extra_colors.shape}")
+        Cx = extra_colors
+    Nx = vertex_normals(Vx, Tx) if Vx.shape[0] else np.zeros((0, 3))
+    return TexturedHead(Vf, lay.triangles, uv, Nf, tex, Vx, Tx, Nx, np.clip(Cx, 0.0, 1.0))
 
 
 def _mesh(head: TexturedHead, world_m: np.ndarray, normals: np.ndarray, bsdf: mi.BSDF) -> mi.Mesh:
@@ -124,6 +117,31 @@ def _mesh(head: TexturedHead, world_m: np.ndarray, normals: np.ndarray, bsdf: mi
     p["vertex_normals"] = mi.Float(normals.astype(np.float32).reshape(-1))
     p.update()
     return mesh
+
+
+def _extras_mesh(head: TexturedHead, world_m: np.ndarray, normals: np.ndarray) -> mi.Mesh:
+    """The (non-empty) extras as a mesh with a ``vertex_color`` attribute on a glossy principled BSDF."""
+    props = mi.Properties()
+    props["bsdf"] = mi.load_dict({"type": "principled",
+                                  "base_color": {"type": "mesh_attribute", "name": "vertex_color"},
+                                  "roughness": EXTRAS_MATERIAL[0], "specular": EXTRAS_MATERIAL[1]})
+    mesh = mi.Mesh("extras", world_m.shape[0], head.extra_triangles.shape[0], props, has_vertex_normals=True)
+    p = mi.traverse(mesh)
+    p["vertex_positions"] = mi.Float(world_m.astype(np.float32).reshape(-1))
+    p["faces"] = mi.UInt32(head.extra_triangles.astype(np.uint32).reshape(-1))
+    p["vertex_normals"] = mi.Float(normals.astype(np.float32).reshape(-1))
+    p.update()
+    mesh.add_attribute("vertex_color", 3, mi.Float(head.extra_colors.astype(np.float32).reshape(-1)))
+    return mesh
+
+
+def _head_shapes(head: TexturedHead, to_world, rotate_normals, bsdf: mi.BSDF) -> dict:
+    """The scene entries of a head: ``face`` (and ``extras``), vertices moved by
+    ``to_world`` (mm, model frame -> m, world) and normals by ``rotate_normals``."""
+    out = {"face": _mesh(head, to_world(head.vertices_mm), rotate_normals(head.normals), bsdf)}
+    if head.extra_vertices_mm.shape[0]:
+        out["extras"] = _extras_mesh(head, to_world(head.extra_vertices_mm), rotate_normals(head.extra_normals))
+    return out
 
 
 def _bsdf(texture: np.ndarray, material) -> mi.BSDF:
@@ -148,7 +166,8 @@ def _sensor(cam: Camera, spp: int) -> dict:
 def render_textured(model: MorphableModel, params: RenderParameters, texture: np.ndarray, *,
                     lights: list[Light] | None = None, envmap: str | None = None, envmap_scale: float = 1.0,
                     ambient: bool = True, camera: Camera | None = None, spp: int = 64, seed: int = 0,
-                    max_depth: int = 4, extras: bool = True) -> tuple[np.ndarray, np.ndarray]:
+                    max_depth: int = 4, extras: bool = True,
+                    extra_colors: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Path-trace the textured reconstruction at ``params``' pose and camera.
 
     Args:
@@ -156,19 +175,21 @@ def render_textured(model: MorphableModel, params: RenderParameters, texture: np
         envmap: lat-long EXR (replaces the ambient light); ``ambient`` False drops the
             fitted ambient otherwise.
         camera: the image (None: ``params.camera``).
+        extras, extra_colors: eyeballs, mouth cavity and teeth, and their colours
+            (:func:`textured_head`).
     Returns:
         (H, W, 3) linear RGB (the colour transform's gains applied, as the fit saw the
         photo) and (H, W) coverage.
     """
     cam = camera or params.camera
-    head = textured_head(model, params.coefficients, texture, extras=extras)
+    head = textured_head(model, params.coefficients, texture, extras=extras, extra_colors=extra_colors)
     R = params.pose.rotation
-    world = (head.vertices_mm @ R.T + np.asarray(params.pose.translation_mm)) * MM
-    normals = head.normals @ R.T
+    t = np.asarray(params.pose.translation_mm)
     il = params.illumination
     g = np.asarray(params.color_transform.gains, np.float64)
     d = {"type": "scene", "integrator": {"type": "path", "max_depth": int(max_depth), "hide_emitters": True},
-         "sensor": _sensor(cam, spp), "face": _mesh(head, world, normals, _bsdf(head.texture, params.material))}
+         "sensor": _sensor(cam, spp),
+         **_head_shapes(head, lambda V: (V @ R.T + t) * MM, lambda N: N @ R.T, _bsdf(head.texture, params.material))}
     if lights is None:
         lights = [Light(math.degrees(il.light_azimuth_rad), math.degrees(il.light_elevation_rad), il.directed_rgb)]
     for i, L in enumerate(lights):
@@ -189,7 +210,8 @@ def render_textured(model: MorphableModel, params: RenderParameters, texture: np
 
 def render_textured_in_scene(model: MorphableModel, coefficients, texture: np.ndarray, scene_path, *, material,
                              spp: int = 64, width: int | None = None, height: int | None = None,
-                             turntable: int = 0, seed: int = 0) -> list[np.ndarray]:
+                             turntable: int = 0, seed: int = 0,
+                             extra_colors: np.ndarray | None = None) -> list[np.ndarray]:
     """The textured face in a scene file with the ``$face`` hook (the hook shape replaced by
     the textured mesh under the hook's ``to_world``; see :func:`.scene_file.render_in_scene`)."""
     import tempfile
@@ -197,7 +219,7 @@ def render_textured_in_scene(model: MorphableModel, coefficients, texture: np.nd
 
     from .scene_file import FACE_ID, _rotation_y, load_face_scene, write_face_ply
 
-    head = textured_head(model, coefficients, texture)
+    head = textured_head(model, coefficients, texture, extra_colors=extra_colors)
     V = head.vertices_mm * MM
     with tempfile.TemporaryDirectory(prefix="mitsuface-scene-") as tmp:
         ply = write_face_ply(Path(tmp) / "face.ply", V, head.triangles, np.full(V.shape, 0.5))
@@ -214,12 +236,16 @@ def render_textured_in_scene(model: MorphableModel, coefficients, texture: np.nd
     n_views = max(1, turntable)
     for i in range(n_views):
         Rv = _rotation_y(2.0 * math.pi * i / n_views)
-        Vr = V @ Rv.T
-        moved = np.concatenate([Vr, np.ones((V.shape[0], 1))], 1) @ A
-        Nw = (head.normals @ Rv.T) @ np.linalg.inv(A[:3, :3]).T  # normals by the inverse transpose
-        Nw /= np.maximum(np.linalg.norm(Nw, axis=1, keepdims=True), 1e-12)
+
+        def to_world(Vmm, Rv=Rv):
+            return np.concatenate([(Vmm * MM) @ Rv.T, np.ones((Vmm.shape[0], 1))], 1) @ A
+
+        def rotate_normals(N, Rv=Rv):
+            Nw = (N @ Rv.T) @ np.linalg.inv(A[:3, :3]).T  # normals by the inverse transpose
+            return Nw / np.maximum(np.linalg.norm(Nw, axis=1, keepdims=True), 1e-12)
+
         d = {"type": "scene", "integrator": scene.integrator(), "sensor": scene.sensors()[0],
-             "face": _mesh(head, moved, Nw, bsdf), **others, **emitters}
+             **_head_shapes(head, to_world, rotate_normals, bsdf), **others, **emitters}
         if env is not None:
             d["environment"] = env
         sc = mi.load_dict(d)

@@ -54,7 +54,7 @@ from ..model.morphable import MorphableModel
 from ..params import RenderParameters
 
 __all__ = ["render_in_scene", "load_face_scene", "write_face_ply", "add_eyeballs", "eyeball_mesh", "FACE_ID",
-           "mouth_cavity_mesh", "add_mouth_cavity", "teeth_mesh", "add_mouth_interior",
+           "mouth_cavity_mesh", "add_mouth_cavity", "teeth_mesh", "add_mouth_interior", "head_extras",
            "SCENE_PARAMETERS"]
 
 FACE_ID = "face"
@@ -142,7 +142,7 @@ def add_eyeballs(model: MorphableModel, V_mm, T, C):
     return np.concatenate(Vs), np.concatenate(Ts), np.concatenate(Cs)
 
 
-MOUTH_INTERIOR = (0.035, 0.012, 0.012)
+MOUTH_INTERIOR = (0.012, 0.004, 0.004)
 """Linear albedo of the mouth cavity (a dark, slightly red interior)."""
 
 
@@ -308,6 +308,27 @@ def add_mouth_interior(model: MorphableModel, V_mm, T, C):
     return np.concatenate([V_mm, v]), np.concatenate([T, t + n]), np.concatenate([C, c])
 
 
+def head_extras(model: MorphableModel, V_mm) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The eyeballs, the mouth cavity and the teeth of the face with vertices ``V_mm``
+    (model frame, mm), as one mesh of their own: ((k, 3) vertices mm, (F, 3) triangles
+    indexing them, (k, 3) linear default colours, (k,) part per vertex: 0 the right eye
+    (iBUG 36-41), 1 the left eye (42-47), 2 the mouth cavity and teeth (60-67)).  Its vertex
+    count and order depend only on the model, so colours made for one face
+    (:mod:`mitsuface.texture.extras`) fit any edit of it.  Models without iBUG-68
+    landmarks have none (k = 0)."""
+    V = np.asarray(V_mm, np.float64)
+    n = V.shape[0]
+    if not model.has_ibug68:
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros((0, 3)), np.zeros(0, np.int64)
+    Ve, Te, Ce = add_eyeballs(model, V, np.zeros((0, 3), np.int64), np.zeros((n, 3)))
+    n_eye = (Ve.shape[0] - n) // 2
+    Ve, Te, Ce = add_mouth_interior(model, Ve, Te, Ce)
+    k = Ve.shape[0] - n
+    part = np.full(k, 2, np.int64)
+    part[:n_eye], part[n_eye:2 * n_eye] = 0, 1
+    return Ve[n:], np.asarray(Te, np.int64) - n, Ce[n:], part
+
+
 def _face_geometry(model: MorphableModel | None, face, eyes: bool = False):
     """(vertices mm, triangles, linear colours) of the face to place."""
     if isinstance(face, RenderParameters):
@@ -318,10 +339,8 @@ def _face_geometry(model: MorphableModel | None, face, eyes: bool = False):
                    np.asarray(model.colors(c), np.float64))
         if not eyes:
             return V, T, C
-        V, T, C = add_eyeballs(model, V, T, C)
-        n_face = model.n_vertices
-        Vm, Tm, Cm = add_mouth_interior(model, V[:n_face], T[:0], C[:0])  # from the face's own lips
-        return np.concatenate([V, Vm[n_face:]]), np.concatenate([T, Tm + V.shape[0] - n_face]), np.concatenate([C, Cm])
+        Vx, Tx, Cx, _ = head_extras(model, V)
+        return np.concatenate([V, Vx]), np.concatenate([T, Tx + V.shape[0]]), np.concatenate([C, Cx])
     from ..io.mesh import load_mesh
 
     mesh = load_mesh(face)  # raises InputFileError for a missing or bad file

@@ -8,6 +8,9 @@
 * :func:`directed_shading` -- the directed light's contribution per point for albedo 1
   and 0, evaluated with the renderer's own BSDF (principled for ``pbr``, the paper's Phong
   terms for ``phong``): radiance = ``albedo * S + B``.
+* :func:`ambient_occlusion` -- the fraction of a constant ambient light that reaches
+  points (cosine-weighted rays that escape the scene), for the eyes and the mouth, which
+  the fit's scene does not hold;
 * :func:`ambient_shading_images` -- the ambient light's contribution in image space (the
   ``pbr`` renderer's ambient is occluded and reached by BSDF sampling: rendered with albedo
   1 and 0, noise smoothed inside the face).
@@ -24,7 +27,7 @@ import mitsuba as mi
 import numpy as np
 
 __all__ = ["rasterise_uv", "visibility_and_shadow", "directed_shading", "ambient_shading_images",
-           "vertex_normals"]
+           "ambient_occlusion", "vertex_normals"]
 
 MM = 1.0e-3
 
@@ -116,6 +119,34 @@ def visibility_and_shadow(V_cam_mm: np.ndarray, T: np.ndarray, points_mm: np.nda
                     mi.Vector3f(float(l[0]), float(l[1]), float(l[2])))
     blocked = scene.ray_test(sray, mi.Bool(towards)).numpy()
     return seen, towards & ~blocked
+
+
+def ambient_occlusion(V_mm: np.ndarray, T: np.ndarray, points_mm: np.ndarray, normals: np.ndarray, *,
+                      n_rays: int = 64, seed: int = 0) -> np.ndarray:
+    """(N,) fraction in [0, 1] of cosine-weighted rays from each point that leave the mesh
+    (``V_mm``, ``T``) unblocked: a white Lambertian point under a constant ambient radiance
+    L reflects L x this.  The rays start 0.05 mm off the surface."""
+    P = np.asarray(points_mm, np.float64)
+    n = np.asarray(normals, np.float64)
+    if P.shape[0] == 0:
+        return np.zeros(0)
+    scene = _mesh_scene(np.asarray(V_mm, np.float64), np.asarray(T, np.int64))
+    # an orthonormal frame per normal
+    a = np.where(np.abs(n[:, :1]) < 0.9, np.array([[1.0, 0.0, 0.0]]), np.array([[0.0, 1.0, 0.0]]))
+    t1 = np.cross(n, a)
+    t1 /= np.maximum(np.linalg.norm(t1, axis=1, keepdims=True), 1e-12)
+    t2 = np.cross(n, t1)
+    rng = np.random.default_rng(seed)
+    u1, u2 = rng.random((2, P.shape[0], int(n_rays)))
+    r, phi = np.sqrt(u1), 2.0 * math.pi * u2
+    x, y, z = r * np.cos(phi), r * np.sin(phi), np.sqrt(np.maximum(1.0 - u1, 0.0))
+    d = x[..., None] * t1[:, None] + y[..., None] * t2[:, None] + z[..., None] * n[:, None]
+    o = np.repeat((P + n * 0.05) * MM, int(n_rays), axis=0)
+    d = d.reshape(-1, 3)
+    ray = mi.Ray3f(mi.Point3f(*(mi.Float(o[:, k].astype(np.float32)) for k in range(3))),
+                   mi.Vector3f(*(mi.Float(d[:, k].astype(np.float32)) for k in range(3))))
+    blocked = scene.ray_test(ray).numpy().reshape(P.shape[0], int(n_rays))
+    return 1.0 - blocked.mean(axis=1)
 
 
 def directed_shading(points_mm: np.ndarray, normals: np.ndarray, light_dir: np.ndarray, lit: np.ndarray,

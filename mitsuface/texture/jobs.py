@@ -117,7 +117,7 @@ def relight_fit(model: MorphableModel, fd: FitDir, out, *, lights=None, envmap=N
     p = fd.params[0]
     cam, photo, lm = _face_view(p, fd.photos[0], fd.landmarks[0])
     tex = fd.texture
-    envkw = {"envmap": envmap} if envmap else {}
+    kw = {"extra_colors": fd.extra_colors, **({"envmap": envmap} if envmap else {})}
     if lights:
         from ..render.relight import Light
 
@@ -130,28 +130,29 @@ def relight_fit(model: MorphableModel, fd: FitDir, out, *, lights=None, envmap=N
         p.save(tmp / "params.json")  # the parameters relit (also marks the folder as a mitsuface result)
         if scene is not None:
             imgs = render_textured_in_scene(model, p.coefficients, tex, scene, material=p.material, spp=spp,
-                                            turntable=turntable, seed=seed)
+                                            turntable=turntable, seed=seed, extra_colors=fd.extra_colors)
             for i, im in enumerate(imgs):
                 write_png(tmp / ("scene.png" if len(imgs) == 1 else f"scene_turn_{i:03d}.png"), im)
         else:
-            rgb, alpha = render_textured(model, p, tex, lights=lights, camera=cam, spp=spp, seed=seed, **envkw)
+            rgb, alpha = render_textured(model, p, tex, lights=lights, camera=cam, spp=spp, seed=seed, **kw)
             write_exr(tmp / "relit.exr", rgb, {"alpha": alpha})
             write_png(tmp / "relit.png", rgb * alpha[..., None])
             if photo is not None:
-                fitted, _ = render_textured(model, p, tex, camera=cam, spp=spp, seed=seed + 1)
+                fitted, _ = render_textured(model, p, tex, camera=cam, spp=spp, seed=seed + 1,
+                                            extra_colors=fd.extra_colors)
                 mask = soft_face_mask(alpha, lm)
                 write_png(tmp / "composite.png", ratio_transfer(photo, _as_photo(rgb, p), _as_photo(fitted, p), mask))
                 write_png(tmp / "composite_direct.png", composite(photo, _as_photo(rgb, p), mask))
             for i, pose in enumerate(poses):
                 r, a = render_textured(model, _centred(_posed(p, pose)), tex, lights=lights, camera=vcam, spp=spp,
-                                       seed=seed + 10 + i, **envkw)
+                                       seed=seed + 10 + i, **kw)
                 write_png(tmp / f"pose_{i:03d}.png", r * a[..., None] + 0.18 * (1 - a[..., None]))
             if turntable > 0:
                 views = []
                 for i in range(turntable):
                     yaw = -75.0 + 150.0 * i / max(turntable - 1, 1) if turntable > 1 else 0.0
                     r, a = render_textured(model, _centred(_posed(p, {"yaw": yaw, "pitch": 0.0, "roll": 0.0})), tex,
-                                           lights=lights, camera=vcam, spp=spp, seed=seed + 100 + i, **envkw)
+                                           lights=lights, camera=vcam, spp=spp, seed=seed + 100 + i, **kw)
                     v = r * a[..., None] + 0.18 * (1 - a[..., None])
                     write_png(tmp / f"turn_{i:03d}.png", v)
                     views.append(v)
@@ -182,7 +183,8 @@ def edit_fit(model: MorphableModel, fd: FitDir, out, *, attributes=None, express
 
     def into_photo(c, seed_):
         q = p.replace(coefficients=c)
-        rgb, alpha = render_textured(model, q, fd.texture, camera=cam, spp=spp, seed=seed_)
+        rgb, alpha = render_textured(model, q, fd.texture, camera=cam, spp=spp, seed=seed_,
+                                     extra_colors=fd.extra_colors)
         if photo is None:
             return rgb * alpha[..., None] + 0.18 * (1 - alpha[..., None]), rgb, alpha
         return composite(photo, _as_photo(rgb, p), soft_face_mask(alpha, lm)), rgb, alpha

@@ -12,6 +12,9 @@ Files (all on the model's UV layout, row 0 at the top = v 1):
 * ``face.glb``    -- the same as glTF binary (base-colour texture, sRGB as glTF defines);
 * ``scene.xml`` + ``scene_face.ply`` -- a Mitsuba 3 scene of the reconstruction (see
   :func:`mitsuface.render.scene_export.write_fit_scene`);
+* ``extras.exr`` -- the albedo of the eyeballs, mouth cavity and teeth from the photo
+  (:mod:`.extras`): one **linear** RGB colour per extra vertex as a 1 x k image, with a
+  ``confidence`` channel (models with iBUG-68 landmarks only);
 * ``texture.json`` -- format version, model id, resolution, colour spaces, whether the
   photo was grey (luminance only, model chroma kept), the extraction settings and time.
 """
@@ -25,9 +28,10 @@ import numpy as np
 
 from ..model.morphable import MorphableModel
 from .extract import ExtractionSettings, TextureExtraction, blend_extractions, extract_texture
+from .extras import ExtrasAlbedo, blend_extras, extract_extras
 
 __all__ = ["TEXTURE_FORMAT", "TEXTURE_VERSION", "extract_from_fit", "write_texture_files", "write_fit_texture",
-           "read_texture"]
+           "read_texture", "read_extras", "extras_from_fit"]
 
 TEXTURE_FORMAT = "mitsuface-texture"
 TEXTURE_VERSION = 1
@@ -41,8 +45,19 @@ def extract_from_fit(model: MorphableModel, images, params, landmarks, *, render
     return blend_extractions(items, model, settings)
 
 
+def extras_from_fit(model: MorphableModel, images, params, landmarks, *, renderer: str = "pbr",
+                    settings: ExtractionSettings = ExtractionSettings(),
+                    texture: np.ndarray | None = None) -> ExtrasAlbedo:
+    """The eyes', mouth's and teeth's colours from each photo (corrected against a render
+    with the face's ``texture`` when given), blended by confidence."""
+    return blend_extras([extract_extras(model, img, p, landmarks=lm, renderer=renderer, settings=settings,
+                                        texture=texture, seed=i)
+                         for i, (img, p, lm) in enumerate(zip(images, params, landmarks))])
+
+
 def write_texture_files(model: MorphableModel, ex: TextureExtraction, params, folder, *, renderer: str = "pbr",
-                        settings: ExtractionSettings = ExtractionSettings()) -> dict[str, Path]:
+                        settings: ExtractionSettings = ExtractionSettings(),
+                        extras: ExtrasAlbedo | None = None) -> dict[str, Path]:
     """Write the files of the module docstring into ``folder``; returns name -> path."""
     from ..io.image import write_exr, write_png
     from ..io.mesh import save_mesh
@@ -67,15 +82,23 @@ def write_texture_files(model: MorphableModel, ex: TextureExtraction, params, fo
     out["face.glb"] = save_mesh(folder / "face.glb", V, model.triangles, texcoords=model.texcoords,
                                 face_texcoords=model.face_texcoords, texture=ex.albedo)
     out.update(write_fit_scene(model, params, folder, texture_file="albedo.exr", renderer=renderer))
+    if extras is not None and extras.colors.shape[0]:
+        out["extras.exr"] = write_exr(folder / "extras.exr", extras.colors[None],
+                                      {"confidence": extras.confidence[None]})
     meta = {"format": TEXTURE_FORMAT, "format_version": TEXTURE_VERSION, "model_id": model.id,
             "resolution": int(ex.albedo.shape[0]),
             "colour_spaces": {"albedo.exr": "linear Rec.709 RGB", "albedo.png": "sRGB", "face.png": "sRGB",
                               "lit.png": "sRGB (the photo as seen, colour transform not undone)",
-                              "confidence.png": "confidence in [0, 1] stored as the 8-bit value (no transfer curve)"},
+                              "confidence.png": "confidence in [0, 1] stored as the 8-bit value (no transfer curve)",
+                              "extras.exr": "linear Rec.709 RGB, one colour per eye/mouth/teeth vertex"},
             "grey_photo_luminance_only": bool(ex.grey), "renderer": renderer,
             "settings": {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(settings).items()},
             "extraction_seconds": round(float(ex.seconds), 3),
             "confident_fraction": float((ex.confidence[ex.covered] > 0.5).mean())}
+    if "extras.exr" in out:
+        meta["extras"] = {"vertices": int(extras.colors.shape[0]),
+                          "confident_fraction": float((extras.confidence > 0.5).mean()),
+                          "seconds": round(float(extras.seconds), 3)}
     (folder / "texture.json").write_text(json.dumps(meta, indent=1))
     out["texture.json"] = folder / "texture.json"
     return out
@@ -120,17 +143,47 @@ def read_texture(path, model: MorphableModel | None = None) -> np.ndarray:
     return tex
 
 
+def read_extras(path, model: MorphableModel) -> np.ndarray:
+    """Read ``extras.exr``: (k, 3) linear colours of the model's extras' vertices
+    (:func:`mitsuface.render.scene_file.head_extras`).
+
+    Raises:
+        InputFileError: unreadable, or not a 1 x k RGB image of finite values in [0, 1]
+            (the extras of another model).
+    """
+    from ..io.errors import InputFileError
+    from ..io.image import read_exr
+    from ..render.scene_file import head_extras
+
+    n_vertices = head_extras(model, model.shape.mean.reshape(-1, 3))[0].shape[0]
+    path = Path(path)
+    try:
+        rgb = read_exr(path).get("rgb")
+    except Exception as e:  # OpenEXR raises various errors for corrupt files
+        raise InputFileError(path, "the extras' colours (EXR)", str(e)[:200]) from None
+    want = f"a 1 x {n_vertices} RGB image (this model's eyes, mouth and teeth)"
+    if rgb is None or rgb.ndim != 3 or rgb.shape[0] != 1 or rgb.shape[2] != 3:
+        raise InputFileError(path, want, "no RGB channels" if rgb is None else f"shape {rgb.shape}")
+    if rgb.shape[1] != n_vertices:
+        raise InputFileError(path, want, f"{rgb.shape[1]} colours")
+    if not np.all(np.isfinite(rgb)) or rgb.min() < 0 or rgb.max() > 1:
+        raise InputFileError(path, want + " with values in [0, 1]", "values outside it")
+    return np.asarray(rgb[0], np.float32)
+
+
 def write_fit_texture(model: MorphableModel, pf, folder, *, renderer: str = "pbr",
                       settings: ExtractionSettings = ExtractionSettings()) -> dict[str, Path]:
     """Extract the texture of a :class:`mitsuface.fit.pipeline.PhotoFit` (all its photos,
     blended) and write the files of the module docstring into ``folder``."""
-    ex = extract_from_fit(model, [ph.image for ph in pf.photos], pf.result.params,
-                          [ph.landmarks for ph in pf.photos], renderer=renderer, settings=settings)
-    return write_texture_files(model, ex, pf.result.params[0], folder, renderer=renderer, settings=settings)
+    views = ([ph.image for ph in pf.photos], pf.result.params, [ph.landmarks for ph in pf.photos])
+    ex = extract_from_fit(model, *views, renderer=renderer, settings=settings)
+    extras = extras_from_fit(model, *views, renderer=renderer, settings=settings, texture=ex.albedo)
+    return write_texture_files(model, ex, pf.result.params[0], folder, renderer=renderer, settings=settings,
+                               extras=extras)
 
 
 TEXTURE_FILES = ("albedo.exr", "albedo.png", "confidence.png", "lit.png", "face.obj", "face.mtl", "face.png",
-                 "face.glb", "scene.xml", "scene_face.ply", "texture.json")
+                 "face.glb", "scene.xml", "scene_face.ply", "texture.json", "extras.exr")
 
 
 def redo_fit_texture(model: MorphableModel, fit_dir, *, settings: ExtractionSettings = ExtractionSettings(),
@@ -149,11 +202,14 @@ def redo_fit_texture(model: MorphableModel, fit_dir, *, settings: ExtractionSett
 
     fd = load_fit_dir(fit_dir, model, need_texture=False, need_photo=True, image=image)
     lms = list(fd.landmarks)
-    ex = extract_from_fit(model, list(fd.photos), list(fd.params), lms, renderer=fd.renderer, settings=settings)
+    views = (list(fd.photos), list(fd.params), lms)
+    ex = extract_from_fit(model, *views, renderer=fd.renderer, settings=settings)
+    extras = extras_from_fit(model, *views, renderer=fd.renderer, settings=settings, texture=ex.albedo)
     fit_dir = Path(fit_dir)
     with atomic_folder(fit_dir) as tmp:
         for f in fit_dir.iterdir():
             if f.is_file() and f.name not in TEXTURE_FILES:
                 shutil.copy2(f, tmp / f.name)
-        written = write_texture_files(model, ex, fd.params[0], tmp, renderer=fd.renderer, settings=settings)
+        written = write_texture_files(model, ex, fd.params[0], tmp, renderer=fd.renderer, settings=settings,
+                                      extras=extras)
     return {name: fit_dir / name for name in written}

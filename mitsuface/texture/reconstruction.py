@@ -38,6 +38,8 @@ class FitDir:
         landmarks: (68, 2) per photo (the fitted model's, as written), or None.
         texture: (R, R, 3) linear albedo (None when the fit has none).
         renderer: ``pbr`` or ``phong``.
+        extra_colors: (k, 3) linear colours of the eyes, mouth and teeth from the photo
+            (``extras.exr``; None: the default colours).
     """
 
     path: Path
@@ -46,6 +48,7 @@ class FitDir:
     landmarks: tuple[np.ndarray | None, ...]
     texture: np.ndarray | None
     renderer: str
+    extra_colors: np.ndarray | None = None
 
 
 def load_fit_dir(path, model: MorphableModel, *, need_texture: bool = True, need_photo: bool = False,
@@ -58,7 +61,7 @@ def load_fit_dir(path, model: MorphableModel, *, need_texture: bool = True, need
     """
     from ..io.image import read_image
     from ..io.landmarks import read_pts
-    from .outputs import read_texture
+    from .outputs import read_extras, read_texture
 
     d = Path(path)
     if not d.is_dir():
@@ -97,10 +100,12 @@ def load_fit_dir(path, model: MorphableModel, *, need_texture: bool = True, need
         photos.append(ph)
         lf = d / ("landmarks.pts" if i == 0 else f"landmarks_{i}.pts")
         lms.append(read_pts(lf, expected=68) if lf.is_file() else None)
-    tex = None
+    tex = extra = None
     if need_texture:
         tex = read_texture(d / "albedo.exr", model)
-    return FitDir(d, tuple(params), tuple(photos), tuple(lms), tex, renderer)
+        if (d / "extras.exr").is_file():
+            extra = read_extras(d / "extras.exr", model)
+    return FitDir(d, tuple(params), tuple(photos), tuple(lms), tex, renderer, extra)
 
 
 def edit_coefficients(model: MorphableModel, c: FaceCoefficients, attributes: dict[str, float] | None = None,

@@ -1,0 +1,187 @@
+"""The eyes, the mouth cavity and the teeth coloured from the photo where it sees them.
+
+The extras (:func:`mitsuface.render.scene_file.head_extras`: eyeballs behind the eye
+openings, the mouth cavity and the teeth behind the inner lips, placed from the fitted
+shape and expression) are not part of the model's UV layout, so their albedo is one colour
+per vertex, made like the texture's (:mod:`.extract`) but per vertex:
+
+1. each vertex in the camera frame, its camera visibility through the fitted lids and lips
+   and its shadow from the fitted light (Mitsuba ray queries against the face and the
+   extras together);
+2. the photo sampled at its projection and the fitted colour transform undone (a grey
+   photo gives only the luminance: the default colour's chroma is kept);
+3. the fitted directed light's shading (the extras' own glossy material,
+   :data:`mitsuface.render.relight.EXTRAS_MATERIAL`) and the ambient light times the
+   vertex's ambient occlusion divided out;
+4. a confidence: visible x viewing angle x shading magnitude x unclipped x how far inside
+   the photo's eye or inner-lip outline (its landmarks) the vertex projects, so that lids,
+   lashes and lips at the outline do not paint the eyeball or the teeth;
+5. the colour blended with the extras' default colours by that confidence;
+6. with the face's texture given, one correction: the textured head path traced at the
+   photo's view, each seen vertex's albedo times photo / render.
+
+Where no photo sees a vertex (the back of the eyeball, a closed mouth) it keeps its
+default colour.  Several photos blend by confidence (:func:`blend_extras`).
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..model.morphable import MorphableModel
+from ..params import RenderParameters, project_points
+
+__all__ = ["ExtrasAlbedo", "extract_extras", "blend_extras", "OUTLINES"]
+
+OUTLINES = {0: tuple(range(36, 42)), 1: tuple(range(42, 48)), 2: tuple(range(60, 68))}
+"""The iBUG-68 outline in the photo that each part (right eye, left eye, mouth) is seen through."""
+
+OUTLINE_MARGIN = 0.25
+"""Distance inside the outline (fraction of the opening's height: the lids' or the lips'
+distance) at which the confidence reaches 1: the pixels at the outline are lid, lash or
+lip, and the fit places the outline within a few pixels."""
+
+
+@dataclass(frozen=True, eq=False)
+class ExtrasAlbedo:
+    """Per extra vertex (k of them): ``colors`` (k, 3) linear albedo (blended with the
+    defaults), ``extracted`` (k, 3) the photo's albedo before blending, ``confidence`` (k,),
+    ``defaults`` (k, 3), ``grey`` (luminance only), ``seconds``."""
+
+    colors: np.ndarray
+    extracted: np.ndarray
+    confidence: np.ndarray
+    defaults: np.ndarray
+    grey: bool
+    seconds: float
+
+
+def _ramp(x, lo, hi):
+    return np.clip((np.asarray(x, np.float64) - lo) / (hi - lo), 0.0, 1.0)
+
+
+def _depth_inside(xy: np.ndarray, polygon: np.ndarray) -> np.ndarray:
+    """Distance (px) of points inside ``polygon`` to its outline; 0 outside."""
+    from ..model.geometry import inside_polygon
+
+    a, b = polygon, np.roll(polygon, -1, axis=0)
+    ab = b - a
+    t = np.clip(np.einsum("nkj,kj->nk", xy[:, None] - a[None], ab) / np.maximum((ab * ab).sum(1), 1e-12), 0, 1)
+    closest = a[None] + t[..., None] * ab[None]
+    d = np.linalg.norm(xy[:, None] - closest, axis=2).min(axis=1)
+    return np.where(inside_polygon(xy, polygon), d, 0.0)
+
+
+def extract_extras(model: MorphableModel, image: np.ndarray, params: RenderParameters, *,
+                   landmarks: np.ndarray | None = None, renderer: str = "pbr", settings=None,
+                   texture: np.ndarray | None = None, refine_spp: int = 64, seed: int = 0) -> ExtrasAlbedo:
+    """The extras' albedo from one photo (module docstring).
+
+    Args:
+        image: (H, W, 3) linear photo at ``params.camera``'s resolution.
+        landmarks: (68, 2) the photo's landmarks (px); None: the fitted model's, projected.
+        settings: :class:`~mitsuface.texture.extract.ExtractionSettings` (its viewing-angle
+            ramp, clipping limits and grey threshold); None: the defaults.
+        texture: the face's albedo texture: if given, one correction step follows: the
+            textured head with these colours is path traced at the photo's view
+            (``refine_spp``) and each seen vertex's albedo is multiplied by photo / render
+            (clipped to [0.5, 2]), which removes what the shading estimate (step 3: the
+            ambient as occlusion only, no light bounced inside the eye socket and the
+            mouth) gets wrong.
+    """
+    from ..render.relight import EXTRAS_MATERIAL
+    from ..render.scene_file import head_extras
+    from ..render.texture_queries import ambient_occlusion, directed_shading, vertex_normals, visibility_and_shadow
+    from .extract import LUM, ExtractionSettings, _clipped, _inverse_color_transform, sample_bilinear
+
+    t0 = time.perf_counter()
+    s = settings or ExtractionSettings()
+    img = np.asarray(image, np.float32)
+    H, W = img.shape[:2]
+    cam = params.camera
+    if (cam.width_px, cam.height_px) != (W, H):
+        raise ValueError(f"params.camera is {cam.width_px}x{cam.height_px}, the image {W}x{H}")
+    c = params.coefficients
+    V = np.asarray(model.vertices(c), np.float64)
+    Vx, Tx, Cx, part = head_extras(model, V)
+    k = Vx.shape[0]
+    if k == 0:
+        z = np.zeros((0, 3))
+        return ExtrasAlbedo(z, z, np.zeros(0), z, False, time.perf_counter() - t0)
+    V_cam, P = params.pose.transform(V), params.pose.transform(Vx)
+    T = np.asarray(model.triangles, np.int64)
+    N = vertex_normals(P, Tx)
+    il = params.illumination
+    ldir = il.direction
+    seen, lit = visibility_and_shadow(V_cam, T, P, N, ldir, tolerance_mm=0.3, extra=(P, Tx))
+    xy = project_points(P, cam)
+    seen &= (xy[:, 0] >= 0.5) & (xy[:, 0] <= W - 0.5) & (xy[:, 1] >= 0.5) & (xy[:, 1] <= H - 0.5)
+    photo = sample_bilinear(img, xy[:, 0], xy[:, 1])
+    material = params.material
+    if renderer != "phong":
+        material = dataclasses.replace(material, roughness=EXTRAS_MATERIAL[0], specular=EXTRAS_MATERIAL[1])
+    S, B = directed_shading(P, N, ldir, lit, il.directed_rgb, material, renderer)
+    # the ambient light: occluded by the lids and lips for pbr (the phong baseline's is not)
+    ao = (ambient_occlusion(np.concatenate([V_cam, P]), np.concatenate([T, Tx + V_cam.shape[0]]), P, N, seed=seed)
+          if renderer != "phong" else np.ones(k))
+    S = S + np.asarray(il.ambient_rgb, np.float64)[None] * ao[:, None]
+    ct = params.color_transform
+    y = _inverse_color_transform(photo, ct)
+    grey = ct.contrast < s.grey_contrast
+    if grey:
+        rho = Cx * (((y - B) @ LUM) / np.maximum((Cx * S) @ LUM, 1e-6))[:, None]
+    else:
+        Ly = y @ LUM
+        rho = ((y - (1.0 - ct.contrast) * Ly[:, None]) / ct.contrast - B) / np.maximum(S, 1e-6)
+    # confidence
+    view = -P / np.maximum(np.linalg.norm(P, axis=1, keepdims=True), 1e-9)
+    conf = seen * _ramp(np.einsum("ij,ij->i", N, view), *s.view_cos)
+    full = (np.mean(il.directed_rgb) / np.pi + np.mean(il.ambient_rgb))  # a white surface facing the light
+    conf *= _ramp((S @ LUM) / max(full, 1e-9), *s.shading_fraction)
+    conf *= ~_clipped(img, xy, s.clip_low, s.clip_high)
+    L = (np.asarray(landmarks, np.float64) if landmarks is not None else
+         project_points(params.pose.transform(V[model.ibug68]), cam))
+    for pid, ids in OUTLINES.items():
+        sel = part == pid
+        poly = L[list(ids)]
+        height = float(np.ptp(poly[:, 1]))
+        if height <= 0:
+            conf[sel] = 0.0
+            continue
+        conf[sel] *= _ramp(_depth_inside(xy[sel], poly) / (OUTLINE_MARGIN * height), 0.0, 1.0)
+    bad = ~np.all(np.isfinite(rho), axis=1)
+    rho = np.where(bad[:, None], Cx, np.clip(rho, 0.0, 1.0))
+    conf[bad] = 0.0
+    colors = conf[:, None] * rho + (1.0 - conf[:, None]) * Cx
+    if texture is not None and np.any(conf > 0):
+        from ..render.relight import render_textured
+
+        rgb, _ = render_textured(model, params, texture, spp=refine_spp, seed=seed + 7, extra_colors=colors)
+        r = sample_bilinear(rgb, xy[:, 0], xy[:, 1]) / np.asarray(ct.gains, np.float64)[None]
+        if grey:
+            ratio = np.repeat(((y @ LUM) / np.maximum(r @ LUM, 1e-6))[:, None], 3, 1)
+        else:
+            ratio = ((y - (1.0 - ct.contrast) * (y @ LUM)[:, None]) / ct.contrast) / np.maximum(r, 1e-6)
+        ratio = np.where(np.isfinite(ratio), np.clip(ratio, 0.5, 2.0), 1.0)
+        rho = np.where((conf > 0)[:, None], np.clip(rho * ratio, 0.0, 1.0), rho)
+        colors = conf[:, None] * rho + (1.0 - conf[:, None]) * Cx
+    return ExtrasAlbedo(colors.astype(np.float32), rho.astype(np.float32), conf.astype(np.float32),
+                        Cx.astype(np.float32), bool(grey), time.perf_counter() - t0)
+
+
+def blend_extras(items: list[ExtrasAlbedo]) -> ExtrasAlbedo:
+    """Several photos' extras blended by confidence (the defaults where none sees a vertex)."""
+    if len(items) == 1:
+        return items[0]
+    w = np.stack([it.confidence for it in items]).astype(np.float64)
+    rho = np.stack([it.extracted for it in items]).astype(np.float64)
+    total = w.sum(0)
+    mix = (w[..., None] * rho).sum(0) / np.maximum(total, 1e-12)[:, None]
+    conf = w.max(0)
+    d = items[0].defaults.astype(np.float64)
+    colors = np.where((total > 0)[:, None], conf[:, None] * mix + (1 - conf[:, None]) * d, d)
+    return ExtrasAlbedo(colors.astype(np.float32), mix.astype(np.float32), conf.astype(np.float32),
+                        items[0].defaults, all(it.grey for it in items), sum(it.seconds for it in items))

@@ -1,0 +1,133 @@
+"""The eyes, mouth cavity and teeth of a reconstruction: their own vertex-coloured mesh in
+the relit renders, and their colours taken from the photo (``mitsuface.texture.extras``).
+
+Real parts: path-traced renders of the default model with known extras' colours, the
+extraction's Mitsuba ray queries, an EXR written and read back.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mitsuface.model.morphable import FaceCoefficients
+from mitsuface.params import Camera, Illumination, Pose, RenderParameters
+
+IRIS_BLUE = (0.05, 0.14, 0.40)
+TEETH_YELLOW = (0.50, 0.42, 0.20)
+
+
+@pytest.fixture(scope="module")
+def model():
+    from mitsuface.data import load_default_model
+    from mitsuface.render.variant import choose_variant
+
+    choose_variant()
+    return load_default_model()
+
+
+@pytest.fixture(scope="module")
+def case(model):
+    """A frontal open-mouthed face path traced with blue irises and yellow teeth (the
+    defaults are brown and white), and the extraction from that render."""
+    from mitsuface.render.relight import render_textured
+    from mitsuface.render.scene_file import EYE_IRIS, TOOTH_ENAMEL, head_extras
+    from mitsuface.texture.extract import model_albedo_texture
+    from mitsuface.texture.extras import extract_extras
+
+    e = np.zeros(model.n_expressions, np.float32)
+    e[list(model.expressions.names).index("jawOpen")] = 0.6
+    c = FaceCoefficients(np.zeros(model.shape.n_components, np.float32),
+                         np.zeros(model.color.n_components, np.float32), e)
+    p = RenderParameters(c, Pose(0.1, 0.0, 0.0, (0.0, 0.0, -500.0)), Camera(256, 256, 900.0),
+                         Illumination((0.5, 0.5, 0.5), (2.5, 2.5, 2.5), 0.2, 0.3), model_id=model.id)
+    _, _, defaults, part = head_extras(model, model.vertices(c))
+    truth = defaults.copy()
+    truth[np.isclose(defaults, EYE_IRIS).all(1)] = IRIS_BLUE
+    truth[np.isclose(defaults, TOOTH_ENAMEL).all(1)] = TEETH_YELLOW
+    tex = model_albedo_texture(model, c, 256)
+    img, _ = render_textured(model, p, tex, spp=256, seed=1, extra_colors=truth)
+    ex = extract_extras(model, img, p, texture=tex, seed=2)
+    ex0 = extract_extras(model, img, p, seed=2)  # without the correction step
+    return p, truth, defaults, part, ex, ex0
+
+
+def test_extras_colours_are_recovered_from_the_photo(case):
+    """Where the photo sees the eyes and the teeth well (confidence > 0.5) their colours come
+    back within a tolerance set by the render's noise and the shading estimate, much closer
+    than the defaults; the correction against a render makes them closer still."""
+    p, truth, defaults, part, ex, ex0 = case
+    changed = np.abs(truth - defaults).max(1) > 0.05
+    hi = (ex.confidence > 0.5) & changed
+    assert (hi & (part < 2)).sum() > 20 and (hi & (part == 2)).sum() > 20, (hi & (part < 2)).sum()
+    err = np.abs(ex.colors - truth)[hi].mean()
+    err0 = np.abs(ex0.colors - truth)[hi].mean()
+    default_err = np.abs(defaults - truth)[hi].mean()
+    assert err < 0.3 * default_err, (err, default_err)  # measured: 0.024 against 0.114
+    assert err < 0.5 * err0, (err, err0)  # measured: 0.079 without the correction
+    # blue irises and yellow teeth, as rendered
+    eye = hi & (part < 2)
+    assert np.median(ex.colors[eye, 2] - ex.colors[eye, 0]) > 0.15
+    teeth = hi & (part == 2)
+    assert np.median(ex.colors[teeth, 0] - ex.colors[teeth, 2]) > 0.15
+
+
+def test_unseen_extras_keep_their_default_colours(model, case):
+    """The backs of the eyeballs, and whatever the lids and lips hide, have confidence 0 and
+    keep the default colour exactly."""
+    from mitsuface.render.scene_file import head_extras
+    from mitsuface.render.texture_queries import vertex_normals
+
+    p, truth, defaults, part, ex, ex0 = case
+    Vx, Tx, _, _ = head_extras(model, model.vertices(p.coefficients))
+    P = p.pose.transform(Vx)
+    away = np.einsum("ij,ij->i", vertex_normals(P, Tx), -P) < 0
+    assert away.sum() > 500
+    assert np.all(ex.confidence[away] == 0)
+    assert np.allclose(ex.colors[away], defaults[away])
+    assert (ex.confidence == 0).mean() > 0.5  # most of the extras are out of sight
+
+
+def test_extras_file_round_trip_and_bad_files(tmp_path, model, case):
+    from mitsuface.io.errors import InputFileError
+    from mitsuface.io.image import write_exr
+    from mitsuface.texture.outputs import read_extras
+
+    p, truth, defaults, part, ex, ex0 = case
+    write_exr(tmp_path / "extras.exr", ex.colors[None], {"confidence": ex.confidence[None]})
+    assert np.allclose(read_extras(tmp_path / "extras.exr", model), ex.colors, atol=1e-6)
+    write_exr(tmp_path / "short.exr", ex.colors[None, :100])
+    with pytest.raises(InputFileError, match="100 colours"):
+        read_extras(tmp_path / "short.exr", model)
+    write_exr(tmp_path / "hot.exr", ex.colors[None] * 3.0)
+    with pytest.raises(InputFileError, match=r"\[0, 1\]"):
+        read_extras(tmp_path / "hot.exr", model)
+    (tmp_path / "junk.exr").write_bytes(b"not an exr")
+    with pytest.raises(InputFileError, match="junk.exr"):
+        read_extras(tmp_path / "junk.exr", model)
+
+
+def test_relit_render_carries_the_extras_colours(model, case):
+    """The relit render's extras are their own vertex-coloured mesh: other colours for them
+    change the pixels of the eyes and nothing else much."""
+    from mitsuface.model.geometry import inside_polygon
+    from mitsuface.params import project_points
+    from mitsuface.render.relight import render_textured
+    from mitsuface.texture.extract import model_albedo_texture
+
+    p, truth, defaults, part, ex, ex0 = case
+    c = p.coefficients
+    tex = model_albedo_texture(model, c, 128)
+    a, _ = render_textured(model, p, tex, spp=16, seed=4, extra_colors=defaults)
+    green = defaults.copy()
+    green[part < 2] = (0.0, 0.5, 0.0)
+    b, _ = render_textured(model, p, tex, spp=16, seed=4, extra_colors=green)
+    L = project_points(p.pose.transform(model.vertices(c)[model.ibug68]), p.camera)
+    yy, xx = np.mgrid[0:256, 0:256] + 0.5
+    pts = np.stack([xx.ravel(), yy.ravel()], 1)
+    eyes = (inside_polygon(pts, L[36:42]) | inside_polygon(pts, L[42:48])).reshape(256, 256)
+    d = np.abs(b - a).max(2)
+    assert eyes.sum() > 40
+    assert np.median(b[eyes][:, 1] - b[eyes][:, 0]) > 0.02  # the eyes turned green
+    assert np.mean(d[~eyes] > 0.05) < 0.02
+    with pytest.raises(ValueError, match="extra_colors"):
+        render_textured(model, p, tex, spp=1, extra_colors=defaults[:10])
