@@ -344,3 +344,32 @@ def test_teeth_sit_behind_the_lips_and_show_when_the_mouth_opens(variant, model)
     lum = img.mean(axis=2)[inside]
     assert np.mean(lum > 0.15) > 0.4, np.percentile(lum, [10, 50, 90])  # teeth, not a dark hole
     assert np.mean(lum < 0.1) > 0.05  # with the dark gap between the rows and the cavity
+
+
+def test_dark_regions_leave_the_texture_but_moles_and_the_eyes_stay(model):
+    """Hair over the forehead is dark beyond skin detail over a region: those texels' confidence
+    goes to 0 (the model's albedo fills them); moles and freckles, as dark but small, keep
+    theirs, and so do the brows, lashes, nostrils and lips, dark by nature."""
+    from mitsuface.texture.extract import ExtractionSettings, _near_features, _outlier_weight
+
+    R = 256
+    s = ExtractionSettings(resolution=R)
+    M = np.full((R, R, 3), 0.5)
+    rho = M.copy()
+    rho[40:100, 60:160] *= 0.12  # a fringe of hair
+    for y, x in ((150, 50), (170, 120), (200, 200), (140, 220)):
+        rho[y - 1:y + 2, x - 1:x + 2] *= 0.2  # moles
+    conf = np.ones((R, R))
+    w = _outlier_weight(rho, conf, M, s)
+    assert np.all(w[45:95, 65:155] == 0.0)
+    for y, x in ((150, 50), (170, 120), (200, 200), (140, 220)):
+        assert w[y, x] == 1.0
+    assert np.all(w[120:, :] == 1.0)
+    # off switch
+    assert np.all(_outlier_weight(rho, conf, M, ExtractionSettings(resolution=R, outlier_ratio=0.0)) == 1.0)
+    # the features are exempt; the forehead and the cheeks are not
+    mean = model.shape.mean.reshape(-1, 3)
+    L = mean[np.asarray(model.ibug68)]
+    brow_up = L[19] + np.array([0.0, 25.0, 0.0])  # 25 mm above the brow: forehead
+    assert _near_features(model, np.stack([L[19], L[37], L[33], L[62]])).all()
+    assert not _near_features(model, np.stack([brow_up, L[2], L[8]])).any()

@@ -39,7 +39,7 @@ import numpy as np
 
 from ..model.morphable import MorphableModel
 from ..params import LUMINANCE_WEIGHTS, RenderParameters, project_points
-from .fill import downsample_weighted, push_pull, soft_border, upsample
+from .fill import box_blur, downsample_weighted, push_pull, soft_border, upsample
 from .maps import fill_empty_texels, texel_map
 
 __all__ = ["ExtractionSettings", "TextureExtraction", "extract_texture", "blend_extractions",
@@ -66,6 +66,14 @@ class ExtractionSettings:
         tone_resolution: side of the tone field's grid (low-pass of the fallback's tone).
         use_face_region: weight by the landmark face region (hair and background out).
         symmetric_fill: fill unseen texels from their mirror image first.
+        outlier_ratio: a seen texel whose albedo luminance is below this fraction of the
+            colour model's is dark beyond skin detail (hair over the forehead, a fringe,
+            a beard's shadow, a dark occluder) ...
+        outlier_radius: ... and such texels count where they make up a region: the
+            fraction of dark texels within this radius (fraction of R) is taken, and
+        outlier_fraction: (start, full) of that fraction at which the confidence falls
+            to 0, so moles and freckles (small) stay and hair (large) goes; (1, 1) or an
+            ``outlier_ratio`` of 0 turns this off.
         blend: ``"confidence"`` (the full method) or ``"none"`` (raw division wherever the
             camera sees the texel, model elsewhere: an ablation).
     """
@@ -82,6 +90,9 @@ class ExtractionSettings:
     tone_resolution: int = 32
     use_face_region: bool = True
     symmetric_fill: bool = False
+    outlier_ratio: float = 0.35
+    outlier_radius: float = 0.012
+    outlier_fraction: tuple[float, float] = (0.25, 0.5)
     blend: str = "confidence"
 
     def __post_init__(self) -> None:
@@ -243,6 +254,12 @@ def extract_texture(model: MorphableModel, image: np.ndarray, params: RenderPara
     raw[ids] = rho
     seen_full = np.zeros(R * R, bool)
     seen_full[ids] = seen
+    if s.blend == "confidence":
+        w = _outlier_weight(raw.reshape(R, R, 3), conf_full.reshape(R, R), Mtex.reshape(R, R, 3), s).reshape(-1)
+        if model.has_ibug68:  # lashes, the eyes' openings, nostrils and the mouth are dark by nature
+            w[ids[_near_features(model, tm.interpolate(model.shape.mean.reshape(-1, 3), ids))]] = 1.0
+        conf_full = conf_full * w
+        extracted *= (conf_full > 0)[:, None]
     albedo = _blend(raw.reshape(R, R, 3), conf_full.reshape(R, R), Mtex.reshape(R, R, 3), tm,
                     s, seen_full.reshape(R, R), model.shape.mean.reshape(-1, 3))
     return TextureExtraction(albedo.astype(np.float32), extracted.reshape(R, R, 3).astype(np.float32),
@@ -270,6 +287,33 @@ def _clipped(img, xy, lo, hi):
     x0 = np.floor(np.clip(xy[:, 0] - 0.5, 0, W - 1)).astype(np.int64)
     y0 = np.floor(np.clip(xy[:, 1] - 0.5, 0, H - 1)).astype(np.int64)
     return d[y0, x0]
+
+
+def _outlier_weight(rho, conf, M, s: ExtractionSettings) -> np.ndarray:
+    """(R, R) factor of the confidence: 0 inside regions of seen texels much darker than the
+    colour model (``ExtractionSettings.outlier_*``), 1 elsewhere."""
+    if s.outlier_ratio <= 0 or s.outlier_fraction[0] >= 1:
+        return np.ones(conf.shape)
+    seen = conf > 0
+    dark = seen & ((rho @ LUM) < s.outlier_ratio * (M @ LUM))
+    r = max(1, int(round(s.outlier_radius * conf.shape[0])))
+    frac = box_blur(dark.astype(np.float64), r) / np.maximum(box_blur(seen.astype(np.float64), r), 1e-6)
+    return 1.0 - _ramp(frac, *s.outlier_fraction)
+
+
+FEATURE_LANDMARKS = tuple(range(17, 27)) + tuple(range(31, 48)) + tuple(range(60, 68))
+"""iBUG-68 points (brows, nostrils, eyes, inner lips) near which dark texels are the face's
+own features, not outliers (:func:`_outlier_weight` does not apply there)."""
+FEATURE_RADIUS_MM = 7.0
+
+
+def _near_features(model: MorphableModel, points_mm: np.ndarray) -> np.ndarray:
+    """(N,) bool: mean-face points within FEATURE_RADIUS_MM of a FEATURE_LANDMARKS vertex."""
+    from scipy.spatial import cKDTree
+
+    L = model.shape.mean.reshape(-1, 3)[np.asarray(model.ibug68)[list(FEATURE_LANDMARKS)]]
+    d, _ = cKDTree(L).query(points_mm)
+    return d < FEATURE_RADIUS_MM
 
 
 def _tone_field(rho, conf, M, covered, tone_res):
