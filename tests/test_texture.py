@@ -373,3 +373,32 @@ def test_dark_regions_leave_the_texture_but_moles_and_the_eyes_stay(model):
     brow_up = L[19] + np.array([0.0, 25.0, 0.0])  # 25 mm above the brow: forehead
     assert _near_features(model, np.stack([L[19], L[37], L[33], L[62]])).all()
     assert not _near_features(model, np.stack([brow_up, L[2], L[8]])).any()
+
+
+def test_ratio_transfer_keeps_the_photo_detail_and_stays_sane_in_the_dark():
+    """photo x relit / as-fitted: a light twice as bright doubles the photo (its detail
+    kept), the renders' noise is filtered before the ratio, and where the fitted render is
+    black (a mouth) the relit render is used instead of a ratio of noise."""
+    from mitsuface.texture.reconstruction import ratio_transfer
+
+    rng = np.random.default_rng(0)
+    H = W = 64
+    photo = np.clip(0.3 + 0.1 * rng.normal(size=(H, W, 3)), 0.05, 1).astype(np.float32)  # detailed skin
+    fitted = np.full((H, W, 3), 0.3, np.float32)
+    relit = 2.0 * fitted
+    mask = np.ones((H, W), np.float32)
+    out = ratio_transfer(photo, relit, fitted, mask)
+    assert np.allclose(out, 2.0 * photo, atol=1e-5)
+    # noisy renders: the ratio is smoothed, so the output's noise is far below the ratio's
+    nf = fitted * (1 + 0.2 * rng.normal(size=fitted.shape))
+    nr = relit * (1 + 0.2 * rng.normal(size=fitted.shape))
+    noisy = ratio_transfer(photo, nr, nf, mask)
+    raw = photo * nr / nf
+    assert np.std(noisy / photo) < 0.5 * np.std(raw / photo)
+    # a black region of the fitted render (the mouth): the relit render, not photo x (relit / 0.02)
+    dark = fitted.copy()
+    dark[20:40, 20:40] = 0.0
+    r2 = relit.copy()
+    r2[20:40, 20:40] = 0.1
+    o2 = ratio_transfer(photo, r2, dark, mask)
+    assert np.allclose(o2[25:35, 25:35], 0.1, atol=1e-5)

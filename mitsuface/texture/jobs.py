@@ -138,8 +138,8 @@ def relight_fit(model: MorphableModel, fd: FitDir, out, *, lights=None, envmap=N
             write_exr(tmp / "relit.exr", rgb, {"alpha": alpha})
             write_png(tmp / "relit.png", rgb * alpha[..., None])
             if photo is not None:
-                fitted, _ = render_textured(model, p, tex, camera=cam, spp=spp, seed=seed + 1,
-                                            extra_colors=fd.extra_colors)
+                fitted, _ = render_textured(model, p, tex, camera=cam, spp=spp, seed=seed,  # the same samples:
+                                            extra_colors=fd.extra_colors)              # their noise cancels
                 mask = soft_face_mask(alpha, lm)
                 write_png(tmp / "composite.png", ratio_transfer(photo, _as_photo(rgb, p), _as_photo(fitted, p), mask))
                 write_png(tmp / "composite_direct.png", composite(photo, _as_photo(rgb, p), mask))

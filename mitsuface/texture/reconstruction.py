@@ -167,12 +167,21 @@ def composite(photo: np.ndarray, render: np.ndarray, mask: np.ndarray) -> np.nda
 
 
 def ratio_transfer(photo: np.ndarray, relit: np.ndarray, as_fitted: np.ndarray, mask: np.ndarray,
-                   *, floor: float = 0.02) -> np.ndarray:
+                   *, floor: float = 0.02, max_ratio: float = 4.0, smooth_px: int = 1) -> np.ndarray:
     """Blanz & Vetter's relighting in the photo: ``photo * relit / as_fitted`` inside the
     mask (both renders of the same textured face at the fitted pose, the second under the
     fitted light), so the photo's own detail -- hair strands, pores the texture lost --
-    stays and only the lighting changes."""
-    ratio = np.asarray(relit, np.float64) / np.maximum(np.asarray(as_fitted, np.float64), floor)
-    ratio = np.clip(ratio, 0.0, 8.0)
-    out = np.asarray(photo, np.float64) * ratio
+    stays and only the lighting changes.
+
+    The ratio is taken of the renders box-filtered over ``smooth_px`` (their Monte Carlo
+    noise would otherwise multiply the photo) and clipped to ``max_ratio``; where the
+    fitted render is darker than ``floor`` to ``4 floor`` (inside the mouth, in the
+    fitted light's shadows) a ratio says nothing and the relit render itself is blended in.
+    """
+    rel = box_blur(np.asarray(relit, np.float64), smooth_px)
+    fit = box_blur(np.asarray(as_fitted, np.float64), smooth_px)
+    ratio = np.clip(rel / np.maximum(fit, floor), 0.0, max_ratio)
+    lum = fit.mean(axis=-1, keepdims=True)
+    w = np.clip((lum - floor) / (3.0 * floor), 0.0, 1.0)
+    out = w * np.asarray(photo, np.float64) * ratio + (1.0 - w) * np.asarray(relit, np.float64)
     return composite(photo, out.astype(np.float32), mask)
