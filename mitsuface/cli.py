@@ -177,7 +177,7 @@ def cmd_texture(args) -> int:
 
     m = _model(args.model)
     s = ExtractionSettings(resolution=args.texture_size, symmetric_fill=args.symmetric, ambient_spp=args.ambient_spp)
-    for f in redo_fit_texture(m, args.fit_dir, settings=s, image=args.image).values():
+    for f in redo_fit_texture(m, args.fit_dir, settings=s, image=args.image, refine=args.refine).values():
         print(f)
     return 0
 
@@ -439,6 +439,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--symmetric", action="store_true", help="fill unseen texels from their mirror image first")
     p.add_argument("--ambient-spp", type=int, default=32)
     p.add_argument("--image", default=None, help="the fitted photo, if not where summary.json says")
+    p.add_argument("--refine", type=int, default=0, metavar="N",
+                   help="N steps of differentiable refinement of the texture against the photos (default 0)")
     p.add_argument("--variant", default="auto")
     p.set_defaults(func=cmd_texture)
 

@@ -65,6 +65,7 @@ class Limits:
         fit_iterations: iterations of a whole schedule after ``--iterations-scale``.
         iterations_scale: ``--iterations-scale``.
         fit_images: photos in one ``fit``.
+        refine_steps: ``texture --refine`` steps.
         magnitude: coefficient scales, distances, caricature factors and attribute strengths.
     """
 
@@ -76,6 +77,7 @@ class Limits:
     fit_iterations: int = 100_000
     iterations_scale: float = 20.0
     fit_images: int = 32
+    refine_steps: int = 1000
     magnitude: float = 20.0
 
 
@@ -518,6 +520,8 @@ def validate(args) -> None:
     if _has(args, "texture_size"):
         if not (cmd == "register" and args.texture_size == 0):  # register: 0 = no texture map
             check_int("--texture-size", args.texture_size, 16, soft_max=LIMITS.render_side_px, no_limits=nl)
+    if _has(args, "refine"):
+        check_int("--refine", args.refine, 0, soft_max=LIMITS.refine_steps, no_limits=nl)
     if _has(args, "ambient_spp"):
         check_int("--ambient-spp", args.ambient_spp, 1, soft_max=LIMITS.spp, no_limits=nl)
     if _has(args, "name") and cmd in ("edit",):

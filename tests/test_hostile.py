@@ -408,6 +408,7 @@ def _cases(w: Path) -> list[tuple[str, list, object]]:
         ("texture-size-huge", ["texture", str(w / "earlier_fit"), "--texture-size", "100000"],
          ["--texture-size", "--no-limits"]),
         ("texture-ambient-spp-zero", ["texture", str(w / "earlier_fit"), "--ambient-spp", "0"], "--ambient-spp"),
+        ("texture-refine-negative", ["texture", str(w / "earlier_fit"), "--refine", "-3"], ["--refine", ">= 0"]),
         ("texture-image-missing", ["texture", str(w / "earlier_fit"), "--image", str(w / "gone.png")], "gone.png"),
         ("relight-fitdir-missing", ["relight", str(w / "no_fit"), "--out", out], "no_fit"),
         ("relight-env-missing", ["relight", str(w / "earlier_fit"), "--env", str(w / "sky.exr"), "--out", out],

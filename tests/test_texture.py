@@ -402,3 +402,47 @@ def test_ratio_transfer_keeps_the_photo_detail_and_stays_sane_in_the_dark():
     r2[20:40, 20:40] = 0.1
     o2 = ratio_transfer(photo, r2, dark, mask)
     assert np.allclose(o2[25:35, 25:35], 0.1, atol=1e-5)
+
+
+def test_refinement_by_differentiable_rendering_reduces_the_albedo_error(variant, model):
+    """Started from a texture 30 % too dark where the camera sees the face, a few ISRA steps
+    against a render of the true texture bring the seen texels back towards the truth (the
+    image error falls), and texels no pixel sees do not move."""
+    from mitsuface.render.albedo_source import TextureAlbedo
+    from mitsuface.render.face_renderer import FaceRenderer, RenderSettings
+    from mitsuface.render.texture_refine import RefineSettings, refine_texture
+
+    p = _params(model, yaw=0.3, size=96, focal=260.0)
+    base, truth = _detail(model, p, 128)
+    img, alpha = FaceRenderer(model, p.camera, RenderSettings(spp=64), albedo=TextureAlbedo(truth)).render_numpy(p, seed=3)
+    start = (truth * 0.7).astype(np.float32)
+    out, losses = refine_texture(model, [img], [p], [np.ones(alpha.shape, np.float32)], start,
+                                 settings=RefineSettings(iterations=6, spp=16))
+    assert losses[-1] < 0.3 * losses[0], losses
+    moved = np.abs(out - start).max(-1) > 1e-6
+    assert moved.sum() > 500
+    err0 = np.abs(start - truth)[moved].mean()
+    err = np.abs(out - truth)[moved].mean()
+    assert err < 0.5 * err0, (err, err0)
+    # texels hidden behind nearer surface (5 mm behind a numpy z-buffer, as in the
+    # confidence test) or outside the picture are not touched
+    from mitsuface.model.preview import rasterize
+    from mitsuface.params import project_points
+    from mitsuface.texture.maps import texel_map
+
+    tm = texel_map(model, 128)
+    V = p.pose.transform(model.vertices(p.coefficients))
+    W = p.camera.width_px
+    tri, bary = rasterize(project_points(V, p.camera), V[:, 2], model.triangles, W, W)
+    zbuf = np.where(tri >= 0, -(V[model.triangles[np.maximum(tri, 0)], 2] * bary).sum(-1), np.inf)
+    zmax = zbuf.copy()
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            zmax = np.maximum(zmax, np.roll(np.roll(zbuf, dy, 0), dx, 1))
+    P = tm.interpolate(V, tm.ids)
+    xy = project_points(P, p.camera)
+    j, i = np.clip(xy[:, 0].astype(int), 0, W - 1), np.clip(xy[:, 1].astype(int), 0, W - 1)
+    hidden = np.isfinite(zmax[i, j]) & (-P[:, 2] > zmax[i, j] + 5.0)
+    assert hidden.sum() > 1000
+    # (measured: 1 of 1980, a bilinear neighbour of a seen texel at the silhouette)
+    assert moved.reshape(-1)[tm.ids[hidden]].mean() < 0.01

@@ -44,7 +44,7 @@ def fit_dir(tmp_path_factory):
 
 
 def test_texture_relight_edit(fit_dir, tmp_path):
-    run("texture", fit_dir, "--texture-size", 128, "--ambient-spp", 8)
+    run("texture", fit_dir, "--texture-size", 128, "--ambient-spp", 8, "--refine", 2)
     for name in ("albedo.exr", "albedo.png", "confidence.png", "lit.png", "face.obj", "face.mtl", "face.png",
                  "face.glb", "scene.xml", "texture.json", "params.json", "extras.exr"):
         assert (fit_dir / name).is_file(), name

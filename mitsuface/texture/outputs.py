@@ -45,6 +45,36 @@ def extract_from_fit(model: MorphableModel, images, params, landmarks, *, render
     return blend_extractions(items, model, settings)
 
 
+REFINE_MAX_PX = 256
+"""Longer side of the renders the refinement compares with the photos (photos are resized)."""
+
+
+def refine_from_fit(model: MorphableModel, images, params, landmarks, texture: np.ndarray, *,
+                    renderer: str = "pbr", iterations: int = 8, seed: int = 0) -> tuple[np.ndarray, list[float]]:
+    """Refine ``texture`` by differentiable rendering against the photos
+    (:func:`mitsuface.render.texture_refine.refine_texture`) inside each photo's landmark
+    face region, the photos at up to REFINE_MAX_PX."""
+    from ..fit.optimize import resize_image
+    from ..fit.pipeline import face_region_mask
+    from ..render.texture_refine import RefineSettings, refine_texture
+
+    imgs, ps, masks = [], [], []
+    for img, p, lm in zip(images, params, landmarks):
+        H, W = img.shape[:2]
+        sc = min(1.0, REFINE_MAX_PX / max(H, W))
+        w, h = max(8, int(round(W * sc))), max(8, int(round(H * sc)))
+        cam = p.camera.scaled(w, h)
+        imgs.append(resize_image(np.asarray(img, np.float32), w, h))
+        ps.append(p.replace(camera=cam))
+        if lm is None:
+            from ..fit.outputs import fitted_landmarks_px
+
+            lm = fitted_landmarks_px(model, p)
+        masks.append((face_region_mask(np.asarray(lm) * (w / W), w, h) > 0.5).astype(np.float32))
+    return refine_texture(model, imgs, ps, masks, texture, renderer=renderer,
+                          settings=RefineSettings(iterations=int(iterations)), seed=seed)
+
+
 def extras_from_fit(model: MorphableModel, images, params, landmarks, *, renderer: str = "pbr",
                     settings: ExtractionSettings = ExtractionSettings(),
                     texture: np.ndarray | None = None) -> ExtrasAlbedo:
@@ -187,10 +217,11 @@ TEXTURE_FILES = ("albedo.exr", "albedo.png", "confidence.png", "lit.png", "face.
 
 
 def redo_fit_texture(model: MorphableModel, fit_dir, *, settings: ExtractionSettings = ExtractionSettings(),
-                     image: str | None = None) -> dict[str, Path]:
+                     image: str | None = None, refine: int = 0) -> dict[str, Path]:
     """Extract the texture of an earlier fit again (other settings) and replace the fit
     folder's texture files; the folder is replaced as a set (:func:`mitsuface.io.atomic.atomic_folder`),
-    so a failure leaves it as it was.
+    so a failure leaves it as it was.  ``refine``: that many steps of differentiable
+    refinement of the texture against the photos (:func:`refine_from_fit`; 0: none).
 
     Raises:
         InputFileError: not a fit folder, another model's parameters, the photo missing.
@@ -204,6 +235,9 @@ def redo_fit_texture(model: MorphableModel, fit_dir, *, settings: ExtractionSett
     lms = list(fd.landmarks)
     views = (list(fd.photos), list(fd.params), lms)
     ex = extract_from_fit(model, *views, renderer=fd.renderer, settings=settings)
+    if refine > 0:
+        ex = dataclasses.replace(ex, albedo=refine_from_fit(model, *views, ex.albedo, renderer=fd.renderer,
+                                                            iterations=refine)[0])
     extras = extras_from_fit(model, *views, renderer=fd.renderer, settings=settings, texture=ex.albedo)
     fit_dir = Path(fit_dir)
     with atomic_folder(fit_dir) as tmp:
