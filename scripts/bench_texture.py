@@ -16,10 +16,18 @@ texture (--tex-size) is made four ways:
   transform undone, no shading division), the model elsewhere;
 * ``divide``  -- the shading divided out wherever the camera sees the texel, no confidence
   weighting and no tone field (``ExtractionSettings(blend="none")``);
-* ``full``    -- the full method (confidence blending, tone-field fallback, push-pull fill).
+* ``full``    -- the full method (confidence blending, tone-field fallback, push-pull fill);
+* ``detail``  -- the full method keeping only the photo's detail finer than R/64
+  (``ExtractionSettings(detail_radius=1/64)``: model x tone field x high-pass);
+* ``refined`` -- the full method's texture refined by differentiable rendering against the
+  photos (8 ISRA steps, :func:`mitsuface.texture.outputs.refine_from_fit`).
 
-(PSNR and SSIM are given as they are and after the best gain per colour channel in the face
-region ("gain-aligned"): from one photo the albedo's scale cannot be told from the light's.)
+(PSNR and SSIM are given as they are, after the best gain per colour channel in the face
+region ("gain-aligned"): from one photo the albedo's scale cannot be told from the light's,
+and "relative": each face -- the truth and the reconstruction alike -- relit by lights
+scaled by its own photo's directed light (mean irradiance / 2.4; the environment map too),
+as ``mitsuface relight`` scales a light given without RGB: the exposure of the photo, not
+an absolute irradiance, is what one photo tells.)
 
 Reported per method: the albedo error (mean abs, linear RGB) against the truth in the
 *visible* texels (full method's confidence > 0.5) and in the *filled* ones (inside the
@@ -62,7 +70,12 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-METHODS = ("model", "naive", "divide", "full")
+METHODS = ("model", "naive", "divide", "full", "detail", "refined")
+DETAIL_RADIUS = 1.0 / 64
+"""The ``detail`` method's high-pass radius (fraction of the texture side)."""
+REFERENCE_IRRADIANCE = 2.4
+"""The relative protocol's unit: a new light of irradiance X is X / 2.4 times the photo's
+directed light (the benchmark's photo lights are 1.8-3.0)."""
 CONDITIONS = ("side", "coloured", "envmap", "pose_a", "pose_b")
 
 
@@ -184,7 +197,8 @@ def psnr(a, b, mask):
     return 10 * math.log10(1.0 / max(mse, 1e-12))
 
 
-def conditions(p, d2r=math.pi / 180):
+def conditions(p, d2r=math.pi / 180, scale: float = 1.0):
+    """The new lights and poses; ``scale`` multiplies every light (and the environment map)."""
     from mitsuface.params import Pose
     from mitsuface.render.relight import Light
 
@@ -194,13 +208,20 @@ def conditions(p, d2r=math.pi / 180):
     def posed(dyaw, pitch):
         return Pose(ps.azimuth_rad + dyaw * d2r, pitch * d2r, 0.0, ps.translation_mm)
 
+    def light(az, el, rgb):
+        return Light(az, el, tuple(scale * x for x in rgb))
+
     return {
-        "side": (None, dict(lights=[Light(75, 10, (2.5, 2.5, 2.5))])),
-        "coloured": (None, dict(lights=[Light(-35, 25, (2.8, 1.8, 1.0))])),
-        "envmap": (None, dict(lights=[], envmap=env)),
-        "pose_a": (posed(35, 0), dict(lights=[Light(20, 20, (2.2, 2.2, 2.2))])),
-        "pose_b": (posed(-30, 10), dict(lights=[Light(-10, 30, (2.2, 2.2, 2.2))])),
+        "side": (None, dict(lights=[light(75, 10, (2.5, 2.5, 2.5))])),
+        "coloured": (None, dict(lights=[light(-35, 25, (2.8, 1.8, 1.0))])),
+        "envmap": (None, dict(lights=[], envmap=env, envmap_scale=scale)),
+        "pose_a": (posed(35, 0), dict(lights=[light(20, 20, (2.2, 2.2, 2.2))])),
+        "pose_b": (posed(-30, 10), dict(lights=[light(-10, 30, (2.2, 2.2, 2.2))])),
     }
+
+
+def relative_scale(p) -> float:
+    return float(np.mean(p.illumination.directed_rgb)) / REFERENCE_IRRADIANCE
 
 
 def relit_scores(model, truth, truth_tex, fitted, textures, args, seed):
@@ -211,25 +232,30 @@ def relit_scores(model, truth, truth_tex, fitted, textures, args, seed):
 
     cam = truth.camera.scaled(args.eval_size)
     out = {m: {} for m in textures}
-    ct = conditions(truth)
-    cf = conditions(fitted)
+    ct, cf = conditions(truth), conditions(fitted)
+    ct_rel, cf_rel = conditions(truth, scale=relative_scale(truth)), conditions(fitted, scale=relative_scale(fitted))
     for k, (pose_t, kw) in ct.items():
         pose_f = cf[k][0]
         t = truth if pose_t is None else truth.replace(pose=pose_t)
         f = fitted if pose_f is None else fitted.replace(pose=pose_f)
         gt, ga = render_textured(model, t, truth_tex, camera=cam, spp=args.eval_spp, seed=seed, extras=False, **kw)
+        gt_rel, _ = render_textured(model, t, truth_tex, camera=cam, spp=args.eval_spp, seed=seed + 2,
+                                    extras=False, **ct_rel[k][1])
         lm = project_points(t.pose.transform(model.vertices(t.coefficients)[model.ibug68]), cam)
         region = face_region_mask(lm, cam.width_px, cam.height_px) > 0.5
         for m, tex in textures.items():
             rr, ra = render_textured(model, f.replace(camera=cam), tex, camera=cam, spp=args.eval_spp,
                                      seed=seed + 1, extras=False, **kw)
+            rr_rel, _ = render_textured(model, f.replace(camera=cam), tex, camera=cam, spp=args.eval_spp,
+                                        seed=seed + 3, extras=False, **cf_rel[k][1])
             mask = region & (ga > 0.999) & (ra > 0.999)
             # the best gain per channel: one photo cannot tell the albedo's scale from the
             # light's (a darker face under a brighter light looks the same), so every
             # method's relit image carries that global factor
             g = (gt[mask] * rr[mask]).sum(0) / np.maximum((rr[mask] ** 2).sum(0), 1e-12)
             out[m][k] = {"psnr": psnr(gt, rr, mask), "ssim": ssim_lum(gt, rr, mask),
-                         "psnr_aligned": psnr(gt, rr * g, mask), "ssim_aligned": ssim_lum(gt, rr * g, mask)}
+                         "psnr_aligned": psnr(gt, rr * g, mask), "ssim_aligned": ssim_lum(gt, rr * g, mask),
+                         "psnr_relative": psnr(gt_rel, rr_rel, mask), "ssim_relative": ssim_lum(gt_rel, rr_rel, mask)}
     return out
 
 
@@ -246,6 +272,9 @@ def method_textures(model, photos, fitted_params, renderer, args):
     full = extract_from_fit(model, imgs, fitted_params, lms, renderer=renderer, settings=s_full)
     t_full = time.perf_counter() - t0
     none = extract_from_fit(model, imgs, fitted_params, lms, renderer=renderer, settings=s_none)
+    detail = extract_from_fit(model, imgs, fitted_params, lms, renderer=renderer,
+                              settings=ExtractionSettings(resolution=R, ambient_spp=args.ambient_spp,
+                                                          detail_radius=DETAIL_RADIUS))
     M = model_albedo_texture(model, fitted_params[0].coefficients, R)
     # naive: the photo where seen, colour transform undone (gains/offsets), model elsewhere
     g = np.asarray(fitted_params[0].color_transform.gains)
@@ -255,7 +284,11 @@ def method_textures(model, photos, fitted_params, renderer, args):
     from mitsuface.texture.maps import fill_empty_texels
 
     naive = fill_empty_texels(np.where(full.covered[..., None], naive, 0), full.covered)
-    return {"model": M, "naive": naive, "divide": none.albedo, "full": full.albedo}, full, t_full
+    from mitsuface.texture.outputs import refine_from_fit
+
+    refined, _ = refine_from_fit(model, imgs, fitted_params, lms, full.albedo, renderer=renderer)
+    return ({"model": M, "naive": naive, "divide": none.albedo, "full": full.albedo, "detail": detail.albedo,
+             "refined": refined}, full, t_full)
 
 
 def albedo_errors(textures, full, truth_tex, model, R):
@@ -324,6 +357,9 @@ def summarise(rows):
         s["relit_ssim_aligned_median"] = float(np.median(
             [np.mean([r["relit"][m][k]["ssim_aligned"] for k in CONDITIONS]) for r in rows]))
         s["relit_ssim_median"] = float(np.median([np.mean([r["relit"][m][k]["ssim"] for k in CONDITIONS]) for r in rows]))
+        for q in ("psnr", "ssim"):
+            s[f"relit_{q}_relative_median"] = float(np.median(
+                [np.mean([r["relit"][m][k][f"{q}_relative"] for k in CONDITIONS]) for r in rows]))
         for k in CONDITIONS:
             s[f"psnr_{k}"] = float(np.median([r["relit"][m][k]["psnr"] for r in rows]))
         out[m] = s
@@ -332,21 +368,30 @@ def summarise(rows):
     gain_a = [np.mean([r["relit"]["full"][k]["psnr_aligned"] - r["relit"]["model"][k]["psnr_aligned"]
                        for k in CONDITIONS]) for r in rows]
     out["full_minus_model_psnr_aligned_median"] = float(np.median(gain_a))
+    for m in ("full", "detail", "refined"):
+        out[f"{m}_minus_model_psnr_relative_median"] = float(np.median(
+            [np.mean([r["relit"][m][k]["psnr_relative"] - r["relit"]["model"][k]["psnr_relative"]
+                      for k in CONDITIONS]) for r in rows]))
     return out
 
 
 def print_table(title, summ):
     print(f"\n## {title}")
     print("| method | albedo err visible | albedo err filled | relit PSNR | relit SSIM | relit PSNR gain-aligned | "
-          "relit SSIM gain-aligned | " + " | ".join(f"PSNR {k}" for k in CONDITIONS) + " |")
-    print("|---" * (7 + len(CONDITIONS)) + "|")
+          "relit SSIM gain-aligned | relit PSNR relative | relit SSIM relative | "
+          + " | ".join(f"PSNR {k}" for k in CONDITIONS) + " |")
+    print("|---" * (9 + len(CONDITIONS)) + "|")
     for m in METHODS:
         s = summ[m]
         print(f"| {m} | {s['albedo_visible']:.4f} | {s['albedo_filled']:.4f} | {s['relit_psnr_median']:.2f} | "
               f"{s['relit_ssim_median']:.4f} | {s['relit_psnr_aligned_median']:.2f} | {s['relit_ssim_aligned_median']:.4f} | "
+              f"{s['relit_psnr_relative_median']:.2f} | {s['relit_ssim_relative_median']:.4f} | "
               + " | ".join(f"{s['psnr_' + k]:.2f}" for k in CONDITIONS) + " |")
     print(f"full - model relit PSNR, median over faces: {summ['full_minus_model_psnr_median']:+.2f} dB "
-          f"(gain-aligned {summ['full_minus_model_psnr_aligned_median']:+.2f} dB)")
+          f"(gain-aligned {summ['full_minus_model_psnr_aligned_median']:+.2f} dB, relative "
+          f"{summ['full_minus_model_psnr_relative_median']:+.2f} dB; relative, detail - model "
+          f"{summ['detail_minus_model_psnr_relative_median']:+.2f} dB, refined - model "
+          f"{summ['refined_minus_model_psnr_relative_median']:+.2f} dB)")
 
 
 def time_extraction(model, args):
@@ -458,6 +503,7 @@ def run_scan(model, args):
     truth_stub = RenderParameters(fitted.coefficients, pose, cam, il, model_id=model.id)
     res = {m: {} for m in textures}
     ct, cf = conditions(truth_stub), conditions(fitted)
+    cf_rel = conditions(fitted, scale=relative_scale(fitted) / relative_scale(truth_stub))  # the scan's light is 2.4
     for k, (pose_t, kw) in ct.items():
         pt = pose if pose_t is None else pose_t
         gt, ga = render_scan(sc, pt, ecam, il, g, args.eval_spp, 21, lights=kw.get("lights"), envmap=kw.get("envmap"))
@@ -469,8 +515,10 @@ def run_scan(model, args):
                                      extras=False, **kw)
             mask = region & (ga > 0.999) & (ra > 0.999)
             gg = (gt[mask] * rr[mask]).sum(0) / np.maximum((rr[mask] ** 2).sum(0), 1e-12)
+            rr_rel, _ = render_textured(model, f.replace(camera=ecam), tex, camera=ecam, spp=args.eval_spp, seed=23,
+                                        extras=False, **cf_rel[k][1])
             res[m][k] = {"psnr": psnr(gt, rr, mask), "psnr_aligned": psnr(gt, rr * gg, mask),
-                         "ssim": ssim_lum(gt, rr, mask)}
+                         "ssim": ssim_lum(gt, rr, mask), "psnr_relative": psnr(gt, rr_rel, mask)}
     if args.save_dir:
         from mitsuface.io.image import write_png
 
@@ -478,12 +526,14 @@ def run_scan(model, args):
         write_png(Path(args.save_dir) / "scan_photo.png", img)
         write_png(Path(args.save_dir) / "scan_textures.png", np.concatenate([textures[m] for m in METHODS], 1))
     print("\n## real scan (james)")
-    print("| method | " + " | ".join(f"PSNR {k}" for k in CONDITIONS) + " | mean | mean gain-aligned |")
-    print("|---" * (3 + len(CONDITIONS)) + "|")
+    print("| method | " + " | ".join(f"PSNR {k}" for k in CONDITIONS) + " | mean | mean gain-aligned | mean relative |")
+    print("|---" * (4 + len(CONDITIONS)) + "|")
     for m in METHODS:
         v = [res[m][k]["psnr"] for k in CONDITIONS]
         va = [res[m][k]["psnr_aligned"] for k in CONDITIONS]
-        print(f"| {m} | " + " | ".join(f"{x:.2f}" for x in v) + f" | {np.mean(v):.2f} | {np.mean(va):.2f} |")
+        vr = [res[m][k]["psnr_relative"] for k in CONDITIONS]
+        print(f"| {m} | " + " | ".join(f"{x:.2f}" for x in v) + f" | {np.mean(v):.2f} | {np.mean(va):.2f} | "
+              f"{np.mean(vr):.2f} |")
     return {"fit_s": t_fit, "extract_s": t_ex, "relit": res}
 
 

@@ -76,6 +76,12 @@ class ExtractionSettings:
             ``outlier_ratio`` of 0 turns this off.
         blend: ``"confidence"`` (the full method) or ``"none"`` (raw division wherever the
             camera sees the texel, model elsewhere: an ablation).
+        detail_radius: if > 0 (a fraction of R), only the photo's detail finer than this is
+            kept: the extracted albedo becomes the model's times the tone field times the
+            high-pass of log(albedo / model) (a confidence-weighted box of this radius
+            removed), so that shading the fit got wrong at the scale of the nose and the
+            cheeks (a shape error, a misplaced light) is not baked into the texture; moles,
+            freckles, pores and brows stay.  0: the full division.
     """
 
     resolution: int = 1024
@@ -93,6 +99,7 @@ class ExtractionSettings:
     outlier_ratio: float = 0.35
     outlier_radius: float = 0.012
     outlier_fraction: tuple[float, float] = (0.25, 0.5)
+    detail_radius: float = 0.0
     blend: str = "confidence"
 
     def __post_init__(self) -> None:
@@ -260,6 +267,10 @@ def extract_texture(model: MorphableModel, image: np.ndarray, params: RenderPara
             w[ids[_near_features(model, tm.interpolate(model.shape.mean.reshape(-1, 3), ids))]] = 1.0
         conf_full = conf_full * w
         extracted *= (conf_full > 0)[:, None]
+        if s.detail_radius > 0:
+            raw = _detail_only(raw.reshape(R, R, 3), conf_full.reshape(R, R), Mtex.reshape(R, R, 3),
+                               tm.covered, s).reshape(-1, 3)
+            extracted = raw * (conf_full > 0)[:, None]
     albedo = _blend(raw.reshape(R, R, 3), conf_full.reshape(R, R), Mtex.reshape(R, R, 3), tm,
                     s, seen_full.reshape(R, R), model.shape.mean.reshape(-1, 3))
     return TextureExtraction(albedo.astype(np.float32), extracted.reshape(R, R, 3).astype(np.float32),
@@ -314,6 +325,16 @@ def _near_features(model: MorphableModel, points_mm: np.ndarray) -> np.ndarray:
     L = model.shape.mean.reshape(-1, 3)[np.asarray(model.ibug68)[list(FEATURE_LANDMARKS)]]
     d, _ = cKDTree(L).query(points_mm)
     return d < FEATURE_RADIUS_MM
+
+
+def _detail_only(rho, conf, M, covered, s: ExtractionSettings) -> np.ndarray:
+    """The model's albedo x the tone field x the high-pass of log(rho / M) (``detail_radius``)."""
+    r = max(1, int(round(s.detail_radius * rho.shape[0])))
+    logr = np.log(np.maximum(rho, 1e-3)) - np.log(np.maximum(M, 1e-3))
+    w = conf * covered
+    low = box_blur(logr * w[..., None], r) / np.maximum(box_blur(w, r), 1e-6)[..., None]
+    tone = _tone_field(rho, conf, M, covered, s.tone_resolution)
+    return np.clip(M * tone * np.exp(logr - low), 0.0, 1.0)
 
 
 def _tone_field(rho, conf, M, covered, tone_res):
