@@ -16,9 +16,10 @@ texture (--tex-size) is made four ways:
   transform undone, no shading division), the model elsewhere;
 * ``divide``  -- the shading divided out wherever the camera sees the texel, no confidence
   weighting and no tone field (``ExtractionSettings(blend="none")``);
-* ``full``    -- the full method (confidence blending, tone-field fallback, push-pull fill);
-* ``detail``  -- the full method keeping only the photo's detail finer than R/64
-  (``ExtractionSettings(detail_radius=1/64)``: model x tone field x high-pass);
+* ``full``    -- the full method, the default (confidence blending, tone-field fallback,
+  push-pull fill);
+* ``detail``  -- the full method with ``ExtractionSettings(detail_radius=1/64)`` (see there:
+  in effect it softens the photo's structure of 2-4 texels at R = 256);
 * ``refined`` -- the full method's texture refined by differentiable rendering against the
   photos (8 ISRA steps, :func:`mitsuface.texture.outputs.refine_from_fit`).
 
@@ -71,8 +72,6 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 METHODS = ("model", "naive", "divide", "full", "detail", "refined")
-DETAIL_RADIUS = 1.0 / 64
-"""The ``detail`` method's high-pass radius (fraction of the texture side)."""
 REFERENCE_IRRADIANCE = 2.4
 """The relative protocol's unit: a new light of irradiance X is X / 2.4 times the photo's
 directed light (the benchmark's photo lights are 1.8-3.0)."""
@@ -260,7 +259,7 @@ def relit_scores(model, truth, truth_tex, fitted, textures, args, seed):
 
 
 def method_textures(model, photos, fitted_params, renderer, args):
-    from mitsuface.texture.extract import ExtractionSettings, model_albedo_texture
+    from mitsuface.texture.extract import DETAIL_RADIUS, ExtractionSettings, model_albedo_texture
     from mitsuface.texture.outputs import extract_from_fit
 
     R = args.tex_size

@@ -446,3 +446,24 @@ def test_refinement_by_differentiable_rendering_reduces_the_albedo_error(variant
     assert hidden.sum() > 1000
     # (measured: 1 of 1980, a bilinear neighbour of a seen texel at the silhouette)
     assert moved.reshape(-1)[tm.ids[hidden]].mean() < 0.01
+
+
+def test_detail_mode_response_per_scale():
+    """``detail_radius`` (off by default) as documented: at R = 256 and R/64 a 2-texel
+    checker stays, a bump of 4 texels loses a third of its height, one of 16 texels stays."""
+    from mitsuface.texture.extract import DETAIL_RADIUS, ExtractionSettings, _detail_only
+
+    R = 256
+    yy, xx = np.mgrid[0:R, 0:R].astype(np.float64)
+    M = np.full((R, R, 3), 0.4)
+    fine = 1.0 + 0.2 * np.sign(np.sin(np.pi * xx / 2) * np.sin(np.pi * yy / 2))
+    s = ExtractionSettings(resolution=R, detail_radius=DETAIL_RADIUS)
+    assert ExtractionSettings().detail_radius == 0.0
+    kept = {}
+    for sigma in (4, 16):
+        bump = 1.0 + 0.3 * np.exp(-((xx - R / 2) ** 2 + (yy - R / 2) ** 2) / (2 * sigma ** 2))
+        out = _detail_only(M * (fine * bump)[..., None], np.ones((R, R)), M, np.ones((R, R), bool), s)[..., 0] / 0.4
+        c = slice(R // 2 - 2, R // 2 + 2)
+        kept[sigma] = (np.exp(np.log(out[c, c]).mean()) - 1.0) / 0.3
+        assert np.ptp(np.log(out[10:20, 10:20])) > 0.95 * np.ptp(np.log(fine[10:20, 10:20]))
+    assert 0.5 < kept[4] < 0.8 and kept[16] > 0.95, kept

@@ -26,6 +26,8 @@ For every texel of the model's UV layout (default 1024^2):
    photo/model, push-pull filled at low resolution, :mod:`.fill`), optionally first from
    the mirrored texel (``symmetric_fill``).  Where the photo agrees with the model the
    fallback is the model's albedo; texels no photo sees have no holes or seams.
+   Before the blend, seen texels in regions much darker than the model (hair) lose their
+   confidence.
 
 Several photos of one person are extracted separately and blended by confidence
 (:func:`blend_extractions`).
@@ -43,9 +45,13 @@ from .fill import box_blur, downsample_weighted, push_pull, soft_border, upsampl
 from .maps import fill_empty_texels, texel_map
 
 __all__ = ["ExtractionSettings", "TextureExtraction", "extract_texture", "blend_extractions",
-           "sample_bilinear", "model_albedo_texture"]
+           "sample_bilinear", "model_albedo_texture", "DETAIL_RADIUS"]
 
 LUM = np.asarray(LUMINANCE_WEIGHTS, np.float64)
+
+
+DETAIL_RADIUS = 1.0 / 64
+"""The radius ``scripts/bench_texture.py``'s ``detail`` method uses (not the default)."""
 
 
 @dataclass(frozen=True)
@@ -76,12 +82,15 @@ class ExtractionSettings:
             ``outlier_ratio`` of 0 turns this off.
         blend: ``"confidence"`` (the full method) or ``"none"`` (raw division wherever the
             camera sees the texel, model elsewhere: an ablation).
-        detail_radius: if > 0 (a fraction of R), only the photo's detail finer than this is
-            kept: the extracted albedo becomes the model's times the tone field times the
-            high-pass of log(albedo / model) (a confidence-weighted box of this radius
-            removed), so that shading the fit got wrong at the scale of the nose and the
-            cheeks (a shape error, a misplaced light) is not baked into the texture; moles,
-            freckles, pores and brows stay.  0: the full division.
+        detail_radius: if > 0 (a fraction of R), the photo's albedo is replaced by the model's
+            times the tone field times exp(log(albedo / model) minus its confidence-weighted
+            box mean of this radius).  Meant to keep only fine detail over the model, it
+            acts as a band-stop: measured on a test pattern at R = 256 and R/64, a 2-texel
+            checker stays (99 %), bumps of 2-4 texels lose 30-40 % of their height, bumps of
+            8+ texels stay (the tone field restores them).  On the benchmark (192^2 photos)
+            it scored within 0.05-0.35 dB of the full division (real scan 20.29 vs 19.94 dB,
+            16 synthetic faces 28.09 vs 28.04, lights relative to the photo's): not the
+            default.  0: the full division.
     """
 
     resolution: int = 1024
@@ -328,7 +337,8 @@ def _near_features(model: MorphableModel, points_mm: np.ndarray) -> np.ndarray:
 
 
 def _detail_only(rho, conf, M, covered, s: ExtractionSettings) -> np.ndarray:
-    """The model's albedo x the tone field x the high-pass of log(rho / M) (``detail_radius``)."""
+    """The model's albedo x the tone field x the high-pass of log(rho / M) (``detail_radius``;
+    see :class:`ExtractionSettings` for what it does to each scale)."""
     r = max(1, int(round(s.detail_radius * rho.shape[0])))
     logr = np.log(np.maximum(rho, 1e-3)) - np.log(np.maximum(M, 1e-3))
     w = conf * covered
