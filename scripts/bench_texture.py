@@ -72,6 +72,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 METHODS = ("model", "naive", "divide", "full", "detail", "refined")
+DETAIL_RADIUS = 1.0 / 64
+"""The ``detail`` method's ``ExtractionSettings.detail_radius``."""
 REFERENCE_IRRADIANCE = 2.4
 """The relative protocol's unit: a new light of irradiance X is X / 2.4 times the photo's
 directed light (the benchmark's photo lights are 1.8-3.0)."""
@@ -259,7 +261,7 @@ def relit_scores(model, truth, truth_tex, fitted, textures, args, seed):
 
 
 def method_textures(model, photos, fitted_params, renderer, args):
-    from mitsuface.texture.extract import DETAIL_RADIUS, ExtractionSettings, model_albedo_texture
+    from mitsuface.texture.extract import ExtractionSettings, model_albedo_texture
     from mitsuface.texture.outputs import extract_from_fit
 
     R = args.tex_size

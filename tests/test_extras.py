@@ -58,7 +58,7 @@ def test_extras_colours_are_recovered_from_the_photo(case):
     p, truth, defaults, part, ex, ex0 = case
     changed = np.abs(truth - defaults).max(1) > 0.05
     hi = (ex.confidence > 0.5) & changed
-    assert (hi & (part < 2)).sum() > 20 and (hi & (part == 2)).sum() > 20, (hi & (part < 2)).sum()
+    assert (hi & (part < 2)).sum() > 20 and (hi & (part == 3)).sum() > 20, (hi & (part < 2)).sum()
     err = np.abs(ex.colors - truth)[hi].mean()
     err0 = np.abs(ex0.colors - truth)[hi].mean()
     default_err = np.abs(defaults - truth)[hi].mean()
@@ -67,8 +67,14 @@ def test_extras_colours_are_recovered_from_the_photo(case):
     # blue irises and yellow teeth, as rendered
     eye = hi & (part < 2)
     assert np.median(ex.colors[eye, 2] - ex.colors[eye, 0]) > 0.15
-    teeth = hi & (part == 2)
+    teeth = hi & (part == 3)
     assert np.median(ex.colors[teeth, 0] - ex.colors[teeth, 2]) > 0.15
+    # at partial confidence (the outlines' margins) the photo's albedo is right too: the
+    # correction compares the photo with a render of that albedo, not of its blend with the
+    # defaults (measured: 0.040; rendering the blend overshot to 0.164)
+    part_conf = (ex.confidence > 0.05) & (ex.confidence < 0.5) & changed
+    assert part_conf.sum() > 20
+    assert np.abs(ex.extracted - truth)[part_conf].mean() < 0.08
 
 
 def test_unseen_extras_keep_their_default_colours(model, case):

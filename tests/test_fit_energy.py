@@ -274,6 +274,8 @@ def test_light_chroma_prior_draws_the_ambient_colour_to_the_lights(variant):
     assert e([0.1, 0.1, 0.1], [5.0, 5.0, 5.0]) == pytest.approx(0.0, abs=1e-6)
     assert e([0.2, 0.18, 0.16], [4.0, 3.6, 3.2]) == pytest.approx(0.0, abs=1e-4)  # the same warm colour
     assert e([0.015, 0.093, 0.024], [4.87, 5.50, 6.46]) > 150.0  # 193
+    assert e([0.0, 0.0, 0.0], [4.0, 4.0, 4.0]) == pytest.approx(0.0, abs=1e-6)  # no ambient: finite, 0
+    assert e([1e-4, 0.0, 0.0], [4.0, 4.0, 4.0]) < 1.0  # a trace of ambient (0.001 %) costs little
     on = Stage("s", 1, RES, 1, free=("ambient", "directed"))
     off = Stage("s", 1, RES, 1, free=("ambient", "directed"), weights=EnergyWeights(sigma_light_chroma=0.0))
     assert _EnergyConfig.of(on).light_chroma == 0.1 and _EnergyConfig.of(off).light_chroma == 0.0

@@ -51,6 +51,9 @@ def test_texture_relight_edit(fit_dir, tmp_path):
     meta = json.loads((fit_dir / "texture.json").read_text())
     assert meta["resolution"] == 128 and meta["confident_fraction"] > 0.05
     assert meta["extras"]["vertices"] > 1000  # eyeballs, mouth cavity and teeth
+    ref = meta["refine"]  # --refine 2: recorded, and kept only if it lowered the image error
+    assert ref["iterations"] == 2 and len(ref["image_errors"]) == 3
+    assert ref["kept"] == (ref["image_errors"][-1] < ref["image_errors"][0])
     out = tmp_path / "relit"
     run("relight", fit_dir, "--out", out, "--light", "60,20", "--light=-40,10,1,0.5,0.3",
         "--pose", "yaw=30,pitch=5", "--turntable", 2, "--spp", 4)

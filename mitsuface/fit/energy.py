@@ -62,16 +62,19 @@ def rho_prior(x, mean, sigma: float):
 
 
 def light_chroma_prior(ambient, directed, sigma: float):
-    """Σ_c (a_c / ā − d_c / d̄)² / σ²: the ambient light's chromaticity drawn towards the
-    directed light's (ā, d̄ the channel means).
+    """Σ_c (a_c − ā d_c / d̄)² / (σ max(ā, 0.002 d̄))²: the ambient light's chromaticity
+    drawn towards the directed light's (ā, d̄ the channel means), weaker in proportion for
+    an ambient light below 0.2 % of the directed one, whose colour hardly shows (a flash
+    photo).  The term is symmetric, but the directed light's colour is pinned by the lit
+    skin, so in practice the ambient's colour moves.
 
     One illuminant lights most photographs, and the camera's white balance is in the colour
     transform; a free ambient colour instead soaks up what the colour model cannot hold in
     the shadows (hair, stubble): on the bundled photo the fit's ambient came out
     (0.015, 0.093, 0.024), a green that every relit shadow then showed.
     """
-    ca = ambient / (dr.sum(ambient) / 3.0 + 1e-6)
-    cd = directed / (dr.sum(directed) / 3.0 + 1e-6)
-    d = ca - cd
+    d_mean = dr.sum(directed) / 3.0
+    cd = directed / dr.maximum(d_mean, 1e-6)
+    a_mean = dr.sum(ambient) / 3.0
+    d = (ambient - a_mean * cd) / dr.maximum(a_mean, 0.002 * d_mean)
     return dr.sum(d * d) / (sigma * sigma)
-

@@ -158,10 +158,12 @@ def write_fit_outputs(model: MorphableModel, pf: PhotoFit, out, *, renderer: str
             views = []
             if tex is not None:  # the reconstruction: extracted texture, eyes, mouth and teeth, path traced
                 from ..render.relight import render_textured
+                from ..texture.reconstruction import as_photo
 
                 for az in (-math.pi / 4, 0.0, math.pi / 4):
                     v_rgb, v_alpha = render_textured(model, novel_view(p, az).replace(camera=vcam), tex, camera=vcam,
                                                      spp=spp, seed=i, extra_colors=extra)
+                    v_rgb = as_photo(v_rgb, p)  # the camera's offsets and contrast: a grey photo's views are grey
                     views.append(v_rgb * v_alpha[..., None] + BACKGROUND * (1.0 - v_alpha[..., None]))
             else:
                 vr = FaceRenderer(model, vcam, RenderSettings(renderer=renderer, integrator=integ, spp=spp,

@@ -25,12 +25,15 @@ import numpy as np
 from ..model.morphable import MorphableModel
 from ..params import Camera, RenderParameters, light_direction
 
-__all__ = ["Light", "textured_head", "render_textured", "render_textured_in_scene", "EXTRAS_MATERIAL"]
+__all__ = ["Light", "textured_head", "render_textured", "render_textured_in_scene", "EXTRAS_MATERIAL",
+           "CAVITY_MATERIAL"]
 
 MM = 1.0e-3
 EXTRAS_MATERIAL = (0.25, 0.5)
 """Roughness and specular level of the eyeballs and teeth (wet, glossier than skin: the
 eyes get their corneal highlight)."""
+CAVITY_MATERIAL = (1.0, 0.0)
+"""The mouth cavity: matte (a glossy one showed its lit corners as specks)."""
 
 
 @dataclass(frozen=True)
@@ -59,7 +62,8 @@ class Light:
 class TexturedHead:
     """The textured face (vertices mm in the model frame, triangles, Mitsuba UVs with v
     down, normals, texture) and its extras (eyeballs, mouth cavity, teeth: vertices mm,
-    triangles, normals and linear vertex colours; empty for models without landmarks)."""
+    triangles, normals, linear vertex colours and the part of each vertex, as
+    :func:`.scene_file.head_extras` numbers them; empty for models without landmarks)."""
 
     vertices_mm: np.ndarray
     triangles: np.ndarray
@@ -70,6 +74,7 @@ class TexturedHead:
     extra_triangles: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int64))
     extra_normals: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     extra_colors: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    extra_parts: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
 
 def textured_head(model: MorphableModel, coefficients, texture: np.ndarray, *, extras: bool = True,
@@ -94,7 +99,7 @@ def textured_head(model: MorphableModel, coefficients, texture: np.ndarray, *, e
     tex = np.asarray(texture, np.float32)
     if not extras:
         return TexturedHead(Vf, lay.triangles, uv, Nf, tex)
-    Vx, Tx, Cx, _ = head_extras(model, V)
+    Vx, Tx, Cx, part = head_extras(model, V)
     if extra_colors is not None:
         extra_colors = np.asarray(extra_colors, np.float64)
         if extra_colors.shape != Cx.shape:
@@ -102,7 +107,7 @@ def textured_head(model: MorphableModel, coefficients, texture: np.ndarray, *, e
                              f"got {extra_colors.shape}")
         Cx = extra_colors
     Nx = vertex_normals(Vx, Tx) if Vx.shape[0] else np.zeros((0, 3))
-    return TexturedHead(Vf, lay.triangles, uv, Nf, tex, Vx, Tx, Nx, np.clip(Cx, 0.0, 1.0))
+    return TexturedHead(Vf, lay.triangles, uv, Nf, tex, Vx, Tx, Nx, np.clip(Cx, 0.0, 1.0), part)
 
 
 def _mesh(head: TexturedHead, world_m: np.ndarray, normals: np.ndarray, bsdf: mi.BSDF) -> mi.Mesh:
@@ -119,19 +124,22 @@ def _mesh(head: TexturedHead, world_m: np.ndarray, normals: np.ndarray, bsdf: mi
     return mesh
 
 
-def _extras_mesh(head: TexturedHead, world_m: np.ndarray, normals: np.ndarray) -> mi.Mesh:
-    """The (non-empty) extras as a mesh with a ``vertex_color`` attribute on a glossy principled BSDF."""
+def _extras_mesh(head: TexturedHead, world_m: np.ndarray, normals: np.ndarray, triangles: np.ndarray,
+                 material: tuple[float, float], name: str) -> mi.Mesh:
+    """The extras' ``triangles`` as a mesh of their own vertices, with a ``vertex_color``
+    attribute on a principled BSDF of (roughness, specular) ``material``."""
+    used, tri = np.unique(triangles, return_inverse=True)
     props = mi.Properties()
     props["bsdf"] = mi.load_dict({"type": "principled",
                                   "base_color": {"type": "mesh_attribute", "name": "vertex_color"},
-                                  "roughness": EXTRAS_MATERIAL[0], "specular": EXTRAS_MATERIAL[1]})
-    mesh = mi.Mesh("extras", world_m.shape[0], head.extra_triangles.shape[0], props, has_vertex_normals=True)
+                                  "roughness": float(material[0]), "specular": float(material[1])})
+    mesh = mi.Mesh(name, used.shape[0], triangles.shape[0], props, has_vertex_normals=True)
     p = mi.traverse(mesh)
-    p["vertex_positions"] = mi.Float(world_m.astype(np.float32).reshape(-1))
-    p["faces"] = mi.UInt32(head.extra_triangles.astype(np.uint32).reshape(-1))
-    p["vertex_normals"] = mi.Float(normals.astype(np.float32).reshape(-1))
+    p["vertex_positions"] = mi.Float(world_m[used].astype(np.float32).reshape(-1))
+    p["faces"] = mi.UInt32(tri.reshape(-1, 3).astype(np.uint32).reshape(-1))
+    p["vertex_normals"] = mi.Float(normals[used].astype(np.float32).reshape(-1))
     p.update()
-    mesh.add_attribute("vertex_color", 3, mi.Float(head.extra_colors.astype(np.float32).reshape(-1)))
+    mesh.add_attribute("vertex_color", 3, mi.Float(head.extra_colors[used].astype(np.float32).reshape(-1)))
     return mesh
 
 
@@ -140,7 +148,11 @@ def _head_shapes(head: TexturedHead, to_world, rotate_normals, bsdf: mi.BSDF) ->
     ``to_world`` (mm, model frame -> m, world) and normals by ``rotate_normals``."""
     out = {"face": _mesh(head, to_world(head.vertices_mm), rotate_normals(head.normals), bsdf)}
     if head.extra_vertices_mm.shape[0]:
-        out["extras"] = _extras_mesh(head, to_world(head.extra_vertices_mm), rotate_normals(head.extra_normals))
+        W, N = to_world(head.extra_vertices_mm), rotate_normals(head.extra_normals)
+        cavity = np.all(head.extra_parts[head.extra_triangles] == 2, axis=1)
+        for name, sel, material in (("extras", ~cavity, EXTRAS_MATERIAL), ("cavity", cavity, CAVITY_MATERIAL)):
+            if sel.any():
+                out[name] = _extras_mesh(head, W, N, head.extra_triangles[sel], material, name)
     return out
 
 

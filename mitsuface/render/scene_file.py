@@ -54,7 +54,7 @@ from ..model.morphable import MorphableModel
 from ..params import RenderParameters
 
 __all__ = ["render_in_scene", "load_face_scene", "write_face_ply", "add_eyeballs", "eyeball_mesh", "FACE_ID",
-           "mouth_cavity_mesh", "add_mouth_cavity", "teeth_mesh", "add_mouth_interior", "head_extras",
+           "mouth_cavity_mesh", "add_mouth_cavity", "teeth_mesh", "add_teeth", "head_extras",
            "SCENE_PARAMETERS"]
 
 FACE_ID = "face"
@@ -296,13 +296,11 @@ def teeth_mesh(inner_lips_mm: np.ndarray):
     return np.concatenate([Vu, Vl]), np.concatenate([Tu, Tl + Vu.shape[0]]), np.concatenate([Cu, Cl])
 
 
-def add_mouth_interior(model: MorphableModel, V_mm, T, C):
-    """Append the mouth cavity (:func:`add_mouth_cavity`) and the teeth (:func:`teeth_mesh`),
-    both placed from the fitted face's inner lips.  Models without iBUG-68 landmarks are
-    returned unchanged."""
+def add_teeth(model: MorphableModel, V_mm, T, C):
+    """Append the teeth (:func:`teeth_mesh`) behind the fitted face's inner lips.  Models
+    without iBUG-68 landmarks are returned unchanged."""
     if not model.has_ibug68:
         return V_mm, T, C
-    V_mm, T, C = add_mouth_cavity(model, V_mm, T, C)
     v, t, c = teeth_mesh(np.asarray(V_mm)[model.ibug68][60:68])
     n = V_mm.shape[0]
     return np.concatenate([V_mm, v]), np.concatenate([T, t + n]), np.concatenate([C, c])
@@ -312,7 +310,8 @@ def head_extras(model: MorphableModel, V_mm) -> tuple[np.ndarray, np.ndarray, np
     """The eyeballs, the mouth cavity and the teeth of the face with vertices ``V_mm``
     (model frame, mm), as one mesh of their own: ((k, 3) vertices mm, (F, 3) triangles
     indexing them, (k, 3) linear default colours, (k,) part per vertex: 0 the right eye
-    (iBUG 36-41), 1 the left eye (42-47), 2 the mouth cavity and teeth (60-67)).  Its vertex
+    (iBUG 36-41), 1 the left eye (42-47), 2 the mouth cavity, 3 the teeth (both behind the
+    inner lips, 60-67)).  Its vertex
     count and order depend only on the model, so colours made for one face
     (:mod:`mitsuface.texture.extras`) fit any edit of it.  Models without iBUG-68
     landmarks have none (k = 0)."""
@@ -322,10 +321,12 @@ def head_extras(model: MorphableModel, V_mm) -> tuple[np.ndarray, np.ndarray, np
         return np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros((0, 3)), np.zeros(0, np.int64)
     Ve, Te, Ce = add_eyeballs(model, V, np.zeros((0, 3), np.int64), np.zeros((n, 3)))
     n_eye = (Ve.shape[0] - n) // 2
-    Ve, Te, Ce = add_mouth_interior(model, Ve, Te, Ce)
+    Ve, Te, Ce = add_mouth_cavity(model, Ve, Te, Ce)
+    n_cavity = Ve.shape[0] - n - 2 * n_eye
+    Ve, Te, Ce = add_teeth(model, Ve, Te, Ce)
     k = Ve.shape[0] - n
-    part = np.full(k, 2, np.int64)
-    part[:n_eye], part[n_eye:2 * n_eye] = 0, 1
+    part = np.full(k, 3, np.int64)
+    part[:n_eye], part[n_eye:2 * n_eye], part[2 * n_eye:2 * n_eye + n_cavity] = 0, 1, 2
     return Ve[n:], np.asarray(Te, np.int64) - n, Ce[n:], part
 
 

@@ -3,9 +3,11 @@
 The extracted texture (:mod:`mitsuface.texture.extract`) divides the photo by a shading
 estimate; this step instead renders the fitted face with the texture as its albedo
 (:class:`~.albedo_source.TextureAlbedo`, the fit's own renderer and light) and improves the
-texels by least squares against each photo inside a mask, so what the estimate leaves out
-(texel footprint, filtering, light bounced between surfaces) is corrected by the renderer
-itself.  The render is linear in the albedo, ``I = A rho + b``, so the step is the
+texels by least squares against each photo inside a mask, so what the division's
+per-texel estimate leaves out (the texel footprint and the pixel filter, the ambient
+occlusion as the renderer samples it) is corrected by the renderer itself.  The fit's
+renderer is the ``direct`` integrator: light bounced between surfaces is not modelled here
+either.  The render is linear in the albedo, ``I = A rho + b``, so the step is the
 multiplicative ISRA update ``rho <- rho * (A^T y) / (A^T I)``, both products being
 gradients of the render (``d/d rho sum(w y . I)`` and ``d/d rho sum(w detach(I) . I)``, two
 renders with the same samples): it keeps the albedo positive, needs no step size, and its
@@ -29,9 +31,9 @@ __all__ = ["RefineSettings", "refine_texture"]
 @dataclass(frozen=True)
 class RefineSettings:
     """iterations: ISRA steps (0: off); spp: samples per pixel per render; max_ratio,
-    max_total: the largest change of a texel per step and in all (factors); outlier_sigmas: pixels the starting texture
-    misses by more than this many robust standard deviations (hair, an occluder) leave the
-    error."""
+    max_total: the largest change of a texel per step and in all (factors); outlier_sigmas:
+    pixels the starting texture misses (largest channel) by more than this many times
+    1.4826 x the median of that miss (hair, an occluder) leave the error."""
 
     iterations: int = 8
     spp: int = 8

@@ -45,13 +45,9 @@ from .fill import box_blur, downsample_weighted, push_pull, soft_border, upsampl
 from .maps import fill_empty_texels, texel_map
 
 __all__ = ["ExtractionSettings", "TextureExtraction", "extract_texture", "blend_extractions",
-           "sample_bilinear", "model_albedo_texture", "DETAIL_RADIUS"]
+           "sample_bilinear", "model_albedo_texture"]
 
 LUM = np.asarray(LUMINANCE_WEIGHTS, np.float64)
-
-
-DETAIL_RADIUS = 1.0 / 64
-"""The radius ``scripts/bench_texture.py``'s ``detail`` method uses (not the default)."""
 
 
 @dataclass(frozen=True)
@@ -78,16 +74,17 @@ class ExtractionSettings:
         outlier_radius: ... and such texels count where they make up a region: the
             fraction of dark texels within this radius (fraction of R) is taken, and
         outlier_fraction: (start, full) of that fraction at which the confidence falls
-            to 0, so moles and freckles (small) stay and hair (large) goes; (1, 1) or an
+            to 0, so moles and freckles (small) stay and hair (large) goes; an
             ``outlier_ratio`` of 0 turns this off.
         blend: ``"confidence"`` (the full method) or ``"none"`` (raw division wherever the
             camera sees the texel, model elsewhere: an ablation).
         detail_radius: if > 0 (a fraction of R), the photo's albedo is replaced by the model's
             times the tone field times exp(log(albedo / model) minus its confidence-weighted
             box mean of this radius).  Meant to keep only fine detail over the model, it
-            acts as a band-stop: measured on a test pattern at R = 256 and R/64, a 2-texel
-            checker stays (99 %), bumps of 2-4 texels lose 30-40 % of their height, bumps of
-            8+ texels stay (the tone field restores them).  On the benchmark (192^2 photos)
+            acts as a band-stop: measured on a test pattern at R = 256 and R/64, a checker
+            of 2-texel squares stays (99 %), Gaussian bumps of sigma 2 / 4 / 8 / 16 / 32
+            texels keep 43 / 53 / 73 / 86 / 90 % of their height (the tone field restores
+            the large ones).  On the benchmark (192^2 photos)
             it scored within 0.05-0.35 dB of the full division (real scan 20.29 vs 19.94 dB,
             16 synthetic faces 28.09 vs 28.04, lights relative to the photo's): not the
             default.  0: the full division.
@@ -114,6 +111,13 @@ class ExtractionSettings:
     def __post_init__(self) -> None:
         if self.resolution < 16:
             raise ValueError(f"resolution must be >= 16, got {self.resolution}")
+        for k in ("outlier_ratio", "outlier_radius", "detail_radius"):
+            v = getattr(self, k)
+            if not (np.isfinite(v) and 0 <= v < 1):
+                raise ValueError(f"{k} must be in [0, 1), got {v!r}")
+        lo, hi = self.outlier_fraction
+        if not 0 <= lo < hi or not np.isfinite(hi):
+            raise ValueError(f"outlier_fraction must be (start, full) with 0 <= start < full, got {self.outlier_fraction!r}")
         if self.blend not in ("confidence", "none"):
             raise ValueError(f"blend must be confidence or none, got {self.blend!r}")
 
@@ -312,7 +316,7 @@ def _clipped(img, xy, lo, hi):
 def _outlier_weight(rho, conf, M, s: ExtractionSettings) -> np.ndarray:
     """(R, R) factor of the confidence: 0 inside regions of seen texels much darker than the
     colour model (``ExtractionSettings.outlier_*``), 1 elsewhere."""
-    if s.outlier_ratio <= 0 or s.outlier_fraction[0] >= 1:
+    if s.outlier_ratio <= 0:
         return np.ones(conf.shape)
     seen = conf > 0
     dark = seen & ((rho @ LUM) < s.outlier_ratio * (M @ LUM))

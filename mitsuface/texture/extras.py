@@ -10,9 +10,9 @@ per vertex, made like the texture's (:mod:`.extract`) but per vertex:
    extras together);
 2. the photo sampled at its projection and the fitted colour transform undone (a grey
    photo gives only the luminance: the default colour's chroma is kept);
-3. the fitted directed light's shading (the extras' own glossy material,
-   :data:`mitsuface.render.relight.EXTRAS_MATERIAL`) and the ambient light times the
-   vertex's ambient occlusion divided out;
+3. the fitted directed light's shading (with the materials the relit renders give the
+   extras: glossy eyes and teeth, :data:`mitsuface.render.relight.EXTRAS_MATERIAL`, and a
+   matte cavity) and the ambient light times the vertex's ambient occlusion divided out;
 4. a confidence: visible x viewing angle x shading magnitude x unclipped x how far inside
    the photo's eye or inner-lip outline (its landmarks) the vertex projects, so that lids,
    lashes and lips at the outline do not paint the eyeball or the teeth;
@@ -36,8 +36,9 @@ from ..params import RenderParameters, project_points
 
 __all__ = ["ExtrasAlbedo", "extract_extras", "blend_extras", "OUTLINES"]
 
-OUTLINES = {0: tuple(range(36, 42)), 1: tuple(range(42, 48)), 2: tuple(range(60, 68))}
-"""The iBUG-68 outline in the photo that each part (right eye, left eye, mouth) is seen through."""
+OUTLINES = {0: tuple(range(36, 42)), 1: tuple(range(42, 48)), 2: tuple(range(60, 68)), 3: tuple(range(60, 68))}
+"""The iBUG-68 outline in the photo that each part (right eye, left eye, mouth cavity,
+teeth) is seen through."""
 
 OUTLINE_MARGIN = 0.25
 """Distance inside the outline (fraction of the opening's height: the lids' or the lips'
@@ -57,10 +58,6 @@ class ExtrasAlbedo:
     defaults: np.ndarray
     grey: bool
     seconds: float
-
-
-def _ramp(x, lo, hi):
-    return np.clip((np.asarray(x, np.float64) - lo) / (hi - lo), 0.0, 1.0)
 
 
 def _depth_inside(xy: np.ndarray, polygon: np.ndarray) -> np.ndarray:
@@ -92,10 +89,10 @@ def extract_extras(model: MorphableModel, image: np.ndarray, params: RenderParam
             ambient as occlusion only, no light bounced inside the eye socket and the
             mouth) gets wrong.
     """
-    from ..render.relight import EXTRAS_MATERIAL
+    from ..render.relight import CAVITY_MATERIAL, EXTRAS_MATERIAL
     from ..render.scene_file import head_extras
     from ..render.texture_queries import ambient_occlusion, directed_shading, vertex_normals, visibility_and_shadow
-    from .extract import LUM, ExtractionSettings, _clipped, _inverse_color_transform, sample_bilinear
+    from .extract import LUM, ExtractionSettings, _clipped, _inverse_color_transform, _ramp, sample_bilinear
 
     t0 = time.perf_counter()
     s = settings or ExtractionSettings()
@@ -120,10 +117,13 @@ def extract_extras(model: MorphableModel, image: np.ndarray, params: RenderParam
     xy = project_points(P, cam)
     seen &= (xy[:, 0] >= 0.5) & (xy[:, 0] <= W - 0.5) & (xy[:, 1] >= 0.5) & (xy[:, 1] <= H - 0.5)
     photo = sample_bilinear(img, xy[:, 0], xy[:, 1])
-    material = params.material
-    if renderer != "phong":
-        material = dataclasses.replace(material, roughness=EXTRAS_MATERIAL[0], specular=EXTRAS_MATERIAL[1])
-    S, B = directed_shading(P, N, ldir, lit, il.directed_rgb, material, renderer)
+    if renderer == "phong":
+        S, B = directed_shading(P, N, ldir, lit, il.directed_rgb, params.material, renderer)
+    else:  # the relit renders' materials: glossy eyes and teeth, a matte cavity
+        S, B = np.zeros((k, 3), np.float32), np.zeros((k, 3), np.float32)
+        for sel, (rough, spec) in ((part != 2, EXTRAS_MATERIAL), (part == 2, CAVITY_MATERIAL)):
+            m = dataclasses.replace(params.material, roughness=rough, specular=spec)
+            S[sel], B[sel] = directed_shading(P[sel], N[sel], ldir, lit[sel], il.directed_rgb, m, renderer)
     # the ambient light: occluded by the lids and lips for pbr (the phong baseline's is not)
     ao = (ambient_occlusion(np.concatenate([V_cam, P]), np.concatenate([T, Tx + V_cam.shape[0]]), P, N, seed=seed)
           if renderer != "phong" else np.ones(k))
@@ -139,11 +139,16 @@ def extract_extras(model: MorphableModel, image: np.ndarray, params: RenderParam
     # confidence
     view = -P / np.maximum(np.linalg.norm(P, axis=1, keepdims=True), 1e-9)
     conf = seen * _ramp(np.einsum("ij,ij->i", N, view), *s.view_cos)
-    full = (np.mean(il.directed_rgb) / np.pi + np.mean(il.ambient_rgb))  # a white surface facing the light
+    # shading magnitude: relative to a white surface facing the light (the texture's ramp is
+    # relative to the median of its seen texels, which here are mostly in the dark)
+    full = (np.mean(il.directed_rgb) / np.pi + np.mean(il.ambient_rgb))
     conf *= _ramp((S @ LUM) / max(full, 1e-9), *s.shading_fraction)
     conf *= ~_clipped(img, xy, s.clip_low, s.clip_high)
-    L = (np.asarray(landmarks, np.float64) if landmarks is not None else
-         project_points(params.pose.transform(V[model.ibug68]), cam))
+    if landmarks is None:
+        from ..fit.outputs import fitted_landmarks_px
+
+        landmarks = fitted_landmarks_px(model, params)
+    L = np.asarray(landmarks, np.float64)
     for pid, ids in OUTLINES.items():
         sel = part == pid
         poly = L[list(ids)]
@@ -159,7 +164,10 @@ def extract_extras(model: MorphableModel, image: np.ndarray, params: RenderParam
     if texture is not None and np.any(conf > 0):
         from ..render.relight import render_textured
 
-        rgb, _ = render_textured(model, params, texture, spp=refine_spp, seed=seed + 7, extra_colors=colors)
+        # render the photo's own colours where it sees the extras (not the blend with the
+        # defaults, which would make the ratio overshoot at partial confidence)
+        seen_colors = np.where((conf > 0)[:, None], rho, Cx)
+        rgb, _ = render_textured(model, params, texture, spp=refine_spp, seed=seed + 7, extra_colors=seen_colors)
         r = sample_bilinear(rgb, xy[:, 0], xy[:, 1]) / np.asarray(ct.gains, np.float64)[None]
         if grey:
             ratio = np.repeat(((y @ LUM) / np.maximum(r @ LUM, 1e-6))[:, None], 3, 1)

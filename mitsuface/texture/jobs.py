@@ -12,7 +12,7 @@ import numpy as np
 
 from ..model.morphable import MorphableModel
 from ..params import Pose
-from .reconstruction import EDIT_SHEET, FitDir, composite, edit_coefficients, ratio_transfer, soft_face_mask
+from .reconstruction import EDIT_SHEET, FitDir, as_photo, composite, edit_coefficients, ratio_transfer, soft_face_mask
 
 __all__ = ["parse_pose", "relight_fit", "edit_fit", "MAX_RENDER_PX"]
 
@@ -66,16 +66,6 @@ def _face_view(p, photo, lm):
     vcam = Camera(n, n, cam.focal_px * k, ((cx - x0) * k, (cy - y0) * k))
     crop = None if photo is None else resize_image(_crop(photo, x0, y0, size)[0], n, n)
     return vcam, crop, (np.asarray(lm, np.float64) - np.array([x0, y0])) * k
-
-
-def _as_photo(rgb, p):
-    """The render as the camera saw the fit: the colour transform's offsets and contrast
-    (its gains are already in the lights of :func:`render_textured`), so a face put into a
-    grey photo is grey."""
-    from ..params import ColorTransform, apply_color_transform
-
-    ct = p.color_transform
-    return apply_color_transform(rgb, ColorTransform((1.0, 1.0, 1.0), ct.offsets, ct.contrast))
 
 
 def _photo_small(photo, cam):
@@ -141,8 +131,8 @@ def relight_fit(model: MorphableModel, fd: FitDir, out, *, lights=None, envmap=N
                 fitted, _ = render_textured(model, p, tex, camera=cam, spp=spp, seed=seed,  # the same samples:
                                             extra_colors=fd.extra_colors)              # their noise cancels
                 mask = soft_face_mask(alpha, lm)
-                write_png(tmp / "composite.png", ratio_transfer(photo, _as_photo(rgb, p), _as_photo(fitted, p), mask))
-                write_png(tmp / "composite_direct.png", composite(photo, _as_photo(rgb, p), mask))
+                write_png(tmp / "composite.png", ratio_transfer(photo, rgb, fitted, mask, p))
+                write_png(tmp / "composite_direct.png", composite(photo, as_photo(rgb, p), mask))
             for i, pose in enumerate(poses):
                 r, a = render_textured(model, _centred(_posed(p, pose)), tex, lights=lights, camera=vcam, spp=spp,
                                        seed=seed + 10 + i, **kw)
@@ -187,7 +177,7 @@ def edit_fit(model: MorphableModel, fd: FitDir, out, *, attributes=None, express
                                      extra_colors=fd.extra_colors)
         if photo is None:
             return rgb * alpha[..., None] + 0.18 * (1 - alpha[..., None]), rgb, alpha
-        return composite(photo, _as_photo(rgb, p), soft_face_mask(alpha, lm)), rgb, alpha
+        return composite(photo, as_photo(rgb, p), soft_face_mask(alpha, lm)), rgb, alpha
 
     c = edit_coefficients(model, p.coefficients, attributes, expressions)
     tmp = Path(out)  # like the JSON form of edit, files are added to the folder (each written atomically)

@@ -31,7 +31,7 @@ from .extract import ExtractionSettings, TextureExtraction, blend_extractions, e
 from .extras import ExtrasAlbedo, blend_extras, extract_extras
 
 __all__ = ["TEXTURE_FORMAT", "TEXTURE_VERSION", "extract_from_fit", "write_texture_files", "write_fit_texture",
-           "read_texture", "read_extras", "extras_from_fit"]
+           "read_texture", "read_extras", "extras_from_fit", "refine_from_fit"]
 
 TEXTURE_FORMAT = "mitsuface-texture"
 TEXTURE_VERSION = 1
@@ -87,8 +87,9 @@ def extras_from_fit(model: MorphableModel, images, params, landmarks, *, rendere
 
 def write_texture_files(model: MorphableModel, ex: TextureExtraction, params, folder, *, renderer: str = "pbr",
                         settings: ExtractionSettings = ExtractionSettings(),
-                        extras: ExtrasAlbedo | None = None) -> dict[str, Path]:
-    """Write the files of the module docstring into ``folder``; returns name -> path."""
+                        extras: ExtrasAlbedo | None = None, refined: dict | None = None) -> dict[str, Path]:
+    """Write the files of the module docstring into ``folder``; returns name -> path.
+    ``refined``: what a refinement did (recorded in ``texture.json``)."""
     from ..io.image import write_exr, write_png
     from ..io.mesh import save_mesh
     from ..render.scene_export import write_fit_scene
@@ -125,6 +126,8 @@ def write_texture_files(model: MorphableModel, ex: TextureExtraction, params, fo
             "settings": {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(settings).items()},
             "extraction_seconds": round(float(ex.seconds), 3),
             "confident_fraction": float((ex.confidence[ex.covered] > 0.5).mean())}
+    if refined is not None:
+        meta["refine"] = refined
     if "extras.exr" in out:
         meta["extras"] = {"vertices": int(extras.colors.shape[0]),
                           "confident_fraction": float((extras.confidence > 0.5).mean()),
@@ -175,11 +178,11 @@ def read_texture(path, model: MorphableModel | None = None) -> np.ndarray:
 
 def read_extras(path, model: MorphableModel) -> np.ndarray:
     """Read ``extras.exr``: (k, 3) linear colours of the model's extras' vertices
-    (:func:`mitsuface.render.scene_file.head_extras`).
+    (:func:`mitsuface.render.scene_file.head_extras`; the fit folder's ``texture.json``,
+    checked with the texture, names the model).
 
     Raises:
-        InputFileError: unreadable, or not a 1 x k RGB image of finite values in [0, 1]
-            (the extras of another model).
+        InputFileError: unreadable, or not a 1 x k RGB image of finite values in [0, 1].
     """
     from ..io.errors import InputFileError
     from ..io.image import read_exr
@@ -189,6 +192,8 @@ def read_extras(path, model: MorphableModel) -> np.ndarray:
     path = Path(path)
     try:
         rgb = read_exr(path).get("rgb")
+    except InputFileError:
+        raise
     except Exception as e:  # OpenEXR raises various errors for corrupt files
         raise InputFileError(path, "the extras' colours (EXR)", str(e)[:200]) from None
     want = f"a 1 x {n_vertices} RGB image (this model's eyes, mouth and teeth)"
@@ -196,8 +201,10 @@ def read_extras(path, model: MorphableModel) -> np.ndarray:
         raise InputFileError(path, want, "no RGB channels" if rgb is None else f"shape {rgb.shape}")
     if rgb.shape[1] != n_vertices:
         raise InputFileError(path, want, f"{rgb.shape[1]} colours")
-    if not np.all(np.isfinite(rgb)) or rgb.min() < 0 or rgb.max() > 1:
-        raise InputFileError(path, want + " with values in [0, 1]", "values outside it")
+    if not np.all(np.isfinite(rgb)):
+        raise InputFileError(path, want + " with finite values", "NaN or infinite values")
+    if rgb.min() < 0 or rgb.max() > 1:
+        raise InputFileError(path, want + " with values in [0, 1]", f"values from {rgb.min():.3g} to {rgb.max():.3g}")
     return np.asarray(rgb[0], np.float32)
 
 
@@ -235,9 +242,13 @@ def redo_fit_texture(model: MorphableModel, fit_dir, *, settings: ExtractionSett
     lms = list(fd.landmarks)
     views = (list(fd.photos), list(fd.params), lms)
     ex = extract_from_fit(model, *views, renderer=fd.renderer, settings=settings)
+    refined = None
     if refine > 0:
-        ex = dataclasses.replace(ex, albedo=refine_from_fit(model, *views, ex.albedo, renderer=fd.renderer,
-                                                            iterations=refine)[0])
+        tex, errors = refine_from_fit(model, *views, ex.albedo, renderer=fd.renderer, iterations=refine)
+        kept = errors[-1] < errors[0]  # a refinement that did not lower the error is not kept
+        refined = {"iterations": int(refine), "image_errors": [round(e, 7) for e in errors], "kept": bool(kept)}
+        if kept:
+            ex = dataclasses.replace(ex, albedo=tex)
     extras = extras_from_fit(model, *views, renderer=fd.renderer, settings=settings, texture=ex.albedo)
     fit_dir = Path(fit_dir)
     with atomic_folder(fit_dir) as tmp:
@@ -245,5 +256,5 @@ def redo_fit_texture(model: MorphableModel, fit_dir, *, settings: ExtractionSett
             if f.is_file() and f.name not in TEXTURE_FILES:
                 shutil.copy2(f, tmp / f.name)
         written = write_texture_files(model, ex, fd.params[0], tmp, renderer=fd.renderer, settings=settings,
-                                      extras=extras)
+                                      extras=extras, refined=refined)
     return {name: fit_dir / name for name in written}

@@ -20,7 +20,7 @@ from ..params import RenderParameters
 from .fill import box_blur, soft_border
 
 __all__ = ["FitDir", "load_fit_dir", "edit_coefficients", "composite", "ratio_transfer", "soft_face_mask",
-           "EDIT_SHEET"]
+           "as_photo", "EDIT_SHEET"]
 
 EDIT_SHEET = (("original", {}, {}), ("heavier", {"fullness": 1.5}, {}), ("thinner", {"fullness": -1.5}, {}),
               ("frowning", {"frown": 1.0}, {}), ("smiling", {"smile": 1.0}, {}))
@@ -166,22 +166,51 @@ def composite(photo: np.ndarray, render: np.ndarray, mask: np.ndarray) -> np.nda
     return (m * np.asarray(render, np.float32) + (1 - m) * np.asarray(photo, np.float32)).astype(np.float32)
 
 
-def ratio_transfer(photo: np.ndarray, relit: np.ndarray, as_fitted: np.ndarray, mask: np.ndarray,
-                   *, floor: float = 0.02, max_ratio: float = 4.0, smooth_px: int = 1) -> np.ndarray:
-    """Blanz & Vetter's relighting in the photo: ``photo * relit / as_fitted`` inside the
-    mask (both renders of the same textured face at the fitted pose, the second under the
-    fitted light), so the photo's own detail -- hair strands, pores the texture lost --
-    stays and only the lighting changes.
+def as_photo(rgb: np.ndarray, p: RenderParameters) -> np.ndarray:
+    """A render as the camera saw the fit: the colour transform's offsets and contrast
+    applied (its gains are already in the lights of
+    :func:`mitsuface.render.relight.render_textured`), so a face shown with a grey photo is
+    grey."""
+    from ..params import ColorTransform, apply_color_transform
 
-    The ratio is taken of the renders box-filtered over ``smooth_px`` (their Monte Carlo
-    noise would otherwise multiply the photo) and clipped to ``max_ratio``; where the
-    fitted render is darker than ``floor`` to ``4 floor`` (inside the mouth, in the
-    fitted light's shadows) a ratio says nothing and the relit render itself is blended in.
+    ct = p.color_transform
+    return apply_color_transform(rgb, ColorTransform((1.0, 1.0, 1.0), ct.offsets, ct.contrast))
+
+
+def ratio_transfer(photo: np.ndarray, relit: np.ndarray, as_fitted: np.ndarray, mask: np.ndarray,
+                   p: RenderParameters, *, floor: float = 0.02, max_ratio: float = 4.0,
+                   max_chroma: float = 1.5, smooth_px: int = 1) -> np.ndarray:
+    """Blanz & Vetter's relighting in the photo: ``photo * relit / as_fitted`` inside the
+    mask (both linear renders of the same textured face at the fitted pose, the second
+    under the fitted light, before the colour transform of ``p``), so the photo's own
+    detail -- hair strands, pores the texture lost -- stays and only the lighting changes.
+
+    The ratio multiplies the photo as it is (for a grey photo, contrast ~ 0, the luminance
+    ratio, so it stays grey).  Taking the fitted offsets off first, ``(photo - o) * ratio +
+    o``, would be exact for a right offset, but the offsets are one number per channel for
+    the whole photo and, where the photo is darker than they imply (dark hair), the ratio
+    amplified their error into colour (a blue patch on the demo's fringe); as it is, the
+    error is o (ratio - 1), |o| <= 0.03 on the demo.  It is taken of
+    the renders box-filtered over ``smooth_px`` (their Monte Carlo noise would otherwise
+    multiply the photo), its luminance clipped to ``max_ratio`` and each channel's change
+    of colour to ``max_chroma`` (where the photo is not what the render shows -- hair at
+    the mask's edge -- a per-channel ratio paints colours); where the fitted render is darker
+    than ``floor`` to ``4 floor`` (inside the mouth, in the fitted light's shadows) a ratio
+    says nothing and the relit render itself is blended in.
     """
+    ct = p.color_transform
     rel = box_blur(np.asarray(relit, np.float64), smooth_px)
     fit = box_blur(np.asarray(as_fitted, np.float64), smooth_px)
-    ratio = np.clip(rel / np.maximum(fit, floor), 0.0, max_ratio)
+    from ..params import LUMINANCE_WEIGHTS
+
+    L = np.asarray(LUMINANCE_WEIGHTS)
+    lum_ratio = np.clip((rel @ L) / np.maximum(fit @ L, floor), 0.0, max_ratio)[..., None]
+    if ct.contrast < 0.05:
+        ratio = np.repeat(lum_ratio, 3, -1)
+    else:  # per channel, its colour change relative to the luminance's held to [1/1.5, 1.5]
+        chroma = (rel / np.maximum(fit, floor)) / np.maximum(lum_ratio, 1e-6)
+        ratio = lum_ratio * np.clip(chroma, 1.0 / max_chroma, max_chroma)
     lum = fit.mean(axis=-1, keepdims=True)
     w = np.clip((lum - floor) / (3.0 * floor), 0.0, 1.0)
-    out = w * np.asarray(photo, np.float64) * ratio + (1.0 - w) * np.asarray(relit, np.float64)
+    out = w * np.asarray(photo, np.float64) * ratio + (1.0 - w) * as_photo(relit, p)
     return composite(photo, out.astype(np.float32), mask)
