@@ -62,7 +62,7 @@ def test_extras_colours_are_recovered_from_the_photo(case):
     err = np.abs(ex.colors - truth)[hi].mean()
     err0 = np.abs(ex0.colors - truth)[hi].mean()
     default_err = np.abs(defaults - truth)[hi].mean()
-    assert err < 0.3 * default_err, (err, default_err)  # measured: 0.024 against 0.114
+    assert err < 0.3 * default_err, (err, default_err)  # measured: 0.027 against 0.114
     assert err < 0.5 * err0, (err, err0)  # measured: 0.079 without the correction
     # blue irises and yellow teeth, as rendered
     eye = hi & (part < 2)

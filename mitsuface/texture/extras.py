@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..model.morphable import MorphableModel
-from ..params import RenderParameters, project_points
+from ..params import Camera, RenderParameters, project_points
 
 __all__ = ["ExtrasAlbedo", "extract_extras", "blend_extras", "OUTLINES"]
 
@@ -167,8 +167,15 @@ def extract_extras(model: MorphableModel, image: np.ndarray, params: RenderParam
         # render the photo's own colours where it sees the extras (not the blend with the
         # defaults, which would make the ratio overshoot at partial confidence)
         seen_colors = np.where((conf > 0)[:, None], rho, Cx)
-        rgb, _ = render_textured(model, params, texture, spp=refine_spp, seed=seed + 7, extra_colors=seen_colors)
-        r = sample_bilinear(rgb, xy[:, 0], xy[:, 1]) / np.asarray(ct.gains, np.float64)[None]
+        # only the window around the seen vertices is rendered (the same camera, cropped)
+        sel = xy[conf > 0]
+        x0, y0 = (int(max(0, np.floor(v) - 4)) for v in sel.min(0))
+        x1, y1 = int(min(W, np.ceil(sel[:, 0].max()) + 4)), int(min(H, np.ceil(sel[:, 1].max()) + 4))
+        cx, cy = cam.principal_point
+        window = Camera(x1 - x0, y1 - y0, cam.focal_px, (cx - x0, cy - y0))
+        rgb, _ = render_textured(model, params, texture, camera=window, spp=refine_spp, seed=seed + 7,
+                                 extra_colors=seen_colors)
+        r = sample_bilinear(rgb, xy[:, 0] - x0, xy[:, 1] - y0) / np.asarray(ct.gains, np.float64)[None]
         if grey:
             ratio = np.repeat(((y @ LUM) / np.maximum(r @ LUM, 1e-6))[:, None], 3, 1)
         else:
