@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from functools import partial
 from pathlib import Path
 from typing import Callable, Mapping
 
@@ -128,12 +129,12 @@ def write_fit_outputs(model: MorphableModel, pf: PhotoFit, out, *, renderer: str
         written["face.obj"] = "face.obj"
         tex = extra = None
         if model.texcoords is not None:  # albedo/confidence/lit textures, textured OBJ and GLB, scene.xml
-            from ..texture.outputs import read_extras, read_texture, write_fit_texture
+            from ..texture.outputs import fit_texture, write_texture_files
 
-            tfiles = write_fit_texture(model, pf, tmp, renderer=renderer)
-            tex = read_texture(tfiles["albedo.exr"])
-            if "extras.exr" in tfiles:
-                extra = read_extras(tfiles["extras.exr"], model)
+            ex, extras = fit_texture(model, pf, renderer=renderer)
+            write_texture_files(model, ex, p0, tmp, renderer=renderer, extras=extras)
+            tex = ex.albedo
+            extra = extras.colors if extras.colors.shape[0] else None
         for i, (photo, p) in enumerate(zip(pf.photos, pf.result.params)):
             sfx = "" if i == 0 else f"_{i}"
             h, w = photo.image.shape[:2]
@@ -155,23 +156,21 @@ def write_fit_outputs(model: MorphableModel, pf: PhotoFit, out, *, renderer: str
             extent = float(np.ptp(model.vertices(p.coefficients)[:, 1]))
             f_view = 0.85 * 256 * abs(p.pose.translation_mm[2]) / max(extent, 1.0)
             vcam = dataclasses.replace(cam, width_px=256, height_px=256, focal_px=f_view, principal_point_px=None)
-            views = []
             if tex is not None:  # the reconstruction: extracted texture, eyes, mouth and teeth, path traced
                 from ..render.relight import render_textured
                 from ..texture.reconstruction import as_photo
 
-                for az in (-math.pi / 4, 0.0, math.pi / 4):
-                    v_rgb, v_alpha = render_textured(model, novel_view(p, az).replace(camera=vcam), tex, camera=vcam,
-                                                     spp=spp, seed=i, extra_colors=extra)
-                    v_rgb = as_photo(v_rgb, p)  # the camera's offsets and contrast: a grey photo's views are grey
-                    views.append(v_rgb * v_alpha[..., None] + BACKGROUND * (1.0 - v_alpha[..., None]))
+                def view(q, p=p, i=i):
+                    v_rgb, v_alpha = render_textured(model, q, tex, camera=vcam, spp=spp, seed=i, extra_colors=extra)
+                    return as_photo(v_rgb, p), v_alpha  # the camera's offsets and contrast: grey photo, grey views
             else:
-                vr = FaceRenderer(model, vcam, RenderSettings(renderer=renderer, integrator=integ, spp=spp,
-                                                              pixel_filter="gaussian",
-                                                              segmented=p.coefficients.segmented))
-                for az in (-math.pi / 4, 0.0, math.pi / 4):
-                    v_rgb, v_alpha = vr.render_numpy(novel_view(p, az).replace(camera=vcam), spp=spp)
-                    views.append(v_rgb * v_alpha[..., None] + BACKGROUND * (1.0 - v_alpha[..., None]))
+                view = partial(FaceRenderer(model, vcam, RenderSettings(
+                    renderer=renderer, integrator=integ, spp=spp, pixel_filter="gaussian",
+                    segmented=p.coefficients.segmented)).render_numpy, spp=spp)
+            views = []
+            for az in (-math.pi / 4, 0.0, math.pi / 4):
+                v_rgb, v_alpha = view(novel_view(p, az).replace(camera=vcam))
+                views.append(v_rgb * v_alpha[..., None] + BACKGROUND * (1.0 - v_alpha[..., None]))
             files = {
                 f"params{sfx}.json": lambda path, p=p: p.save(path),
                 f"landmarks{sfx}.pts": lambda path, p=p: write_pts(path, fitted_landmarks_px(model, p)),

@@ -63,7 +63,7 @@ from typing import Callable
 
 import numpy as np
 
-from .geometry import inside_polygon
+from .geometry import distance_to_polyline, inside_polygon
 
 from .pca import PcaModel, pca_from_data
 
@@ -290,20 +290,6 @@ def _smooth(values: np.ndarray, src, dst, deg, iterations: int) -> np.ndarray:
     return v
 
 
-def _distance_to_polyline(points: np.ndarray, polyline: np.ndarray, closed: bool = False) -> np.ndarray:
-    """Euclidean distance of each point (n, 3) to a 3-D polyline (p, 3)."""
-    P = np.asarray(points, np.float64)
-    L = np.asarray(polyline, np.float64)
-    if closed:
-        L = np.vstack([L, L[:1]])
-    a, b = L[:-1], L[1:]
-    ab = b - a
-    t = np.einsum("nsk,sk->ns", P[:, None, :] - a[None], ab) / np.maximum(np.sum(ab * ab, axis=1), 1e-12)
-    t = np.clip(t, 0.0, 1.0)
-    closest = a[None] + t[..., None] * ab[None]
-    return np.min(np.linalg.norm(P[:, None, :] - closest, axis=2), axis=1)
-
-
 def face_region_weights(vertices: np.ndarray, triangles: np.ndarray, ibug68: np.ndarray) -> dict[str, np.ndarray]:
     """Soft per-vertex weights (0..1) of the regions whose skin colour differs.
 
@@ -349,14 +335,14 @@ def face_region_weights(vertices: np.ndarray, triangles: np.ndarray, ibug68: np.
         cheeks = np.maximum(cheeks, gauss(c, 16.0))
     out["cheeks"] = cheeks * front
     out["nose"] = np.maximum.reduce([gauss(lm[30], 8.0), gauss(lm[31], 6.0), gauss(lm[35], 6.0)])
-    d_eye = np.minimum(_distance_to_polyline(V, lm[36:42], closed=True),
-                       _distance_to_polyline(V, lm[42:48], closed=True))
+    d_eye = np.minimum(distance_to_polyline(V, lm[36:42], closed=True),
+                       distance_to_polyline(V, lm[42:48], closed=True))
     out["eyelids"] = np.exp(-0.5 * (d_eye / 7.0) ** 2) * front
     eye_height = lm[36:48, 1].mean()
     brow_w = np.zeros(n)
     for ids in (range(17, 22), range(22, 27)):
         line = lm[list(ids)] - np.array([0.0, 4.5, 0.0])  # the brow hair lies below the landmarks
-        d = _distance_to_polyline(V, line)
+        d = distance_to_polyline(V, line)
         # taper: thinner towards the temple end of each brow
         outer = lm[17] if ids.start == 17 else lm[26]
         inner = lm[21] if ids.start == 17 else lm[22]

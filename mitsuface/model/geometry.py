@@ -1,14 +1,14 @@
 """Geometry helpers shared by the model, fitting, registration and texture code (numpy).
 
-One home for what several modules need: vertex normals of a triangle mesh and the
-point-in-polygon test.  The perspective projection lives with the camera convention in
+One home for what several modules need: vertex normals of a triangle mesh, the
+point-in-polygon test and the distance to a polyline.  The perspective projection lives with the camera convention in
 :func:`mitsuface.params.project_points`; similarity transforms in :mod:`.rigid`.
 """
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["vertex_normals", "inside_polygon"]
+__all__ = ["vertex_normals", "inside_polygon", "distance_to_polyline"]
 
 
 def vertex_normals(vertices, triangles, *, weighting: str = "area") -> np.ndarray:
@@ -56,3 +56,18 @@ def inside_polygon(points, polygon) -> np.ndarray:
             xi = x1 + (y - y1) * (x2 - x1) / (y2 - y1)
         inside ^= crosses & (x < xi)
     return inside
+
+
+def distance_to_polyline(points: np.ndarray, polyline: np.ndarray, closed: bool = False) -> np.ndarray:
+    """Euclidean distance of each point (n, d) to a polyline (p, d), in any dimension;
+    ``closed`` joins the last vertex to the first."""
+    P = np.asarray(points, np.float64)
+    L = np.asarray(polyline, np.float64)
+    if closed:
+        L = np.vstack([L, L[:1]])
+    a, b = L[:-1], L[1:]
+    ab = b - a
+    t = np.einsum("nsk,sk->ns", P[:, None, :] - a[None], ab) / np.maximum(np.sum(ab * ab, axis=1), 1e-12)
+    t = np.clip(t, 0.0, 1.0)
+    closest = a[None] + t[..., None] * ab[None]
+    return np.min(np.linalg.norm(P[:, None, :] - closest, axis=2), axis=1)

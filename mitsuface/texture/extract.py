@@ -180,6 +180,12 @@ def _inverse_color_transform(I, ct):
     return (np.asarray(I, np.float64) - o) / np.where(np.abs(g) < 1e-6, 1e-6, g)
 
 
+def _undo_contrast(y: np.ndarray, contrast: float) -> np.ndarray:
+    """The colour-contrast step of the colour transform undone: ``I`` from
+    ``y = c I + (1 - c) L(I)`` (``L(y) = L(I)``), (N, 3); ``contrast`` must be > 0."""
+    return (y - (1.0 - contrast) * (y @ LUM)[:, None]) / contrast
+
+
 def extract_texture(model: MorphableModel, image: np.ndarray, params: RenderParameters, *,
                     landmarks: np.ndarray | None = None, renderer: str = "pbr",
                     settings: ExtractionSettings = ExtractionSettings(), seed: int = 0) -> TextureExtraction:
@@ -238,9 +244,7 @@ def extract_texture(model: MorphableModel, image: np.ndarray, params: RenderPara
         den = np.maximum((M * S) @ LUM, 1e-6)
         rho = M * (num / den)[:, None]
     else:
-        Ly = y @ LUM
-        I = (y - (1.0 - ct.contrast) * Ly[:, None]) / ct.contrast
-        rho = (I - B) / np.maximum(S, 1e-6)
+        rho = (_undo_contrast(y, ct.contrast) - B) / np.maximum(S, 1e-6)
     # confidence
     v = -P / np.maximum(np.linalg.norm(P, axis=1, keepdims=True), 1e-9)
     conf = seen.astype(np.float64) * _ramp(np.einsum("ij,ij->i", N, v), *s.view_cos)

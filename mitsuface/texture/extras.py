@@ -62,14 +62,9 @@ class ExtrasAlbedo:
 
 def _depth_inside(xy: np.ndarray, polygon: np.ndarray) -> np.ndarray:
     """Distance (px) of points inside ``polygon`` to its outline; 0 outside."""
-    from ..model.geometry import inside_polygon
+    from ..model.geometry import distance_to_polyline, inside_polygon
 
-    a, b = polygon, np.roll(polygon, -1, axis=0)
-    ab = b - a
-    t = np.clip(np.einsum("nkj,kj->nk", xy[:, None] - a[None], ab) / np.maximum((ab * ab).sum(1), 1e-12), 0, 1)
-    closest = a[None] + t[..., None] * ab[None]
-    d = np.linalg.norm(xy[:, None] - closest, axis=2).min(axis=1)
-    return np.where(inside_polygon(xy, polygon), d, 0.0)
+    return np.where(inside_polygon(xy, polygon), distance_to_polyline(xy, polygon, closed=True), 0.0)
 
 
 def extract_extras(model: MorphableModel, image: np.ndarray, params: RenderParameters, *,
@@ -92,7 +87,8 @@ def extract_extras(model: MorphableModel, image: np.ndarray, params: RenderParam
     from ..render.relight import CAVITY_MATERIAL, EXTRAS_MATERIAL
     from ..render.scene_file import head_extras
     from ..render.texture_queries import ambient_occlusion, directed_shading, vertex_normals, visibility_and_shadow
-    from .extract import LUM, ExtractionSettings, _clipped, _inverse_color_transform, _ramp, sample_bilinear
+    from .extract import (LUM, ExtractionSettings, _clipped, _inverse_color_transform, _ramp, _undo_contrast,
+                          sample_bilinear)
 
     t0 = time.perf_counter()
     s = settings or ExtractionSettings()
@@ -134,8 +130,7 @@ def extract_extras(model: MorphableModel, image: np.ndarray, params: RenderParam
     if grey:
         rho = Cx * (((y - B) @ LUM) / np.maximum((Cx * S) @ LUM, 1e-6))[:, None]
     else:
-        Ly = y @ LUM
-        rho = ((y - (1.0 - ct.contrast) * Ly[:, None]) / ct.contrast - B) / np.maximum(S, 1e-6)
+        rho = (_undo_contrast(y, ct.contrast) - B) / np.maximum(S, 1e-6)
     # confidence
     view = -P / np.maximum(np.linalg.norm(P, axis=1, keepdims=True), 1e-9)
     conf = seen * _ramp(np.einsum("ij,ij->i", N, view), *s.view_cos)
@@ -179,7 +174,7 @@ def extract_extras(model: MorphableModel, image: np.ndarray, params: RenderParam
         if grey:
             ratio = np.repeat(((y @ LUM) / np.maximum(r @ LUM, 1e-6))[:, None], 3, 1)
         else:
-            ratio = ((y - (1.0 - ct.contrast) * (y @ LUM)[:, None]) / ct.contrast) / np.maximum(r, 1e-6)
+            ratio = _undo_contrast(y, ct.contrast) / np.maximum(r, 1e-6)
         ratio = np.where(np.isfinite(ratio), np.clip(ratio, 0.5, 2.0), 1.0)
         rho = np.where((conf > 0)[:, None], np.clip(rho * ratio, 0.0, 1.0), rho)
         colors = conf[:, None] * rho + (1.0 - conf[:, None]) * Cx

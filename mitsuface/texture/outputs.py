@@ -30,7 +30,7 @@ from ..model.morphable import MorphableModel
 from .extract import ExtractionSettings, TextureExtraction, blend_extractions, extract_texture
 from .extras import ExtrasAlbedo, blend_extras, extract_extras
 
-__all__ = ["TEXTURE_FORMAT", "TEXTURE_VERSION", "extract_from_fit", "write_texture_files", "write_fit_texture",
+__all__ = ["TEXTURE_FORMAT", "TEXTURE_VERSION", "extract_from_fit", "write_texture_files", "fit_texture",
            "read_texture", "read_extras", "extras_from_fit", "refine_from_fit"]
 
 TEXTURE_FORMAT = "mitsuface-texture"
@@ -208,15 +208,13 @@ def read_extras(path, model: MorphableModel) -> np.ndarray:
     return np.asarray(rgb[0], np.float32)
 
 
-def write_fit_texture(model: MorphableModel, pf, folder, *, renderer: str = "pbr",
-                      settings: ExtractionSettings = ExtractionSettings()) -> dict[str, Path]:
-    """Extract the texture of a :class:`mitsuface.fit.pipeline.PhotoFit` (all its photos,
-    blended) and write the files of the module docstring into ``folder``."""
+def fit_texture(model: MorphableModel, pf, *, renderer: str = "pbr",
+                settings: ExtractionSettings = ExtractionSettings()) -> tuple[TextureExtraction, ExtrasAlbedo]:
+    """The texture and the extras' colours of a :class:`mitsuface.fit.pipeline.PhotoFit`
+    (all its photos, blended)."""
     views = ([ph.image for ph in pf.photos], pf.result.params, [ph.landmarks for ph in pf.photos])
     ex = extract_from_fit(model, *views, renderer=renderer, settings=settings)
-    extras = extras_from_fit(model, *views, renderer=renderer, settings=settings, texture=ex.albedo)
-    return write_texture_files(model, ex, pf.result.params[0], folder, renderer=renderer, settings=settings,
-                               extras=extras)
+    return ex, extras_from_fit(model, *views, renderer=renderer, settings=settings, texture=ex.albedo)
 
 
 TEXTURE_FILES = ("albedo.exr", "albedo.png", "confidence.png", "lit.png", "face.obj", "face.mtl", "face.png",
