@@ -37,6 +37,10 @@ def test_file_is_small_and_self_describing(model):
     assert md["color_model"]["kind"] == "synthetic"
     assert set(md["attributes"]) == {a.name for a in model.attributes}
     assert (default_model_path().parent / "LICENSE-ICT-FaceKit.txt").is_file()
+    # the id is stored in the file: computed at load it would hash the bases as
+    # re-orthonormalised by LAPACK, whose last bits differ between numpy builds (numpy
+    # 2.4.6 gave another id than the one the shipped fits, maps and references carry)
+    assert md["id"] == model.id == "ict-face-1cc90cc70962e776"
 
 
 def test_contents(model):
