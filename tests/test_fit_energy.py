@@ -105,7 +105,7 @@ def _fd_check(x0, energy, entries, rel_tol, only_terms=None):
 
 
 LANDMARK_ENTRIES = [("shape", 0, 0.01), ("shape", 1, 0.01), ("0.expression", 0, 0.01), ("0.rotation", 0, 1e-3),
-                    ("0.rotation", 2, 1e-3), ("0.translation", 0, 0.2), ("0.translation", 2, 1.0),
+                    ("0.rotation", 2, 1e-3), ("0.translation", 0, 0.2), ("0.translation", 2, 0.3),
                     ("0.focal", 0, 1.0)]
 
 

@@ -8,9 +8,11 @@ import numpy as np
 from mitsuface.model.expressions import ExpressionPrior
 import pytest
 
-from mitsuface.fit.landmark_fit import (DEFAULT_FOCAL_FACTOR, EXPRESSION_BOUNDS, LandmarkFit,
-                                        default_camera_for_image, estimate_pose, fit_landmarks,
-                                        model_landmarks, validate_landmarks)
+from mitsuface.fit.landmark_fit import (BROW_LANDMARKS, BROW_SIGMA_FACTOR, DEFAULT_FOCAL_FACTOR,
+                                        EXPRESSION_BOUNDS, JAW_LANDMARKS, JAW_SIGMA_FACTOR,
+                                        NASION_LANDMARK, NASION_SIGMA_FACTOR, LandmarkFit,
+                                        default_camera_for_image, definition_weights, estimate_pose,
+                                        fit_landmarks, model_landmarks, validate_landmarks)
 from mitsuface.model import Blendshapes, IBUG68_NAMES, MorphableModel, PcaModel
 from mitsuface.params import Camera, Pose, project_points
 
@@ -353,3 +355,35 @@ def test_model_without_ibug_landmarks_is_refused(tiny_model):
     bare = dataclasses.replace(tiny_model, landmark_names=(), landmark_vertices=np.zeros(0, np.int32))
     with pytest.raises(ValueError, match="68 iBUG"):
         fit_landmarks(bare, np.zeros((68, 2)), CAM)
+
+
+def test_definition_weights():
+    w = definition_weights()
+    assert w.shape == (68,)
+    assert np.allclose(w[list(JAW_LANDMARKS)], 1 / JAW_SIGMA_FACTOR ** 2)
+    assert np.allclose(w[list(BROW_LANDMARKS)], 1 / BROW_SIGMA_FACTOR ** 2)
+    assert w[NASION_LANDMARK] == pytest.approx(1 / NASION_SIGMA_FACTOR ** 2)
+    assert np.all(w[36:68] == 1.0) and np.all(w[28:36] == 1.0)
+    assert np.all(definition_weights(1.0, 1.0, 1.0) == 1.0)
+    with pytest.raises(ValueError, match="brow_sigma_factor"):
+        definition_weights(brow_sigma_factor=0.0)
+
+
+def test_high_eyebrows_do_not_tilt_the_head():
+    """A person whose eyebrow hair sits 6 mm above the model's brow vertices: at full
+    weight the brow landmarks pitch the fitted head; at their default (definition) weight
+    the pitch error is at most half as large."""
+    from mitsuface.data import load_default_model
+
+    m = load_default_model()
+    c = m.mean_coefficients()
+    X = model_landmarks(m, c).copy()
+    X[list(BROW_LANDMARKS), 1] += 6.0
+    true = Pose(math.radians(10), 0.0, 0.0, (0.0, 0.0, -650.0))
+    x = project_points(true.transform(X), CAM)
+    pitch = {}
+    for label, factor in (("full", 1.0), ("default", BROW_SIGMA_FACTOR)):
+        fit = fit_landmarks(m, x, CAM, brow_sigma_factor=factor)
+        pitch[label] = abs(math.degrees(fit.pose.elevation_rad))
+    assert pitch["full"] > 1.0
+    assert pitch["default"] < 0.5 * pitch["full"]

@@ -72,12 +72,17 @@ from ..params import Camera, Pose, project_points
 __all__ = ["LandmarkFit", "estimate_pose", "fit_landmarks", "default_camera_for_image",
            "model_landmarks", "validate_landmarks", "JAW_LANDMARKS", "CHIN_LANDMARK",
            "DEFAULT_FOCAL_FACTOR", "LANDMARK_SIGMA_MM", "EXPRESSION_BOUNDS",
-           "CONTOUR_BAND_FRACTION"]
+           "CONTOUR_BAND_FRACTION", "BROW_LANDMARKS", "NASION_LANDMARK", "JAW_SIGMA_FACTOR",
+           "BROW_SIGMA_FACTOR", "NASION_SIGMA_FACTOR", "definition_weights"]
 
 N_LANDMARKS = 68
 JAW_LANDMARKS = tuple(range(17))
 """iBUG jaw-contour landmarks (0-based): 0-7 one side, 8 the chin, 9-16 the other side."""
 CHIN_LANDMARK = 8
+BROW_LANDMARKS = tuple(range(17, 27))
+"""iBUG eyebrow landmarks (0-based)."""
+NASION_LANDMARK = 27
+"""iBUG 28 (1-based): the top of the nose bridge, between the eyes."""
 INNER_LANDMARKS = tuple(range(17, 68))
 
 DEFAULT_FOCAL_FACTOR = 1.4
@@ -104,6 +109,38 @@ and a model's jaw landmark vertices follow one annotation convention: measured o
 scan (``scripts/bench_real.py``), jaw landmarks at full weight made the landmark-only fit
 shrink the face and pull it 70-90 mm (11-14 %) towards the camera; at 0.3 of the weight
 (factor 1.8) still 34-39 mm; with factor 4 and 4 mm landmark noise (the defaults) 10-25 mm."""
+BROW_SIGMA_FACTOR = 2.0
+"""Noise of the 10 eyebrow landmarks relative to the inner ones.  They mark the eyebrow
+*hair*, which sits at a person's own height on the brow ridge, while the model's brow
+landmarks are fixed vertices of the skin.  Measured on the real scan (``scripts/bench_real.py``):
+the default model's mean face puts its brow landmarks 4.3 mm above the scan's when the
+inner landmarks are aligned, and at full weight they tilted the landmark-only fit's head
+by 4-8 degrees of pitch; at factor 2 (with :data:`NASION_SIGMA_FACTOR` 3) the landmark-only
+fit's NoW error falls from 1.056 to 1.004 mm on average over the four views (1.025 / 0.992
+/ 1.175 / 1.032 -> 0.983 / 0.987 / 1.031 / 1.015)."""
+NASION_SIGMA_FACTOR = 3.0
+"""Noise of landmark 27 (the top of the nose bridge) relative to the inner ones: a point on a
+smooth saddle that annotators place anywhere along a centimetre of the bridge (on the real
+scan the mean face's is 9.6 mm below the scan's).  Factor 3: see :data:`BROW_SIGMA_FACTOR`."""
+
+
+def definition_weights(jaw_sigma_factor: float = JAW_SIGMA_FACTOR,
+                       brow_sigma_factor: float = BROW_SIGMA_FACTOR,
+                       nasion_sigma_factor: float = NASION_SIGMA_FACTOR) -> np.ndarray:
+    """(68,) weights of the landmarks for how consistently they are defined: 1 for the eyes,
+    nose and mouth, 1 / factor^2 for the jaw outline, the eyebrows and the nose bridge's top.
+    The landmark fit and the photometric fit's landmark term share them."""
+    for k, v in (("jaw_sigma_factor", jaw_sigma_factor), ("brow_sigma_factor", brow_sigma_factor),
+                 ("nasion_sigma_factor", nasion_sigma_factor)):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
+            raise ValueError(f"{k} must be a number > 0, got {v!r}")
+    w = np.ones(N_LANDMARKS)
+    w[list(JAW_LANDMARKS)] = 1.0 / jaw_sigma_factor ** 2
+    w[list(BROW_LANDMARKS)] = 1.0 / brow_sigma_factor ** 2
+    w[NASION_LANDMARK] = 1.0 / nasion_sigma_factor ** 2
+    return w
+
+
 CONTOUR_BAND_FRACTION = 0.35
 """Width of the contour candidate band inside the jaw line, as a fraction of the face
 width (distance between iBUG landmarks 0 and 16): ~50 mm on the default model, enough
@@ -569,6 +606,8 @@ def fit_landmarks(model: MorphableModel, image_points, camera: Camera, *,
                   landmark_weights=None,
                   landmark_sigma_mm: float = LANDMARK_SIGMA_MM,
                   jaw_sigma_factor: float = JAW_SIGMA_FACTOR,
+                  brow_sigma_factor: float = BROW_SIGMA_FACTOR,
+                  nasion_sigma_factor: float = NASION_SIGMA_FACTOR,
                   expression_prior: ExpressionPrior | None = None) -> LandmarkFit:
     """Fit pose, shape and expression to 68 iBUG landmarks (see the module docstring).
 
@@ -588,8 +627,9 @@ def fit_landmarks(model: MorphableModel, image_points, camera: Camera, *,
         landmark_weights: optional (68,) non-negative weights (e.g. 0 for a landmark
             known to be wrong).
         landmark_sigma_mm: assumed landmark noise on the face, mm.
-        jaw_sigma_factor: the jaw-contour landmarks' noise in units of ``landmark_sigma_mm``
-            (their weight is its inverse square).
+        jaw_sigma_factor, brow_sigma_factor, nasion_sigma_factor: the jaw-contour, eyebrow
+            and nose-bridge-top landmarks' noise in units of ``landmark_sigma_mm`` (their
+            weight is its inverse square; :func:`definition_weights`).
         expression_prior: the prior of blendshape weights (default
             :class:`~mitsuface.model.expressions.ExpressionPrior()`), times
             ``expression_prior_weight``.
@@ -608,10 +648,7 @@ def fit_landmarks(model: MorphableModel, image_points, camera: Camera, *,
     w_user = np.ones(N_LANDMARKS) if landmark_weights is None else np.asarray(landmark_weights, np.float64)
     if w_user.shape != (N_LANDMARKS,) or np.any(~np.isfinite(w_user)) or np.any(w_user < 0):
         raise ValueError("landmark_weights must be 68 finite numbers >= 0")
-    if not jaw_sigma_factor > 0:
-        raise ValueError(f"jaw_sigma_factor must be > 0, got {jaw_sigma_factor}")
-    w_user = w_user.copy()
-    w_user[list(JAW_LANDMARKS)] /= jaw_sigma_factor ** 2
+    w_user = w_user * definition_weights(jaw_sigma_factor, brow_sigma_factor, nasion_sigma_factor)
 
     n = model.n_vertices
     Bs = model.shape.scaled_basis[:, :ns].astype(np.float64).reshape(n, 3, ns)

@@ -32,7 +32,7 @@ from typing import Any, Mapping
 
 from ..io.errors import InputFileError
 from ..model.expressions import ExpressionPrior
-from .landmark_fit import JAW_SIGMA_FACTOR, LANDMARK_SIGMA_MM
+from .landmark_fit import BROW_SIGMA_FACTOR, JAW_SIGMA_FACTOR, LANDMARK_SIGMA_MM, NASION_SIGMA_FACTOR
 
 _EP = ExpressionPrior()
 
@@ -88,6 +88,9 @@ class EnergyWeights:
         sigma_landmark_px: if set, σ_F in pixels of the *input* image instead.
         jaw_landmark_weight: relative weight of the 17 jaw-contour landmarks (an outline,
             placed least consistently; 1 / :data:`~mitsuface.fit.landmark_fit.JAW_SIGMA_FACTOR`²).
+        brow_landmark_weight, nasion_landmark_weight: the same for the 10 eyebrow landmarks
+            and the nose bridge's top (1 / :data:`~mitsuface.fit.landmark_fit.BROW_SIGMA_FACTOR`²,
+            1 / :data:`~mitsuface.fit.landmark_fit.NASION_SIGMA_FACTOR`²), as in the landmark fit.
         shape_prior, color_prior, expression_prior: multipliers of the priors (1 = the paper's Σ c²
             for shape and colour; the :class:`~mitsuface.model.expressions.ExpressionPrior`).
         expression_std, expression_symmetry, expression_sparsity: that expression prior.
@@ -108,6 +111,8 @@ class EnergyWeights:
     sigma_landmark_mm: float = LANDMARK_SIGMA_MM
     sigma_landmark_px: float | None = None
     jaw_landmark_weight: float = 1.0 / JAW_SIGMA_FACTOR ** 2
+    brow_landmark_weight: float = 1.0 / BROW_SIGMA_FACTOR ** 2
+    nasion_landmark_weight: float = 1.0 / NASION_SIGMA_FACTOR ** 2
     shape_prior: float = 1.0
     color_prior: float = 1.0
     expression_prior: float = 1.0
@@ -125,7 +130,8 @@ class EnergyWeights:
                 raise ValueError(f"EnergyWeights.{k} must be a number > 0, got {v!r}")
         if self.sigma_landmark_px is not None and not self.sigma_landmark_px > 0:
             raise ValueError(f"EnergyWeights.sigma_landmark_px must be > 0, got {self.sigma_landmark_px!r}")
-        for k in ("occlusion_threshold", "sigma_light_chroma", "jaw_landmark_weight", "shape_prior", "color_prior", "expression_prior",
+        for k in ("occlusion_threshold", "sigma_light_chroma", "jaw_landmark_weight", "brow_landmark_weight",
+                  "nasion_landmark_weight", "shape_prior", "color_prior", "expression_prior",
                   "expression_symmetry", "expression_sparsity"):
             v = getattr(self, k)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0:
@@ -274,6 +280,18 @@ window and the level of detail) spp_grad 1 there left the fits where spp_grad 2 
 1 in every stage cost 0.035 mm of shape error on average."""
 
 
+_N_SHAPE_FINE = 40
+"""Shape components the fine stage frees (of the default model's 56; the rest keep the
+landmark fit's values, 0).  On the real scan (``scripts/bench_real.py``, NoW median
+frontal / yaw+30 / yaw-45 / side-light, the mean of seeds 0 and 1): with all 56
+1.045 / 1.026 / 0.963 / 1.016 mm, with 40 0.982 / 0.999 / 0.984 / 0.991, with 30
+1.000 / 1.017 / 0.884 / 0.990 (the landmark-only start 0.984 / 0.986 / 1.031 / 1.015): the
+highest components' image gradient follows the skin's texture, which the colour model
+lacks, more than its shading.  On the synthetic faces (``scripts/bench_fit.py``, 10 faces
+drawn from all 56) 40 costs 0.03 mm of shape error against 56 (2.75 against 2.71 mm), 30
+costs 0.07 mm."""
+
+
 def default_schedule(final_resolution: int = 256) -> Schedule:
     """The default coarse-to-fine schedule ending at ``final_resolution`` px.
 
@@ -299,7 +317,8 @@ def default_schedule(final_resolution: int = 256) -> Schedule:
               n_shape=10, n_color=5, n_expression=12),
         Stage("medium", iterations=50, resolution=max(48, r // 2), spp=2, free=geo + ("color",) + _RHO,
               n_shape=30, n_color=10),
-        Stage("fine", iterations=40, resolution=r, spp=2, spp_grad=g, free=geo + ("color",) + _RHO),
+        Stage("fine", iterations=40, resolution=r, spp=2, spp_grad=g, free=geo + ("color",) + _RHO,
+              n_shape=_N_SHAPE_FINE),
         Stage("segments", iterations=30, resolution=r, spp=2, spp_grad=g, free=("color",), segmented=True,
               learning_rates={"color": 0.03}),
     ))
