@@ -121,11 +121,27 @@ fingerprint of what the render uses (for the check; unlike ``MorphableModel.id``
 does not change when the model file gains metadata or the id's definition changes)."""
 
 
+_FILE_ARRAYS = ("shape/mean", "shape/basis", "shape/std", "color/mean", "color/basis", "color/std",
+                "triangles", "expr/deltas")
+
+
 def render_fingerprint(model) -> str:
-    """sha256 (16 hex) of the arrays a render reads: means, scaled bases, triangles."""
+    """sha256 (16 hex) of the arrays a render reads: means, scaled bases, triangles.
+
+    The default model is fingerprinted by the arrays as stored in its file: loading
+    re-orthonormalises its float16 bases with LAPACK, whose last bits differ between numpy
+    builds (numpy 2.4.6 changed them), and a fingerprint of those would skip the test."""
     import hashlib
 
     h = hashlib.sha256()
+    if model.metadata.get("name") == "ict-face":
+        from mitsuface.data import default_model_path
+
+        z = np.load(default_model_path())
+        if model.id == json.loads(str(z["metadata"])).get("id"):
+            for k in _FILE_ARRAYS:
+                h.update(np.ascontiguousarray(z[k]).tobytes())
+            return "file-" + h.hexdigest()[:16]
     arrays = [model.shape.mean, model.shape.scaled_basis, model.color.mean, model.color.scaled_basis,
               model.triangles]
     if model.expressions is not None:
