@@ -29,8 +29,13 @@ default model's mean face:
   target and the fit re-rendered by the path tracer;
 * ``max_expression`` -- the largest expression weight of the fit (the scan is neutral);
 * ``scale`` -- the fitted face's size over the scan's (spread of the 51 inner landmarks);
+* ``light_deg`` -- the angle between the fitted and the true directed light;
 * stage energies -- whether any stage ended above its starting energy, and how many
   stages rose anywhere by more than 10 % above their start.
+
+``--uniform-albedo`` is a control experiment: the scan's geometry rendered with one uniform
+skin colour instead of its photo texture, so that what the texture does to the fit (its
+stubble, hair and the capture's own shading) can be told from what the geometry does.
 
 For einstein: the mean landmark error in px and in % of the inter-ocular distance (outer
 eye corners) of the full fit, the landmark-only fit and eos-py, against the ground truth.
@@ -182,20 +187,31 @@ def view_parameters(view: View):
     return cam, pose, il
 
 
-def render_view(scan: Scan, view: View, cache: Path):
-    """(image over grey, alpha, landmarks px, camera, pose) of one view (cached)."""
+UNIFORM_ALBEDO = (0.55, 0.38, 0.30)
+"""The control experiment's albedo (``--uniform-albedo``): a skin colour, the same everywhere."""
+
+
+def render_view(scan: Scan, view: View, cache: Path, uniform_albedo: bool = False):
+    """(image over grey, alpha, landmarks px, camera, pose, illumination) of one view (cached).
+
+    With ``uniform_albedo`` the scan's geometry is rendered with :data:`UNIFORM_ALBEDO`
+    instead of its photo texture: what then remains of an error is the geometry's and
+    the fitter's, not the texture's (stubble, hair, the capture's own shading)."""
     from mitsuface.params import project_points
     from mitsuface.render.mesh_render import render_textured_mesh
 
     cam, pose, il = view_parameters(view)
-    key = hashlib.sha1(repr((view, IMAGE_SIZE, TARGET_SPP, 2)).encode()).hexdigest()[:12]
-    path = cache / f"{view.name}_{key}.npz"
+    key = hashlib.sha1(repr((view, IMAGE_SIZE, TARGET_SPP, 2) + (("uniform",) if uniform_albedo else ())).encode()
+                       ).hexdigest()[:12]
+    path = cache / f"{view.name}{'_uniform' if uniform_albedo else ''}_{key}.npz"
     if path.exists():
         z = np.load(path)
         rgb, alpha = z["rgb"], z["alpha"]
     else:
+        texture = (np.ones_like(scan.texture) * np.asarray(UNIFORM_ALBEDO, np.float32) if uniform_albedo
+                   else scan.texture)
         rgb, alpha = render_textured_mesh(pose.transform(scan.vertices), scan.triangles, scan.texcoords,
-                                          scan.face_texcoords, scan.texture, cam, il, spp=TARGET_SPP, seed=7)
+                                          scan.face_texcoords, texture, cam, il, spp=TARGET_SPP, seed=7)
         cache.mkdir(parents=True, exist_ok=True)
         np.savez_compressed(path, rgb=rgb, alpha=alpha)
     image = rgb + (1.0 - alpha[..., None]) * BACKGROUND
@@ -292,7 +308,7 @@ def picture(path: Path, tiles: list[np.ndarray]) -> None:
 def run_view(model, scan: Scan, view: View, args, eos_fit, out_dir: Path) -> dict:
     from mitsuface.fit.pipeline import Photo, face_region_mask, fit_photos
 
-    image, alpha, lm, cam, pose, il = render_view(scan, view, out_dir / "cache")
+    image, alpha, lm, cam, pose, il = render_view(scan, view, out_dir / "cache", args.uniform_albedo)
     t0 = time.perf_counter()
     pf = fit_photos(model, [Photo(image, lm, view.name)], renderer=args.renderer, schedule=args.schedule_obj,
                     seed=args.seed)
@@ -313,7 +329,9 @@ def run_view(model, scan: Scan, view: View, args, eos_fit, out_dir: Path) -> dic
         row[label] = {"now": stats(d), "camera": stats(dc), "psnr_db": psnr(renders[label], image, m),
                       "expression": expression_report(model, c),
                       "scale": spread(V[model.ibug68]) / spread(scan.landmarks),
-                      "depth_mm": float(p.pose.translation_mm[2])}
+                      "depth_mm": float(p.pose.translation_mm[2]),
+                      "light_deg": math.degrees(math.acos(float(np.clip(
+                          np.dot(p.illumination.direction, il.direction), -1.0, 1.0))))}
     row["true_depth_mm"] = float(pose.translation_mm[2])
     row["stages"] = stage_report(pf.result.history)
     mean = model.mean_coefficients()
@@ -361,7 +379,7 @@ def run_einstein(model, args, eos_fit, out_dir: Path) -> dict:
 def print_table(rows: list[dict], einstein: dict | None) -> None:
     print()
     print(f"{'view':<11} {'method':<10} {'NoW med':>8} {'mean':>6} {'p90':>6} {'cam med':>8} {'PSNR':>6} "
-          f"{'max expr':>9} {'scale':>6} {'depth':>7}")
+          f"{'max expr':>9} {'scale':>6} {'depth':>7} {'light':>6}")
     for r in rows:
         for label in ("mean_face", "eos", "landmarks", "fit"):
             if label not in r:
@@ -372,8 +390,9 @@ def print_table(rows: list[dict], einstein: dict | None) -> None:
             ex = f"{x['expression']['max']:9.2f}" if "expression" in x else f"{'-':>9}"
             sc = f"{x['scale']:6.3f}" if "scale" in x else f"{'-':>6}"
             dp = f"{x['depth_mm']:7.0f}" if "depth_mm" in x else f"{r['true_depth_mm']:7.0f}" if label == "mean_face" else f"{'-':>7}"
+            li = f"{x['light_deg']:6.1f}" if label == "fit" and "light_deg" in x else f"{'-':>6}"
             print(f"{r['view']:<11} {label:<10} {x['now']['median']:8.3f} {x['now']['mean']:6.2f} "
-                  f"{x['now']['p90']:6.2f} {cam} {ps} {ex} {sc} {dp}")
+                  f"{x['now']['p90']:6.2f} {cam} {ps} {ex} {sc} {dp} {li}")
         rises = sum(1 for s in r["stages"].values() if s["max_rise"] > 0.10)
         ended = [n for n, s in r["stages"].items() if s["ended_higher"]]
         print(f"{'':<11} stages ended higher: {ended or 'none'}; rose >10 % anywhere: {rises}; "
@@ -399,6 +418,8 @@ def main(argv=None) -> int:
     ap.add_argument("--renderer", default="pbr", choices=("pbr", "phong"))
     ap.add_argument("--schedule", default=None, help="schedule TOML (default: the default schedule)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--uniform-albedo", action="store_true",
+                    help="control: render the scan with one uniform albedo instead of its texture")
     ap.add_argument("--out", default=str(ROOT / "out" / "bench_real"))
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
@@ -431,6 +452,7 @@ def main(argv=None) -> int:
     print_table(rows, einstein)
     if args.json:
         payload = {"views": rows, "einstein": einstein, "renderer": args.renderer,
+                   "uniform_albedo": bool(args.uniform_albedo),
                    "schedule": args.schedule_obj.to_dict(), "model_id": model.id,
                    "machine": platform.platform(), "time": time.strftime("%Y-%m-%d %H:%M:%S")}
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
