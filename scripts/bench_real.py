@@ -324,7 +324,7 @@ def run_view(model, scan: Scan, view: View, args, eos_fit, out_dir: Path) -> dic
                       scan.landmarks[list(NOW_LANDMARKS)])
         dc, _ = point_to_mesh(scan_cam, p.pose.transform(V), model.triangles)
         rgb, a = render_fit(model, p, args.renderer)
-        renders[label] = rgb + (1 - a[..., None]) * BACKGROUND
+        renders[label] = rgb * a[..., None] + (1 - a[..., None]) * BACKGROUND  # no colour offset on the background
         m = region * (alpha > 0.99) * (a > 0.99)
         row[label] = {"now": stats(d), "camera": stats(dc), "psnr_db": psnr(renders[label], image, m),
                       "expression": expression_report(model, c),
