@@ -201,7 +201,7 @@ def render_view(scan: Scan, view: View, cache: Path, uniform_albedo: bool = Fals
     from mitsuface.render.mesh_render import render_textured_mesh
 
     cam, pose, il = view_parameters(view)
-    key = hashlib.sha1(repr((view, IMAGE_SIZE, TARGET_SPP, 2) + (("uniform",) if uniform_albedo else ())).encode()
+    key = hashlib.sha1(repr((view, IMAGE_SIZE, TARGET_SPP, 2) + (("uniform", UNIFORM_ALBEDO) if uniform_albedo else ())).encode()
                        ).hexdigest()[:12]
     path = cache / f"{view.name}{'_uniform' if uniform_albedo else ''}_{key}.npz"
     if path.exists():
@@ -324,7 +324,7 @@ def run_view(model, scan: Scan, view: View, args, eos_fit, out_dir: Path) -> dic
                       scan.landmarks[list(NOW_LANDMARKS)])
         dc, _ = point_to_mesh(scan_cam, p.pose.transform(V), model.triangles)
         rgb, a = render_fit(model, p, args.renderer)
-        renders[label] = rgb * a[..., None] + (1 - a[..., None]) * BACKGROUND  # no colour offset on the background
+        renders[label] = rgb + (1 - a[..., None]) * BACKGROUND
         m = region * (alpha > 0.99) * (a > 0.99)
         row[label] = {"now": stats(d), "camera": stats(dc), "psnr_db": psnr(renders[label], image, m),
                       "expression": expression_report(model, c),

@@ -365,6 +365,11 @@ def test_definition_weights():
     assert w[NASION_LANDMARK] == pytest.approx(1 / NASION_SIGMA_FACTOR ** 2)
     assert np.all(w[36:68] == 1.0) and np.all(w[28:36] == 1.0)
     assert np.all(definition_weights(1.0, 1.0, 1.0) == 1.0)
+    assert definition_weights(np.float32(4.0), 2, np.int64(3))[0] == pytest.approx(1 / 16)
+    # the photometric stages' landmark term weighs the landmarks as the landmark fit does
+    from mitsuface.fit.schedule import EnergyWeights
+
+    assert np.allclose(EnergyWeights().landmark_weights(), w)
     with pytest.raises(ValueError, match="brow_sigma_factor"):
         definition_weights(brow_sigma_factor=0.0)
 

@@ -59,6 +59,7 @@ Usage::
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass
 
 import numpy as np
@@ -117,7 +118,7 @@ the default model's mean face puts its brow landmarks 4.3 mm above the scan's wh
 inner landmarks are aligned, and at full weight they tilted the landmark-only fit's head
 by 4-8 degrees of pitch; at factor 2 (with :data:`NASION_SIGMA_FACTOR` 3) the landmark-only
 fit's NoW error falls from 1.056 to 1.004 mm on average over the four views (1.025 / 0.992
-/ 1.175 / 1.032 -> 0.983 / 0.987 / 1.031 / 1.015)."""
+/ 1.175 / 1.032 -> 0.984 / 0.986 / 1.031 / 1.015)."""
 NASION_SIGMA_FACTOR = 3.0
 """Noise of landmark 27 (the top of the nose bridge) relative to the inner ones: a point on a
 smooth saddle that annotators place anywhere along a centimetre of the bridge (on the real
@@ -132,7 +133,7 @@ def definition_weights(jaw_sigma_factor: float = JAW_SIGMA_FACTOR,
     The landmark fit and the photometric fit's landmark term share them."""
     for k, v in (("jaw_sigma_factor", jaw_sigma_factor), ("brow_sigma_factor", brow_sigma_factor),
                  ("nasion_sigma_factor", nasion_sigma_factor)):
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:
+        if isinstance(v, bool) or not isinstance(v, numbers.Real) or not v > 0:
             raise ValueError(f"{k} must be a number > 0, got {v!r}")
     w = np.ones(N_LANDMARKS)
     w[list(JAW_LANDMARKS)] = 1.0 / jaw_sigma_factor ** 2

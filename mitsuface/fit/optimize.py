@@ -59,7 +59,6 @@ from ..model.expressions import Blendshapes, symmetric_pairs
 from ..model.morphable import MorphableModel
 from ..params import Camera, RenderParameters
 from .energy import light_chroma_prior, landmark_error, rho_prior, robust_image_error, sum_of_squares
-from .landmark_fit import BROW_LANDMARKS, JAW_LANDMARKS, NASION_LANDMARK
 from .schedule import Schedule, Stage
 
 __all__ = ["FitTarget", "FitEvent", "StageEnd", "FitResult", "FitDivergedError", "fit", "BOUNDS",
@@ -643,10 +642,7 @@ def _prepare_views(model, targets, state, stage, renderers, renderer_name):
         lms = None
         if tgt.landmarks is not None and stage.landmarks and model.has_ibug68:
             lm = np.asarray(tgt.landmarks, np.float64) * s
-            lw = np.ones(68, np.float32)
-            lw[list(JAW_LANDMARKS)] = w.jaw_landmark_weight
-            lw[list(BROW_LANDMARKS)] = w.brow_landmark_weight
-            lw[NASION_LANDMARK] = w.nasion_landmark_weight
+            lw = w.landmark_weights()
             lms = (_owned(Float(lm[:, 0])), _owned(Float(lm[:, 1])), _owned(Float(lw)),
                    UInt(np.asarray(mesh_model.ibug68, np.uint32)))
         target_px = r.image_to_pixels(img)

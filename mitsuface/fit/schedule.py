@@ -30,9 +30,12 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any, Mapping
 
+import numpy as np
+
 from ..io.errors import InputFileError
 from ..model.expressions import ExpressionPrior
-from .landmark_fit import BROW_SIGMA_FACTOR, JAW_SIGMA_FACTOR, LANDMARK_SIGMA_MM, NASION_SIGMA_FACTOR
+from .landmark_fit import (BROW_LANDMARKS, BROW_SIGMA_FACTOR, JAW_LANDMARKS, JAW_SIGMA_FACTOR, LANDMARK_SIGMA_MM,
+                           NASION_LANDMARK, NASION_SIGMA_FACTOR)
 
 _EP = ExpressionPrior()
 
@@ -137,6 +140,15 @@ class EnergyWeights:
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0:
                 raise ValueError(f"EnergyWeights.{k} must be a number >= 0, got {v!r}")
         object.__setattr__(self, "sigma_rho", MappingProxyType(dict(self.sigma_rho)))
+
+    def landmark_weights(self) -> np.ndarray:
+        """(68,) relative weights of the landmarks in E_F (the jaw, brow and nose-bridge-top
+        weights; 1 elsewhere), as :func:`~mitsuface.fit.landmark_fit.definition_weights`."""
+        w = np.ones(68, np.float32)
+        w[list(JAW_LANDMARKS)] = self.jaw_landmark_weight
+        w[list(BROW_LANDMARKS)] = self.brow_landmark_weight
+        w[NASION_LANDMARK] = self.nasion_landmark_weight
+        return w
 
     @property
     def expression(self) -> ExpressionPrior:
@@ -288,8 +300,10 @@ frontal / yaw+30 / yaw-45 / side-light, the mean of seeds 0 and 1): with all 56
 1.000 / 1.017 / 0.884 / 0.990 (the landmark-only start 0.984 / 0.986 / 1.031 / 1.015): the
 highest components' image gradient follows the skin's texture, which the colour model
 lacks, more than its shading.  On the synthetic faces (``scripts/bench_fit.py``, 10 faces
-drawn from all 56) 40 costs 0.03 mm of shape error against 56 (2.75 against 2.71 mm), 30
-costs 0.07 mm."""
+drawn from all 56) 40 costs 0.03 mm of shape error against 56 (2.746 against 2.714 mm), 30
+costs 0.07 mm; 30 scores better on the scan on average (0.973 against 0.989 mm) but worse at
+yaw+30 and frontal, and costs more on the synthetic faces.  The same 40 applies to any model
+(as the medium stage's 30 does); a model with fewer components frees all of them."""
 
 
 def default_schedule(final_resolution: int = 256) -> Schedule:
@@ -299,6 +313,7 @@ def default_schedule(final_resolution: int = 256) -> Schedule:
     with a wrong light the first shape steps explain the brightness with the geometry
     (measured: the shape error of a clean synthetic fit rose from 3.1 to 3.6 mm in its
     coarse stage), and with real skin texture it locked in a worse shape.
+    The medium stage frees 30 shape components, the fine stage :data:`_N_SHAPE_FINE` (40).
     The segments stage fits each segment's colour coefficients alone (the paper fits shape
     and colour there): on the real scan its per-segment shape freedom made the NoW error
     worse in 3 of 4 views (by 0.07-0.24 mm) while the colour gains the region detail.
