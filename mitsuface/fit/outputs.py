@@ -75,21 +75,27 @@ def _curves(history, width: int, height: int) -> np.ndarray:
 
 
 def report_image(photo: np.ndarray, fit_rgb: np.ndarray, alpha: np.ndarray, views: list[np.ndarray],
-                 history, tile: int = 256, box: tuple[int, int, int] | None = None) -> np.ndarray:
-    """input | fit | overlay | residual on top, novel views and energy curves below.
+                 history, tile: int = 256, box: tuple[int, int, int] | None = None,
+                 recon: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """input | fit (or the reconstruction) | overlay | residual on top, novel views and energy
+    curves below.
 
     ``box`` = (x0, y0, size) crops the top row to the face (see ``pipeline.face_crop``).
+    ``recon`` = (rgb, alpha): the reconstruction in the photo's camera (extracted texture,
+    eyes, mouth and teeth) shown as the second picture instead of the fit's render, whose
+    mesh has openings there; the overlay and the residual stay the fit's.
     """
-    if box is not None:
-        from .pipeline import _crop
+    from .pipeline import _crop
 
-        x0, y0, size = box
-        photo, fit_rgb = _crop(photo, x0, y0, size)[0], _crop(fit_rgb, x0, y0, size)[0]
-        alpha = _crop(alpha, x0, y0, size)[0]
+    def crop(a):
+        return a if box is None else _crop(a, *box)[0]
+
+    photo, fit_rgb, alpha = crop(photo), crop(fit_rgb), crop(alpha)
+    shown = fit_rgb * alpha[..., None] if recon is None else crop(recon[0]) * crop(recon[1])[..., None]
     overlay = alpha[..., None] * fit_rgb + (1 - alpha[..., None]) * photo
     resid = np.abs(fit_rgb - photo).mean(axis=-1) * alpha
     resid_rgb = np.stack([np.clip(resid * 4, 0, 1)] * 3, -1) * np.array([1.0, 0.35, 0.1], np.float32)
-    top = np.concatenate([_tile(photo, tile), _tile(fit_rgb * alpha[..., None], tile), _tile(overlay, tile),
+    top = np.concatenate([_tile(photo, tile), _tile(shown, tile), _tile(overlay, tile),
                           _tile(resid_rgb, tile)], axis=1)
     bottom_tiles = [_tile(v, tile) for v in views[:3]]
     while len(bottom_tiles) < 3:
@@ -167,6 +173,10 @@ def write_fit_outputs(model: MorphableModel, pf: PhotoFit, out, *, renderer: str
                 view = partial(FaceRenderer(model, vcam, RenderSettings(
                     renderer=renderer, integrator=integ, spp=spp, pixel_filter="gaussian",
                     segmented=p.coefficients.segmented)).render_numpy, spp=spp)
+            recon = None
+            if tex is not None:
+                r_rgb, r_alpha = render_textured(model, pr, tex, camera=cam, spp=spp, seed=i, extra_colors=extra)
+                recon = (as_photo(r_rgb, p), r_alpha)
             views = []
             for az in (-math.pi / 4, 0.0, math.pi / 4):
                 v_rgb, v_alpha = view(novel_view(p, az).replace(camera=vcam))
@@ -181,7 +191,8 @@ def write_fit_outputs(model: MorphableModel, pf: PhotoFit, out, *, renderer: str
                 f"residual{sfx}.png": lambda path: write_png(path, np.clip(resid * 4, 0, 1)),
                 f"novel_views{sfx}.png": lambda path: write_png(path, np.concatenate(views, axis=1)),
                 f"report{sfx}.png": lambda path: write_png(path, report_image(photo_small, rgb, alpha, views,
-                                                                             pf.result.history, box=box)),
+                                                                             pf.result.history, box=box,
+                                                                             recon=recon)),
             }
             for name, writer in files.items():
                 writer(tmp / name)
