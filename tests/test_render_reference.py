@@ -87,6 +87,13 @@ def case_parameters(model_kind: str, camera: Camera, directed_scale: float = 1.0
         color_transform=ColorTransform((1.05, 1.0, 0.95), (0.0, 0.0, 0.0), 1.0))
 
 
+def case_source(kind: str) -> Path | None:
+    """The file a case's model is loaded from (None: built in memory)."""
+    from mitsuface.data import default_model_path
+
+    return None if kind == "tiny" else default_model_path()
+
+
 def load_case_model(kind: str):
     if kind == "tiny":
         sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -125,23 +132,21 @@ _FILE_ARRAYS = ("shape/mean", "shape/basis", "shape/std", "color/mean", "color/b
                 "triangles", "expr/deltas")
 
 
-def render_fingerprint(model) -> str:
+def render_fingerprint(model, source: Path | None = None) -> str:
     """sha256 (16 hex) of the arrays a render reads: means, scaled bases, triangles.
 
-    The default model is fingerprinted by the arrays as stored in its file: loading
-    re-orthonormalises its float16 bases with LAPACK, whose last bits differ between numpy
-    builds (numpy 2.4.6 changed them), and a fingerprint of those would skip the test."""
+    A model loaded from ``source`` (the default model's file) is fingerprinted by the arrays
+    as stored there: loading re-orthonormalises float16 bases with LAPACK, whose last bits
+    differ between numpy builds (numpy 2.4.6 changed them), and a fingerprint of those
+    would skip the test."""
     import hashlib
 
     h = hashlib.sha256()
-    if model.metadata.get("name") == "ict-face":
-        from mitsuface.data import default_model_path
-
-        z = np.load(default_model_path())
-        if model.id == json.loads(str(z["metadata"])).get("id"):
-            for k in _FILE_ARRAYS:
-                h.update(np.ascontiguousarray(z[k]).tobytes())
-            return "file-" + h.hexdigest()[:16]
+    if source is not None:
+        z = np.load(source)
+        for k in _FILE_ARRAYS:
+            h.update(np.ascontiguousarray(z[k]).tobytes())
+        return "file-" + h.hexdigest()[:16]
     arrays = [model.shape.mean, model.shape.scaled_basis, model.color.mean, model.color.scaled_basis,
               model.triangles]
     if model.expressions is not None:
@@ -157,13 +162,13 @@ def reference_model(name: str) -> dict:
     return json.loads(MODELS.read_text()).get(name, {})
 
 
-def write_reference(name: str, rgba: np.ndarray, model) -> Path:
+def write_reference(name: str, rgba: np.ndarray, model, source: Path | None = None) -> Path:
     from mitsuface.io.image import write_exr, write_png
 
     path = write_exr(reference_path(name), rgba[..., :3], {"alpha": rgba[..., 3]})
     write_png(REFERENCE_DIR / "preview" / f"{name}.png", rgba[..., :3])
     info = json.loads(MODELS.read_text()) if MODELS.is_file() else {}
-    info[name] = {"model_id": model.id, "fingerprint": render_fingerprint(model)}
+    info[name] = {"model_id": model.id, "fingerprint": render_fingerprint(model, source)}
     MODELS.write_text(json.dumps(dict(sorted(info.items())), indent=1) + "\n")
     return path
 
@@ -211,7 +216,7 @@ def test_render_matches_reference(variant, tiny_model, name):
     if not reference_path(name).is_file():
         pytest.skip(f"no reference {reference_path(name)}; run python tests/test_render_reference.py")
     made_with = reference_model(name)
-    if made_with.get("fingerprint") != render_fingerprint(model):
+    if made_with.get("fingerprint") != render_fingerprint(model, case_source(case.model)):
         msg = (f"{reference_path(name)} was rendered with model {made_with.get('model_id')}, this is "
                f"{model.id} (fingerprints differ); regenerate with python tests/test_render_reference.py")
         if case.model == "default":  # the default model is rebuilt by scripts/build_default_model.py
@@ -256,7 +261,7 @@ def regenerate(names=None, *, noise: bool = True) -> None:
             print(f"{name}: skipped (no default model)")
             continue
         rgba = render_case(case, model)
-        path = write_reference(name, rgba, model)
+        path = write_reference(name, rgba, model, case_source(case.model))
         msg = f"{name}: wrote {path} ({path.stat().st_size / 1024:.0f} KB)"
         if noise:
             m, x, b = measure_noise(case, model)

@@ -74,7 +74,7 @@ __all__ = ["LandmarkFit", "estimate_pose", "fit_landmarks", "default_camera_for_
            "model_landmarks", "validate_landmarks", "JAW_LANDMARKS", "CHIN_LANDMARK",
            "DEFAULT_FOCAL_FACTOR", "LANDMARK_SIGMA_MM", "EXPRESSION_BOUNDS",
            "CONTOUR_BAND_FRACTION", "BROW_LANDMARKS", "NASION_LANDMARK", "JAW_SIGMA_FACTOR",
-           "BROW_SIGMA_FACTOR", "NASION_SIGMA_FACTOR", "definition_weights"]
+           "BROW_SIGMA_FACTOR", "NASION_SIGMA_FACTOR", "definition_weights", "group_weights"]
 
 N_LANDMARKS = 68
 JAW_LANDMARKS = tuple(range(17))
@@ -135,10 +135,16 @@ def definition_weights(jaw_sigma_factor: float = JAW_SIGMA_FACTOR,
                  ("nasion_sigma_factor", nasion_sigma_factor)):
         if isinstance(v, bool) or not isinstance(v, numbers.Real) or not v > 0:
             raise ValueError(f"{k} must be a number > 0, got {v!r}")
+    return group_weights(1.0 / jaw_sigma_factor ** 2, 1.0 / brow_sigma_factor ** 2, 1.0 / nasion_sigma_factor ** 2)
+
+
+def group_weights(jaw: float, brow: float, nasion: float) -> np.ndarray:
+    """(68,) landmark weights: ``jaw`` for the jaw outline, ``brow`` for the eyebrows,
+    ``nasion`` for the nose bridge's top, 1 for the others."""
     w = np.ones(N_LANDMARKS)
-    w[list(JAW_LANDMARKS)] = 1.0 / jaw_sigma_factor ** 2
-    w[list(BROW_LANDMARKS)] = 1.0 / brow_sigma_factor ** 2
-    w[NASION_LANDMARK] = 1.0 / nasion_sigma_factor ** 2
+    w[list(JAW_LANDMARKS)] = jaw
+    w[list(BROW_LANDMARKS)] = brow
+    w[NASION_LANDMARK] = nasion
     return w
 
 

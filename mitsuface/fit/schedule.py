@@ -34,8 +34,8 @@ import numpy as np
 
 from ..io.errors import InputFileError
 from ..model.expressions import ExpressionPrior
-from .landmark_fit import (BROW_LANDMARKS, BROW_SIGMA_FACTOR, JAW_LANDMARKS, JAW_SIGMA_FACTOR, LANDMARK_SIGMA_MM,
-                           NASION_LANDMARK, NASION_SIGMA_FACTOR)
+from .landmark_fit import (BROW_SIGMA_FACTOR, JAW_SIGMA_FACTOR, LANDMARK_SIGMA_MM, NASION_SIGMA_FACTOR,
+                           group_weights)
 
 _EP = ExpressionPrior()
 
@@ -144,11 +144,8 @@ class EnergyWeights:
     def landmark_weights(self) -> np.ndarray:
         """(68,) relative weights of the landmarks in E_F (the jaw, brow and nose-bridge-top
         weights; 1 elsewhere), as :func:`~mitsuface.fit.landmark_fit.definition_weights`."""
-        w = np.ones(68, np.float32)
-        w[list(JAW_LANDMARKS)] = self.jaw_landmark_weight
-        w[list(BROW_LANDMARKS)] = self.brow_landmark_weight
-        w[NASION_LANDMARK] = self.nasion_landmark_weight
-        return w
+        return group_weights(self.jaw_landmark_weight, self.brow_landmark_weight,
+                             self.nasion_landmark_weight).astype(np.float32)
 
     @property
     def expression(self) -> ExpressionPrior:
