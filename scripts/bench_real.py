@@ -24,9 +24,9 @@ default model's mean face:
 * ``camera_median_mm`` -- the same distances in the camera frame with no alignment at all
   (the fitted pose and scale as they are; not defined for eos' orthographic camera or the
   mean face);
-* ``psnr_db`` -- PSNR (peak 1, linear RGB) in the face region (inside the ground-truth
-  landmarks' face polygon where both the target and the fit cover the pixel) between the
-  target and the fit re-rendered by the path tracer;
+* ``psnr_db`` -- PSNR (peak 1, linear RGB) in the face region (the ground-truth
+  landmarks' :func:`~mitsuface.fit.pipeline.face_region_mask`, where both the target and
+  the fit cover the pixel) between the target and the fit re-rendered by the path tracer;
 * ``max_expression`` -- the largest expression weight of the fit (the scan is neutral);
 * ``scale`` -- the fitted face's size over the scan's (spread of the 51 inner landmarks);
 * ``light_deg`` -- the angle between the fitted and the true directed light;
@@ -73,7 +73,14 @@ SFM_DIR = SHARED / "sfm"
 EINSTEIN = SHARED / "images" / "einstein.jpg"
 
 IMAGE_SIZE = 512
-TARGET_SPP = 128
+TARGET_SPP = 512
+"""Samples per pixel of the scan's renders.  The Monte Carlo noise of the path tracer is
+no error of the fit: at 128 (target) and 64 (fit) spp it alone held the face region's
+PSNR of the uniform-albedo control below about 28.7 dB (measured: a second 128-spp
+render of the same view scored 30.5 dB against the first); at 512 and :data:`FIT_SPP`
+the noise allows about 34 dB."""
+FIT_SPP = 256
+"""Samples per pixel of the fits' re-renders that ``psnr_db`` compares with the target."""
 BACKGROUND = 0.18
 CROP_RADIUS_MM = 95.0
 NOW_LANDMARKS = (36, 39, 42, 45, 30, 48, 54)
@@ -282,7 +289,7 @@ def psnr(a, b, mask) -> float:
     return 10.0 * math.log10(1.0 / max(mse, 1e-12))
 
 
-def render_fit(model, p, renderer: str, spp: int = 64):
+def render_fit(model, p, renderer: str, spp: int = FIT_SPP):
     from mitsuface.render.face_renderer import FaceRenderer, RenderSettings
 
     integ = "path" if renderer == "pbr" else "direct"

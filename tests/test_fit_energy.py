@@ -280,3 +280,52 @@ def test_light_chroma_prior_draws_the_ambient_colour_to_the_lights(variant):
     off = Stage("s", 1, RES, 1, free=("ambient", "directed"), weights=EnergyWeights(sigma_light_chroma=0.0))
     assert _EnergyConfig.of(on).light_chroma == 0.1 and _EnergyConfig.of(off).light_chroma == 0.0
     assert _EnergyConfig.of(Stage("s", 1, RES, 1, free=("directed",))).light_chroma == 0.0
+
+
+def test_face_region_covers_nose_and_mouth_of_a_turned_face(default_model):
+    """Landmarks projected from a mesh (MediaPipe's map, a scan) put the far jaw inside the
+    outline of a turned face: the region must still hold the nose and the mouth."""
+    from mitsuface.fit.landmark_fit import default_camera_for_image
+    from mitsuface.fit.pipeline import face_region_mask
+    from mitsuface.model.geometry import inside_polygon
+
+    m = default_model
+    cam = default_camera_for_image(SIZE, SIZE)
+    c = m.mean_coefficients()
+    for yaw in (-0.8, 0.0, 0.55):
+        p = RenderParameters(c, Pose(yaw, 0.0, 0.0, (0.0, 0.0, -420.0)), cam,
+                             Illumination((0.35,) * 3, (2.2,) * 3, 0.6, 0.4), model_id=m.id)
+        lm = _landmarks(m, p)
+        region = face_region_mask(lm, SIZE, SIZE)
+        for i in (30, 31, 33, 35, 48, 51, 54, 57, 36, 45):  # nose, mouth, outer eye corners
+            x, y = lm[i]
+            assert region[int(y), int(x)] == 1.0, (yaw, i)
+        # nothing far from the face: every pixel of the region is within the landmarks' box,
+        # raised at the top by the forehead
+        ys, xs = np.nonzero(region)
+        assert xs.min() >= lm[:, 0].min() - 1 and xs.max() <= lm[:, 0].max() + 1
+        assert ys.max() <= lm[:, 1].max() + 1
+    # the frontal face's region is the jaw line closed over the raised brows, as before
+    p = RenderParameters(c, Pose(0.0, 0.0, 0.0, (0.0, 0.0, -420.0)), cam,
+                         Illumination((0.35,) * 3, (2.2,) * 3, 0.6, 0.4), model_id=m.id)
+    lm = _landmarks(m, p)
+    region = face_region_mask(lm, SIZE, SIZE) > 0.5
+    face_h = np.linalg.norm(lm[8] - 0.5 * (lm[19] + lm[24]))
+    up = (lm[27] - lm[8]) / np.linalg.norm(lm[27] - lm[8])
+    old = np.vstack([lm[0:17], lm[17:27][::-1] + up * 0.25 * face_h])
+    yy, xx = np.mgrid[0:SIZE, 0:SIZE] + 0.5
+    old_mask = inside_polygon(np.stack([xx.ravel(), yy.ravel()], 1), old).reshape(SIZE, SIZE)
+    assert np.mean(region != old_mask) < 0.01
+
+
+def test_convex_hull_2d():
+    from mitsuface.model.geometry import convex_hull_2d, inside_polygon
+
+    rng = np.random.default_rng(3)
+    pts = rng.normal(size=(200, 2))
+    hull = convex_hull_2d(pts)
+    assert inside_polygon(pts * 0.999, hull).all()          # every point inside (shrunk a hair)
+    corners = {tuple(p) for p in hull}
+    assert corners <= {tuple(p) for p in pts}               # the hull's vertices are input points
+    assert {tuple(p) for p in convex_hull_2d(np.vstack([hull, hull.mean(0)]))} == corners
+    assert convex_hull_2d(np.array([[0.0, 0.0], [1.0, 1.0]])).shape == (2, 2)

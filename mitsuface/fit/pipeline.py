@@ -70,18 +70,25 @@ def load_photo(path, landmarks: str | Path | None = None, *, allow_grey: bool = 
 
 
 def face_region_mask(landmarks: np.ndarray, width: int, height: int, *, forehead: float = 0.25) -> np.ndarray:
-    """(H, W) float32 mask of the face: the jaw line closed over the brows raised by
-    ``forehead`` x the face height (keeps background and most hair out of E_I)."""
+    """(H, W) float32 mask of the face: the convex hull of the 68 landmarks and of the
+    brows raised by ``forehead`` x the face height (keeps background and most hair out of E_I).
+
+    The hull, not the jaw line closed over the brows: the jaw landmarks of a turned face
+    lie on its outline in a 2-D annotation, but on the 3-D jaw, inside the outline, when
+    they come from a mesh (MediaPipe's map, a scan's projected landmarks), and a polygon
+    through them would cut the nose and the mouth out of the face.
+    """
     from PIL import Image, ImageDraw
 
+    from ..model.geometry import convex_hull_2d
+
     lm = np.asarray(landmarks, np.float64)
-    jaw = lm[0:17]
-    brows = lm[17:27][::-1].copy()
+    brows = lm[17:27].copy()
     face_h = np.linalg.norm(lm[8] - 0.5 * (lm[19] + lm[24]))
     up = lm[27] - lm[8]
     up /= max(np.linalg.norm(up), 1e-6)
     brows += up * forehead * face_h
-    poly = [tuple(p) for p in np.vstack([jaw, brows])]
+    poly = [tuple(p) for p in convex_hull_2d(np.vstack([lm, brows]))]
     im = Image.new("L", (width, height), 0)
     ImageDraw.Draw(im).polygon(poly, fill=255)
     return np.asarray(im, np.float32) / 255.0

@@ -1,14 +1,14 @@
 """Geometry helpers shared by the model, fitting, registration and texture code (numpy).
 
 One home for what several modules need: vertex normals of a triangle mesh, the
-point-in-polygon test and the distance to a polyline.  The perspective projection lives with the camera convention in
+point-in-polygon test, the 2-D convex hull and the distance to a polyline.  The perspective projection lives with the camera convention in
 :func:`mitsuface.params.project_points`; similarity transforms in :mod:`.rigid`.
 """
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["vertex_normals", "inside_polygon", "distance_to_polyline"]
+__all__ = ["vertex_normals", "inside_polygon", "convex_hull_2d", "distance_to_polyline"]
 
 
 def vertex_normals(vertices, triangles, *, weighting: str = "area") -> np.ndarray:
@@ -56,6 +56,30 @@ def inside_polygon(points, polygon) -> np.ndarray:
             xi = x1 + (y - y1) * (x2 - x1) / (y2 - y1)
         inside ^= crosses & (x < xi)
     return inside
+
+
+def convex_hull_2d(points) -> np.ndarray:
+    """(M, 2) float64 vertices of the convex hull of the points' (x, y), counter-clockwise
+    in a y-up frame (Andrew's monotone chain), collinear points dropped.
+
+    Args:
+        points: (N, >=2), N >= 1.
+    """
+    P = np.unique(np.asarray(points, np.float64)[:, :2], axis=0)  # sorted by x, then y
+    if P.shape[0] < 3:
+        return P
+
+    def chain(pts):
+        out: list = []
+        for p in pts:
+            while len(out) >= 2 and ((out[-1][0] - out[-2][0]) * (p[1] - out[-2][1])
+                                     - (out[-1][1] - out[-2][1]) * (p[0] - out[-2][0])) <= 0:
+                out.pop()
+            out.append(p)
+        return out
+
+    lower, upper = chain(P), chain(P[::-1])
+    return np.asarray(lower[:-1] + upper[:-1], np.float64)
 
 
 def distance_to_polyline(points: np.ndarray, polyline: np.ndarray, closed: bool = False) -> np.ndarray:
