@@ -146,8 +146,8 @@ _FACE_VERTICES = {}
 
 def face_vertices(model) -> np.ndarray:
     """Vertices of the face proper (bool, n): on the mean face, inside the polygon of the jaw
-    landmarks closed over the brows raised by 25 % of the face height (the region
-    ``face_region_mask`` lets into E_I), seen from the front, and in front of the jaw-line
+    landmarks closed over the brows raised by 25 % of the face height (seen from the front,
+    the region ``face_region_mask`` lets into E_I), and in front of the jaw-line
     landmarks (no ears, scalp, neck or back)."""
     if model.id not in _FACE_VERTICES:
         V = model.shape.mean.reshape(-1, 3).astype(np.float64)

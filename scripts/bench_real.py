@@ -21,6 +21,9 @@ default model's mean face:
   similarity transform on 7 landmarks (eye corners, nose tip, mouth corners), then by
   rigid ICP; the error is the distance from every scan vertex within 95 mm of the scan's
   nose tip to the reconstruction's surface (median, mean, p90);
+* ``now_by_region`` -- the NoW median over the scan points of each region (forehead, eyes
+  and brows, nose, cheeks, mouth and chin; :func:`scan_regions`): where the image term
+  helps and where the texture misleads it;
 * ``camera_median_mm`` -- the same distances in the camera frame with no alignment at all
   (the fitted pose and scale as they are; not defined for eos' orthographic camera or the
   mean face);
@@ -182,6 +185,25 @@ class Scan:
         self.texture = read_image(SCAN_DIR / "james.jpg")
         nose = self.landmarks[30]
         self.crop = self.vertices[np.linalg.norm(self.vertices - nose, axis=1) < CROP_RADIUS_MM]
+        self.regions = scan_regions(self.crop, self.landmarks)
+
+
+REGIONS = ("forehead", "eyes_brows", "nose", "cheeks", "mouth_chin")
+
+
+def scan_regions(points: np.ndarray, lm: np.ndarray) -> np.ndarray:
+    """(n,) region name of each cropped scan point, by height between its landmarks (model
+    frame, y up): above the brows (forehead), between the brows and 8 mm below the eyes
+    (eyes and brows), within 18 mm of the nose tip's x from there down to the nose base
+    (nose), below the nose base (mouth and chin), the rest (cheeks)."""
+    y = points[:, 1]
+    y_brow, y_eye, y_base = lm[17:27, 1].mean() + 5.0, lm[36:48, 1].mean() - 8.0, lm[33, 1] - 3.0
+    reg = np.full(len(points), "cheeks", object)
+    reg[y > y_brow] = "forehead"
+    reg[(y <= y_brow) & (y > y_eye)] = "eyes_brows"
+    reg[(np.abs(points[:, 0] - lm[30, 0]) < 18.0) & (y <= y_eye) & (y > y_base)] = "nose"
+    reg[y <= y_base] = "mouth_chin"
+    return reg
 
 
 def view_parameters(view: View):
@@ -333,7 +355,8 @@ def run_view(model, scan: Scan, view: View, args, eos_fit, out_dir: Path) -> dic
         rgb, a = render_fit(model, p, args.renderer)
         renders[label] = rgb + (1 - a[..., None]) * BACKGROUND
         m = region * (alpha > 0.99) * (a > 0.99)
-        row[label] = {"now": stats(d), "camera": stats(dc), "psnr_db": psnr(renders[label], image, m),
+        row[label] = {"now": stats(d), "now_by_region": {k: float(np.median(d[scan.regions == k])) for k in REGIONS},
+                      "camera": stats(dc), "psnr_db": psnr(renders[label], image, m),
                       "expression": expression_report(model, c),
                       "scale": spread(V[model.ibug68]) / spread(scan.landmarks),
                       "depth_mm": float(p.pose.translation_mm[2]),
@@ -400,6 +423,9 @@ def print_table(rows: list[dict], einstein: dict | None) -> None:
             li = f"{x['light_deg']:6.1f}" if label == "fit" and "light_deg" in x else f"{'-':>6}"
             print(f"{r['view']:<11} {label:<10} {x['now']['median']:8.3f} {x['now']['mean']:6.2f} "
                   f"{x['now']['p90']:6.2f} {cam} {ps} {ex} {sc} {dp} {li}")
+        for label in ("landmarks", "fit"):
+            print(f"{'':<11} {label} NoW median by region: " + ", ".join(
+                f"{k} {v:.3f}" for k, v in r[label]["now_by_region"].items()))
         rises = sum(1 for s in r["stages"].values() if s["max_rise"] > 0.10)
         ended = [n for n, s in r["stages"].items() if s["ended_higher"]]
         print(f"{'':<11} stages ended higher: {ended or 'none'}; rose >10 % anywhere: {rises}; "
