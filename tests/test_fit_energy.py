@@ -292,10 +292,11 @@ def test_face_region_covers_nose_and_mouth_of_a_turned_face(default_model):
     m = default_model
     cam = default_camera_for_image(SIZE, SIZE)
     c = m.mean_coefficients()
+    landmarks = {}
     for yaw in (-0.8, 0.0, 0.55):
         p = RenderParameters(c, Pose(yaw, 0.0, 0.0, (0.0, 0.0, -420.0)), cam,
                              Illumination((0.35,) * 3, (2.2,) * 3, 0.6, 0.4), model_id=m.id)
-        lm = _landmarks(m, p)
+        lm = landmarks[yaw] = _landmarks(m, p)
         region = face_region_mask(lm, SIZE, SIZE)
         for i in (30, 31, 33, 35, 48, 51, 54, 57, 36, 45):  # nose, mouth, outer eye corners
             x, y = lm[i]
@@ -306,9 +307,7 @@ def test_face_region_covers_nose_and_mouth_of_a_turned_face(default_model):
         assert xs.min() >= lm[:, 0].min() - 1 and xs.max() <= lm[:, 0].max() + 1
         assert ys.max() <= lm[:, 1].max() + 1
     # the frontal face's region is the jaw line closed over the raised brows, as before
-    p = RenderParameters(c, Pose(0.0, 0.0, 0.0, (0.0, 0.0, -420.0)), cam,
-                         Illumination((0.35,) * 3, (2.2,) * 3, 0.6, 0.4), model_id=m.id)
-    lm = _landmarks(m, p)
+    lm = landmarks[0.0]
     region = face_region_mask(lm, SIZE, SIZE) > 0.5
     face_h = np.linalg.norm(lm[8] - 0.5 * (lm[19] + lm[24]))
     up = (lm[27] - lm[8]) / np.linalg.norm(lm[27] - lm[8])

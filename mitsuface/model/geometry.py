@@ -1,7 +1,8 @@
 """Geometry helpers shared by the model, fitting, registration and texture code (numpy).
 
 One home for what several modules need: vertex normals of a triangle mesh, the
-point-in-polygon test, the 2-D convex hull and the distance to a polyline.  The perspective projection lives with the camera convention in
+point-in-polygon test, the 2-D convex hull and the distance to a polyline.  The
+perspective projection lives with the camera convention in
 :func:`mitsuface.params.project_points`; similarity transforms in :mod:`.rigid`.
 """
 from __future__ import annotations
