@@ -328,3 +328,9 @@ def test_convex_hull_2d():
     assert corners <= {tuple(p) for p in pts}               # the hull's vertices are input points
     assert {tuple(p) for p in convex_hull_2d(np.vstack([hull, hull.mean(0)]))} == corners
     assert convex_hull_2d(np.array([[0.0, 0.0], [1.0, 1.0]])).shape == (2, 2)
+
+
+def test_face_region_of_degenerate_landmarks_is_empty():
+    from mitsuface.fit.pipeline import face_region_mask
+
+    assert face_region_mask(np.full((68, 2), 5.0), 10, 10).sum() == 0.0

@@ -90,7 +90,8 @@ def face_region_mask(landmarks: np.ndarray, width: int, height: int, *, forehead
     brows += up * forehead * face_h
     poly = [tuple(p) for p in convex_hull_2d(np.vstack([lm, brows]))]
     im = Image.new("L", (width, height), 0)
-    ImageDraw.Draw(im).polygon(poly, fill=255)
+    if len(poly) >= 3:  # coincident or collinear landmarks enclose no pixel
+        ImageDraw.Draw(im).polygon(poly, fill=255)
     return np.asarray(im, np.float32) / 255.0
 
 
