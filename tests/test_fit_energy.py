@@ -334,3 +334,35 @@ def test_face_region_of_degenerate_landmarks_is_empty():
     from mitsuface.fit.pipeline import face_region_mask
 
     assert face_region_mask(np.full((68, 2), 5.0), 10, 10).sum() == 0.0
+
+
+def test_smooth_albedo_ratio_takes_the_smooth_albedo_and_leaves_the_fine_shading():
+    from scipy import ndimage
+
+    from mitsuface.fit.albedo_ratio import smooth_log_albedo_ratio
+
+    rng = np.random.default_rng(3)
+    h = w = 96
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    mask = (yy - 48) ** 2 / 40 ** 2 + (xx - 48) ** 2 / 32 ** 2 < 1
+    render = np.repeat((0.3 + 0.2 * np.cos(xx / 9.0))[..., None], 3, axis=2) * np.array([1.0, 0.8, 0.6])
+    # the photo: a dark "beard" over the lower third (a slow albedo change, 0.6x), a
+    # fine shading ripple the fit should still see, and pixel-scale texture
+    beard = np.where(yy > 64, np.log(0.6), 0.0)
+    beard = ndimage.gaussian_filter(beard, 4.0)
+    ripple = 0.08 * np.sin(xx / 1.5)
+    speckle = 0.1 * rng.standard_normal((h, w))
+    target = render * np.exp(beard + ripple + speckle)[..., None]
+    log_a = smooth_log_albedo_ratio(target.astype(np.float32), render.astype(np.float32), mask, 8.0)
+    assert log_a.shape == (h, w, 3) and log_a.dtype == np.float32
+    assert np.all(log_a[~mask] == 0)
+    assert abs(float(np.median(log_a[mask]))) < 1e-6
+    inner = mask & (np.abs(yy - 64) > 20)                          # away from the beard's edge
+    err = np.abs(log_a[..., 0] - beard)[inner]
+    assert np.median(err) < 0.05, np.median(err)                    # the beard is taken for albedo...
+    # ...and the ripple and the speckle stay in the photo: the corrected log ratio keeps them
+    rest = (np.log(target[..., 0]) - np.log(render[..., 0]) - log_a[..., 0])[inner]
+    assert 0.8 < np.std(rest) / np.std((ripple + speckle)[inner]) < 1.2
+    # a uniform photo/render ratio is the colour model's and the light's to fit: nothing is divided
+    flat = smooth_log_albedo_ratio((render * 0.7).astype(np.float32), render.astype(np.float32), mask, 8.0)
+    assert np.abs(flat).max() < 1e-5

@@ -58,6 +58,7 @@ import numpy as np
 from ..model.expressions import Blendshapes, symmetric_pairs
 from ..model.morphable import MorphableModel
 from ..params import Camera, RenderParameters
+from .albedo_ratio import smooth_log_albedo_ratio
 from .energy import light_chroma_prior, landmark_error, rho_prior, robust_image_error, sum_of_squares
 from .schedule import Schedule, Stage
 
@@ -657,12 +658,38 @@ def _prepare_views(model, targets, state, stage, renderers, renderer_name):
             if w.occlusion_threshold:
                 valid = valid * occlusion_mask(rgb, img.reshape(-1, 3), sigma_i, w.occlusion_threshold,
                                                wgt).reshape(valid.shape)
+        if w.albedo_ratio_px:
+            img = _divide_smooth_albedo(r, v, img, valid, ti, w.albedo_ratio_px * cam.width_px / 256.0)
+            target_px = r.image_to_pixels(img)
         valid_px = _owned(r.mask_to_pixels(valid))
         start = {k: _owned(Float(np.array(v[k].numpy()))) for k in v}
         views.append(_View(r, type(target_px)(*[_owned(c) for c in target_px]), valid_px, lms, start,
                            _owned(Float(sigma_i)), _owned(Float(sigma_lm))))
         dicts.append({k: _owned(Float(np.array(v[k].numpy()))) for k in v})
     return views, FitVariables.from_renderer_dicts(dicts)
+
+
+ALBEDO_RATIO_SPP = 16
+"""Samples per pixel of the render the smooth albedo ratio is estimated against."""
+
+
+def _divide_smooth_albedo(r, v: dict, img: np.ndarray, valid: np.ndarray, ti: int,
+                          sigma_px: float) -> np.ndarray:
+    """The stage's target with the smooth albedo the colour model lacks divided out
+    (:mod:`mitsuface.fit.albedo_ratio`), estimated against the stage's starting render.
+
+    Args:
+        r, v: the stage's :class:`~mitsuface.render.face_renderer.FaceRenderer` and its variables.
+        img: (h, w, 3) the photo in the renderer's window, linear RGB.
+        valid: (h, w) the pixels E_I may count (the face region less the occlusion mask).
+        sigma_px: the smoothing's σ in pixels of this stage.
+    """
+    with dr.suspend_grad():
+        out = r.render(v, seed=mix_seed(ti, 104729), spp=ALBEDO_RATIO_SPP)
+        clean = out.numpy_rgb().reshape(img.shape)
+        face = (out.interior.numpy().reshape(valid.shape) > 0.5) & (valid > 0.5)
+    log_a = smooth_log_albedo_ratio(img, clean, face, sigma_px)
+    return (img * np.exp(-log_a)).astype(np.float32)
 
 
 def _lr_factor(stage: Stage, it: int) -> float:

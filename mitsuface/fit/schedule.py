@@ -104,6 +104,12 @@ class EnergyWeights:
         sigma_light_chroma: σ of the ambient light's chromaticity around the directed
             light's (:func:`~mitsuface.fit.energy.light_chroma_prior`), in stages that free
             the ambient light; 0 leaves the ambient's colour free.
+        albedo_ratio_px: if > 0, at the stage's start the photo's smooth albedo that the
+            colour model lacks (stubble, brows, blotches) is estimated as the Gaussian-
+            smoothed log ratio of photo and starting render, with this σ in pixels of a
+            256-px stage (scaled with the stage's resolution), and divided out of the photo
+            for the stage (:mod:`mitsuface.fit.albedo_ratio`), so that the shape follows the
+            shading rather than the texture.  0: the photo as it is.
     """
 
     sigma_image: float = 0.05
@@ -125,6 +131,7 @@ class EnergyWeights:
     sigma_rho: Mapping[str, float] = field(default_factory=lambda: MappingProxyType({
         "gains": 0.5, "offsets": 0.02, "contrast": 0.5, "ambient": 2.0, "directed": 4.0}))
     sigma_light_chroma: float = LIGHT_CHROMA_SIGMA
+    albedo_ratio_px: float = 0.0
 
     def __post_init__(self) -> None:
         for k in ("sigma_image", "image_pixels", "sigma_landmark_mm", "robust_scale", "expression_std"):
@@ -133,8 +140,8 @@ class EnergyWeights:
                 raise ValueError(f"EnergyWeights.{k} must be a number > 0, got {v!r}")
         if self.sigma_landmark_px is not None and not self.sigma_landmark_px > 0:
             raise ValueError(f"EnergyWeights.sigma_landmark_px must be > 0, got {self.sigma_landmark_px!r}")
-        for k in ("occlusion_threshold", "sigma_light_chroma", "jaw_landmark_weight", "brow_landmark_weight",
-                  "nasion_landmark_weight", "shape_prior", "color_prior", "expression_prior",
+        for k in ("occlusion_threshold", "albedo_ratio_px", "sigma_light_chroma", "jaw_landmark_weight",
+                  "brow_landmark_weight", "nasion_landmark_weight", "shape_prior", "color_prior", "expression_prior",
                   "expression_symmetry", "expression_sparsity"):
             v = getattr(self, k)
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not v >= 0:
@@ -303,6 +310,16 @@ yaw+30 and frontal, and costs more on the synthetic faces.  The same 40 applies 
 (as the medium stage's 30 does); a model with fewer components frees all of them."""
 
 
+_SHAPE_WEIGHTS = EnergyWeights(albedo_ratio_px=24.0)
+"""The stages that free the shape: the photo's smooth albedo that the colour model lacks is
+divided out at each stage's start (σ 24 px at 256², about a fifth of the face's width;
+:mod:`~mitsuface.fit.albedo_ratio`).  On the real scan (``scripts/bench_real.py``, seeds 0
+and 1) the NoW median over the four views went from 1.005 / 1.012 to 0.969 / 0.969 mm (the
+landmark-only start 1.004): frontal 0.971 -> 0.935, yaw -45 1.055 -> 0.892, side light
+about equal, yaw +30 0.993 -> 1.039 (its mouth, chin and cheeks worse).  The segments
+stage fits the colour against the photo as it is."""
+
+
 def default_schedule(final_resolution: int = 256) -> Schedule:
     """The default coarse-to-fine schedule ending at ``final_resolution`` px.
 
@@ -326,11 +343,11 @@ def default_schedule(final_resolution: int = 256) -> Schedule:
         Stage("light", iterations=40, resolution=max(32, r // 4), spp=2, free=("color",) + _RHO,
               n_color=5, learning_rates={"light": 0.06}, weights=_LIGHT_WEIGHTS),
         Stage("coarse", iterations=50, resolution=max(32, r // 4), spp=2, free=geo + ("color",) + _RHO,
-              n_shape=10, n_color=5, n_expression=12),
+              n_shape=10, n_color=5, n_expression=12, weights=_SHAPE_WEIGHTS),
         Stage("medium", iterations=50, resolution=max(48, r // 2), spp=2, free=geo + ("color",) + _RHO,
-              n_shape=30, n_color=10),
+              n_shape=30, n_color=10, weights=_SHAPE_WEIGHTS),
         Stage("fine", iterations=40, resolution=r, spp=2, spp_grad=g, free=geo + ("color",) + _RHO,
-              n_shape=_N_SHAPE_FINE),
+              n_shape=_N_SHAPE_FINE, weights=_SHAPE_WEIGHTS),
         Stage("segments", iterations=30, resolution=r, spp=2, spp_grad=g, free=("color",), segmented=True,
               learning_rates={"color": 0.03}),
     ))
@@ -343,9 +360,10 @@ def quick_schedule(final_resolution: int = 64) -> Schedule:
         Stage("light", iterations=15, resolution=max(24, r // 2), spp=1, free=("color",) + _RHO, n_color=4,
               learning_rates={"light": 0.06}, weights=_LIGHT_WEIGHTS),
         Stage("coarse", iterations=25, resolution=max(24, r // 2), spp=1,
-              free=("shape", "expression", "rotation", "translation", "color") + _RHO, n_shape=6, n_color=4),
+              free=("shape", "expression", "rotation", "translation", "color") + _RHO, n_shape=6, n_color=4,
+              weights=_SHAPE_WEIGHTS),
         Stage("fine", iterations=20, resolution=r, spp=1,
-              free=("shape", "expression", "rotation", "translation", "color") + _RHO),
+              free=("shape", "expression", "rotation", "translation", "color") + _RHO, weights=_SHAPE_WEIGHTS),
     ))
 
 
