@@ -311,13 +311,17 @@ yaw+30 and frontal, and costs more on the synthetic faces.  The same 40 applies 
 
 
 _SHAPE_WEIGHTS = EnergyWeights(albedo_ratio_px=24.0)
-"""The stages that free the shape: the photo's smooth albedo that the colour model lacks is
+"""The medium and fine stages: the photo's smooth albedo that the colour model lacks is
 divided out at each stage's start (σ 24 px at 256², about a fifth of the face's width;
-:mod:`~mitsuface.fit.albedo_ratio`).  On the real scan (``scripts/bench_real.py``, seeds 0
-and 1) the NoW median over the four views went from 1.005 / 1.012 to 0.969 / 0.969 mm (the
-landmark-only start 1.004): frontal 0.971 -> 0.935, yaw -45 1.055 -> 0.892, side light
-about equal, yaw +30 0.993 -> 1.039 (its mouth, chin and cheeks worse).  The segments
-stage fits the colour against the photo as it is."""
+:mod:`~mitsuface.fit.albedo_ratio`).  On the real scan (``scripts/bench_real.py``, NoW
+median frontal / yaw+30 / yaw-45 / side light, seeds 0 and 1; the landmark-only start
+0.984 / 0.986 / 1.031 / 1.015): without the division 0.971 / 0.993 / 1.055 / 1.001 and
+0.991 / 1.002 / 1.050 / 1.005 (means 1.005, 1.012); with it in the medium and fine stages
+0.932 / 0.999 / 0.891 / 1.013 and 0.952 / 1.019 / 0.897 / 1.016 (means 0.959, 0.971); in the
+coarse stage as well 0.935 / 1.039 / 0.892 / 1.009 and 0.918 / 1.048 / 0.903 / 1.006 (means
+0.969, 0.969: yaw +30 worse by 0.04 on both seeds).  The coarse stage, whose 10 components
+are the face's broad shape, fits the photo as it is, as do the light stage and the
+segments stage (the colour alone)."""
 
 
 def default_schedule(final_resolution: int = 256) -> Schedule:
@@ -343,7 +347,7 @@ def default_schedule(final_resolution: int = 256) -> Schedule:
         Stage("light", iterations=40, resolution=max(32, r // 4), spp=2, free=("color",) + _RHO,
               n_color=5, learning_rates={"light": 0.06}, weights=_LIGHT_WEIGHTS),
         Stage("coarse", iterations=50, resolution=max(32, r // 4), spp=2, free=geo + ("color",) + _RHO,
-              n_shape=10, n_color=5, n_expression=12, weights=_SHAPE_WEIGHTS),
+              n_shape=10, n_color=5, n_expression=12),
         Stage("medium", iterations=50, resolution=max(48, r // 2), spp=2, free=geo + ("color",) + _RHO,
               n_shape=30, n_color=10, weights=_SHAPE_WEIGHTS),
         Stage("fine", iterations=40, resolution=r, spp=2, spp_grad=g, free=geo + ("color",) + _RHO,
@@ -360,8 +364,7 @@ def quick_schedule(final_resolution: int = 64) -> Schedule:
         Stage("light", iterations=15, resolution=max(24, r // 2), spp=1, free=("color",) + _RHO, n_color=4,
               learning_rates={"light": 0.06}, weights=_LIGHT_WEIGHTS),
         Stage("coarse", iterations=25, resolution=max(24, r // 2), spp=1,
-              free=("shape", "expression", "rotation", "translation", "color") + _RHO, n_shape=6, n_color=4,
-              weights=_SHAPE_WEIGHTS),
+              free=("shape", "expression", "rotation", "translation", "color") + _RHO, n_shape=6, n_color=4),
         Stage("fine", iterations=20, resolution=r, spp=1,
               free=("shape", "expression", "rotation", "translation", "color") + _RHO, weights=_SHAPE_WEIGHTS),
     ))
