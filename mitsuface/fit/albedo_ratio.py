@@ -19,8 +19,10 @@ overall shading would see the change).  The image term keeps its σ_I, estimated
 the division.
 
 Measured on the real scan, NoW median over the four views, seeds 0 and 1 (mean of the
-views; the landmark-only start 1.004 mm): without the division 1.005 and 1.012 mm, with
-σ = 24 px at 256² 0.969 and 0.969 (σ = 12: 0.977 and 0.988; σ = 48: 0.984 on seed 0).  A
+views; the landmark-only start 1.004 mm), dividing in the coarse, medium and fine stages:
+without the division 1.005 and 1.012 mm, with σ = 24 px at 256² 0.969 and 0.969 (σ = 12:
+0.977 and 0.988; σ = 48: 0.984 on seed 0); the default schedule divides in the medium and
+fine stages only (0.959 and 0.971, :data:`~mitsuface.fit.schedule._SHAPE_WEIGHTS`).  A
 Retinex separation (the ratio's large pixel-to-pixel differences taken for albedo and
 integrated by a Poisson solve) made it worse (1.2-1.5 mm frontal): the skin's texture is
 all large differences at the pixel scale, and the integration of a thresholded gradient
