@@ -646,7 +646,6 @@ def _prepare_views(model, targets, state, stage, renderers, renderer_name):
             lw = w.landmark_weights()
             lms = (_owned(Float(lm[:, 0])), _owned(Float(lm[:, 1])), _owned(Float(lw)),
                    UInt(np.asarray(mesh_model.ibug68, np.uint32)))
-        target_px = r.image_to_pixels(img)
         sigma_i = w.sigma_image
         if w.adaptive_sigma or w.occlusion_threshold:
             with dr.suspend_grad():
@@ -660,7 +659,7 @@ def _prepare_views(model, targets, state, stage, renderers, renderer_name):
                                                wgt).reshape(valid.shape)
         if w.albedo_ratio_px:
             img = _divide_smooth_albedo(r, v, img, valid, ti, w.albedo_ratio_px * cam.width_px / 256.0)
-            target_px = r.image_to_pixels(img)
+        target_px = r.image_to_pixels(img)
         valid_px = _owned(r.mask_to_pixels(valid))
         start = {k: _owned(Float(np.array(v[k].numpy()))) for k in v}
         views.append(_View(r, type(target_px)(*[_owned(c) for c in target_px]), valid_px, lms, start,
