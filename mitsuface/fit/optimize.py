@@ -658,7 +658,8 @@ def _prepare_views(model, targets, state, stage, renderers, renderer_name):
                 valid = valid * occlusion_mask(rgb, img.reshape(-1, 3), sigma_i, w.occlusion_threshold,
                                                wgt).reshape(valid.shape)
         if w.albedo_ratio_px:
-            img = _divide_smooth_albedo(r, v, img, valid, ti, w.albedo_ratio_px * cam.width_px / 256.0)
+            img = _divide_smooth_albedo(r, v, img, valid, ti,
+                                       w.albedo_ratio_px * max(cam.width_px, cam.height_px) / 256.0)
         target_px = r.image_to_pixels(img)
         valid_px = _owned(r.mask_to_pixels(valid))
         start = {k: _owned(Float(np.array(v[k].numpy()))) for k in v}
