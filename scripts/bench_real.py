@@ -30,6 +30,11 @@ default model's mean face:
 * ``psnr_db`` -- PSNR (peak 1, linear RGB) in the face region (the ground-truth
   landmarks' :func:`~mitsuface.fit.pipeline.face_region_mask`, where both the target and
   the fit cover the pixel) between the target and the fit re-rendered by the path tracer;
+* ``psnr_textured_db`` (the fit only) -- the same PSNR for the reconstruction as ``mitsuface
+  fit`` finishes it, with its illumination-corrected texture extracted from the same target
+  (``mitsuface.texture``) instead of the colour model's albedo: how closely the textured
+  reconstruction reproduces its photo (not an independent test of the texture: the target
+  is the photo it was extracted from; new lights and poses are ``bench_texture.py``'s);
 * ``max_expression`` -- the largest expression weight of the fit (the scan is neutral);
 * ``scale`` -- the fitted face's size over the scan's (spread of the 51 inner landmarks);
 * ``light_deg`` -- the angle between the fitted and the true directed light;
@@ -50,7 +55,8 @@ Usage::
     .venv/bin/python scripts/bench_real.py --schedule my.toml --renderer phong
 
 Renders of the scan are cached in ``out/bench_real/cache`` (keyed by the view); the
-pictures ``out/bench_real/<view>.png`` show target | landmark-only | fit | residual.
+pictures ``out/bench_real/<view>.png`` show target | landmark-only | fit | textured fit |
+residual of the fit.
 Needs ``../shared`` (exits with a message when it is absent) and, for the eos column,
 ``pip install eos-py`` (the column is left out without it).
 """
@@ -320,6 +326,21 @@ def render_fit(model, p, renderer: str, spp: int = FIT_SPP):
     return r.render_numpy(p, seed=11)
 
 
+def textured_render(model, pf, image, landmarks, spp: int = FIT_SPP) -> np.ndarray:
+    """The fit's reconstruction as ``mitsuface fit`` writes it -- its illumination-corrected
+    texture extracted from this same photo (``mitsuface.texture``), with eyes and mouth --
+    path-traced under the fitted light and colour transform, composited over grey."""
+    from mitsuface.render.relight import render_textured
+    from mitsuface.texture.extract import ExtractionSettings
+    from mitsuface.texture.outputs import extract_from_fit
+    from mitsuface.texture.reconstruction import as_photo
+
+    p = pf.result.params[0]
+    tex = extract_from_fit(model, [image], [p], [landmarks], settings=ExtractionSettings(resolution=1024))
+    rgb, a = render_textured(model, p, tex.albedo, spp=spp, seed=13)
+    return as_photo(rgb, p) * a[..., None] + (1 - a[..., None]) * BACKGROUND
+
+
 def expression_report(model, coeffs) -> dict:
     e = np.asarray(coeffs.expression, np.float64)
     names = list(model.expressions.names) if hasattr(model.expressions, "names") else [str(i) for i in range(len(e))]
@@ -362,6 +383,8 @@ def run_view(model, scan: Scan, view: View, args, eos_fit, out_dir: Path) -> dic
                       "depth_mm": float(p.pose.translation_mm[2]),
                       "light_deg": math.degrees(math.acos(float(np.clip(
                           np.dot(p.illumination.direction, il.direction), -1.0, 1.0))))}
+    textured = textured_render(model, pf, image, lm)
+    row["fit"]["psnr_textured_db"] = psnr(textured, image, region * (alpha > 0.99) * (a > 0.99))
     row["true_depth_mm"] = float(pose.translation_mm[2])
     row["stages"] = stage_report(pf.result.history)
     mean = model.mean_coefficients()
@@ -373,7 +396,7 @@ def run_view(model, scan: Scan, view: View, args, eos_fit, out_dir: Path) -> dic
         lm7 = np.array([Ve[eos_fit.lm_vertex[i]] for i in NOW_LANDMARKS])
         row["eos"] = {"now": stats(now_error(Ve, eos_fit.triangles, lm7, scan.crop,
                                              scan.landmarks[list(NOW_LANDMARKS)]))}
-    picture(out_dir / f"{view.name}.png", [image, renders["landmarks"], renders["fit"],
+    picture(out_dir / f"{view.name}.png", [image, renders["landmarks"], renders["fit"], textured,
                                            np.abs(renders["fit"] - image) * 4 * region[..., None]])
     return row
 
@@ -408,7 +431,7 @@ def run_einstein(model, args, eos_fit, out_dir: Path) -> dict:
 
 def print_table(rows: list[dict], einstein: dict | None) -> None:
     print()
-    print(f"{'view':<11} {'method':<10} {'NoW med':>8} {'mean':>6} {'p90':>6} {'cam med':>8} {'PSNR':>6} "
+    print(f"{'view':<11} {'method':<10} {'NoW med':>8} {'mean':>6} {'p90':>6} {'cam med':>8} {'PSNR':>6} {'PSNRtx':>6} "
           f"{'max expr':>9} {'scale':>6} {'depth':>7} {'light':>6}")
     for r in rows:
         for label in ("mean_face", "eos", "landmarks", "fit"):
@@ -417,12 +440,13 @@ def print_table(rows: list[dict], einstein: dict | None) -> None:
             x = r[label]
             cam = f"{x['camera']['median']:8.2f}" if "camera" in x else f"{'-':>8}"
             ps = f"{x['psnr_db']:6.2f}" if "psnr_db" in x else f"{'-':>6}"
+            pt = f"{x['psnr_textured_db']:6.2f}" if "psnr_textured_db" in x else f"{'-':>6}"
             ex = f"{x['expression']['max']:9.2f}" if "expression" in x else f"{'-':>9}"
             sc = f"{x['scale']:6.3f}" if "scale" in x else f"{'-':>6}"
             dp = f"{x['depth_mm']:7.0f}" if "depth_mm" in x else f"{r['true_depth_mm']:7.0f}" if label == "mean_face" else f"{'-':>7}"
             li = f"{x['light_deg']:6.1f}" if label == "fit" and "light_deg" in x else f"{'-':>6}"
             print(f"{r['view']:<11} {label:<10} {x['now']['median']:8.3f} {x['now']['mean']:6.2f} "
-                  f"{x['now']['p90']:6.2f} {cam} {ps} {ex} {sc} {dp} {li}")
+                  f"{x['now']['p90']:6.2f} {cam} {ps} {pt} {ex} {sc} {dp} {li}")
         for label in ("landmarks", "fit"):
             print(f"{'':<11} {label} NoW median by region: " + ", ".join(
                 f"{k} {v:.3f}" for k, v in r[label]["now_by_region"].items()))
