@@ -27,6 +27,11 @@ OUTPUT_RESOLUTION = 512
 """Longer side of the output renders (px)."""
 BACKGROUND = 0.18
 """Linear grey behind the novel views."""
+NOVEL_VIEW_SPP_FACTOR = 4
+"""The novel views (three 256² tiles) are path-traced at this many times the outputs'
+``spp``: at the default 32 the fitted ambient light left visible grain on the skin of
+the textured reconstruction (a sandpaper look); at 128 it is gone for +1.3 s per tile on 2
+cores (0.56 s -> 1.86 s, measured on the demo's fit)."""
 
 
 def novel_view(p: RenderParameters, azimuth_rad: float) -> RenderParameters:
@@ -167,12 +172,13 @@ def write_fit_outputs(model: MorphableModel, pf: PhotoFit, out, *, renderer: str
                 from ..texture.reconstruction import as_photo
 
                 def view(q, p=p, i=i):
-                    v_rgb, v_alpha = render_textured(model, q, tex, camera=vcam, spp=spp, seed=i, extra_colors=extra)
+                    v_rgb, v_alpha = render_textured(model, q, tex, camera=vcam, spp=spp * NOVEL_VIEW_SPP_FACTOR,
+                                                     seed=i, extra_colors=extra)
                     return as_photo(v_rgb, p), v_alpha  # the camera's offsets and contrast: grey photo, grey views
             else:
                 view = partial(FaceRenderer(model, vcam, RenderSettings(
-                    renderer=renderer, integrator=integ, spp=spp, pixel_filter="gaussian",
-                    segmented=p.coefficients.segmented)).render_numpy, spp=spp)
+                    renderer=renderer, integrator=integ, spp=spp * NOVEL_VIEW_SPP_FACTOR, pixel_filter="gaussian",
+                    segmented=p.coefficients.segmented)).render_numpy, spp=spp * NOVEL_VIEW_SPP_FACTOR)
             recon = None
             if tex is not None:
                 r_rgb, r_alpha = render_textured(model, pr, tex, camera=cam, spp=spp, seed=i, extra_colors=extra)
