@@ -326,18 +326,19 @@ def render_fit(model, p, renderer: str, spp: int = FIT_SPP):
     return r.render_numpy(p, seed=11)
 
 
-def textured_render(model, pf, image, landmarks, spp: int = FIT_SPP) -> np.ndarray:
-    """The fit's reconstruction as ``mitsuface fit`` writes it -- its illumination-corrected
-    texture extracted from this same photo (``mitsuface.texture``), with eyes and mouth --
-    path-traced under the fitted light and colour transform, composited over grey."""
+def textured_render(model, pf, renderer: str, spp: int = FIT_SPP) -> np.ndarray:
+    """The fit's reconstruction as ``mitsuface fit`` finishes it -- its illumination-corrected
+    texture and the eyes' and teeth's colours extracted from this same photo
+    (:func:`mitsuface.texture.outputs.fit_texture`, default settings) -- path-traced under
+    the fitted light and colour transform, composited over grey."""
     from mitsuface.render.relight import render_textured
-    from mitsuface.texture.extract import ExtractionSettings
-    from mitsuface.texture.outputs import extract_from_fit
+    from mitsuface.texture.outputs import fit_texture
     from mitsuface.texture.reconstruction import as_photo
 
     p = pf.result.params[0]
-    tex = extract_from_fit(model, [image], [p], [landmarks], settings=ExtractionSettings(resolution=1024))
-    rgb, a = render_textured(model, p, tex.albedo, spp=spp, seed=13)
+    tex, extras = fit_texture(model, pf, renderer=renderer)
+    rgb, a = render_textured(model, p, tex.albedo, spp=spp, seed=13,
+                             extra_colors=extras.colors if extras.colors.shape[0] else None)
     return as_photo(rgb, p) * a[..., None] + (1 - a[..., None]) * BACKGROUND
 
 
@@ -383,7 +384,7 @@ def run_view(model, scan: Scan, view: View, args, eos_fit, out_dir: Path) -> dic
                       "depth_mm": float(p.pose.translation_mm[2]),
                       "light_deg": math.degrees(math.acos(float(np.clip(
                           np.dot(p.illumination.direction, il.direction), -1.0, 1.0))))}
-    textured = textured_render(model, pf, image, lm)
+    textured = textured_render(model, pf, args.renderer)
     row["fit"]["psnr_textured_db"] = psnr(textured, image, region * (alpha > 0.99) * (a > 0.99))
     row["true_depth_mm"] = float(pose.translation_mm[2])
     row["stages"] = stage_report(pf.result.history)
