@@ -350,7 +350,7 @@ def test_dark_regions_leave_the_texture_but_moles_and_the_eyes_stay(model):
     """Hair over the forehead is dark beyond skin detail over a region: those texels' confidence
     goes to 0 (the model's albedo fills them); moles and freckles, as dark but small, keep
     theirs, and so do the brows, lashes, nostrils and lips, dark by nature."""
-    from mitsuface.texture.extract import ExtractionSettings, _near_features, _outlier_weight
+    from mitsuface.texture.extract import ExtractionSettings, _outlier_weight, feature_exemption
 
     R = 256
     s = ExtractionSettings(resolution=R)
@@ -371,8 +371,11 @@ def test_dark_regions_leave_the_texture_but_moles_and_the_eyes_stay(model):
     mean = model.shape.mean.reshape(-1, 3)
     L = mean[np.asarray(model.ibug68)]
     brow_up = L[19] + np.array([0.0, 25.0, 0.0])  # 25 mm above the brow: forehead
-    assert _near_features(model, np.stack([L[19], L[37], L[33], L[62]])).all()
-    assert not _near_features(model, np.stack([brow_up, L[2], L[8]])).any()
+    assert np.all(feature_exemption(model, np.stack([L[19], L[37], L[33], L[62]])) == 1.0)
+    assert np.all(feature_exemption(model, np.stack([brow_up, L[2], L[8]])) == 0.0)
+    # it fades between 4 and 7 mm of a feature (no hard-edged discs of kept hair)
+    e = feature_exemption(model, L[19] + np.array([[0.0, r, 0.0] for r in (3.0, 5.5, 8.0)]))
+    assert e[0] == 1.0 and 0.0 < e[1] < 1.0 and e[2] == 0.0
 
 
 def test_ratio_transfer_keeps_the_photo_detail_and_stays_sane_in_the_dark():

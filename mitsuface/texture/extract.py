@@ -281,7 +281,7 @@ def extract_texture(model: MorphableModel, image: np.ndarray, params: RenderPara
     if s.blend == "confidence":
         w = _outlier_weight(raw.reshape(R, R, 3), conf_full.reshape(R, R), Mtex.reshape(R, R, 3), s).reshape(-1)
         if model.has_ibug68:  # lashes, the eyes' openings, nostrils and the mouth are dark by nature
-            w[ids[_near_features(model, tm.interpolate(model.shape.mean.reshape(-1, 3), ids))]] = 1.0
+            w[ids] = np.maximum(w[ids], feature_exemption(model, tm.interpolate(model.shape.mean.reshape(-1, 3), ids)))
         conf_full = conf_full * w
         extracted *= (conf_full > 0)[:, None]
         if s.detail_radius > 0:
@@ -332,16 +332,22 @@ def _outlier_weight(rho, conf, M, s: ExtractionSettings) -> np.ndarray:
 FEATURE_LANDMARKS = tuple(range(17, 27)) + tuple(range(31, 48)) + tuple(range(60, 68))
 """iBUG-68 points (brows, nostrils, eyes, inner lips) near which dark texels are the face's
 own features, not outliers (:func:`_outlier_weight` does not apply there)."""
-FEATURE_RADIUS_MM = 7.0
+FEATURE_RADIUS_MM = (4.0, 7.0)
+"""The exemption is whole within the first distance of a feature landmark and fades to none
+at the second (a hard edge at 7 mm drew dark discs on the demo's forehead where its fringe
+of hair crossed the brows' ends: hair inside the circles kept full confidence, hair
+outside it none)."""
 
 
-def _near_features(model: MorphableModel, points_mm: np.ndarray) -> np.ndarray:
-    """(N,) bool: mean-face points within FEATURE_RADIUS_MM of a FEATURE_LANDMARKS vertex."""
+def feature_exemption(model: MorphableModel, points_mm: np.ndarray) -> np.ndarray:
+    """(N,) in [0, 1]: how far mean-face points are exempt from the outlier test -- 1 within
+    ``FEATURE_RADIUS_MM[0]`` of a :data:`FEATURE_LANDMARKS` vertex, 0 beyond
+    ``FEATURE_RADIUS_MM[1]``, a linear ramp between."""
     from scipy.spatial import cKDTree
 
     L = model.shape.mean.reshape(-1, 3)[np.asarray(model.ibug68)[list(FEATURE_LANDMARKS)]]
     d, _ = cKDTree(L).query(points_mm)
-    return d < FEATURE_RADIUS_MM
+    return 1.0 - _ramp(d, *FEATURE_RADIUS_MM)
 
 
 def _detail_only(rho, conf, M, covered, s: ExtractionSettings) -> np.ndarray:
