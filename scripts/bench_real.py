@@ -367,7 +367,7 @@ def run_view(model, scan: Scan, view: View, args, eos_fit, out_dir: Path) -> dic
     scan_cam = pose.transform(scan.crop)
     row = {"view": view.name, "fit_s": round(t_fit, 2)}
     region = face_region_mask(lm, IMAGE_SIZE, IMAGE_SIZE)
-    renders = {}
+    renders, masks = {}, {}
     for label, p in (("landmarks", pf.initial[0]), ("fit", pf.result.params[0])):
         c = p.coefficients
         V = model.vertices(c).astype(np.float64)
@@ -376,7 +376,7 @@ def run_view(model, scan: Scan, view: View, args, eos_fit, out_dir: Path) -> dic
         dc, _ = point_to_mesh(scan_cam, p.pose.transform(V), model.triangles)
         rgb, a = render_fit(model, p, args.renderer)
         renders[label] = rgb + (1 - a[..., None]) * BACKGROUND
-        m = region * (alpha > 0.99) * (a > 0.99)
+        m = masks[label] = region * (alpha > 0.99) * (a > 0.99)
         row[label] = {"now": stats(d), "now_by_region": {k: float(np.median(d[scan.regions == k])) for k in REGIONS},
                       "camera": stats(dc), "psnr_db": psnr(renders[label], image, m),
                       "expression": expression_report(model, c),
@@ -385,7 +385,7 @@ def run_view(model, scan: Scan, view: View, args, eos_fit, out_dir: Path) -> dic
                       "light_deg": math.degrees(math.acos(float(np.clip(
                           np.dot(p.illumination.direction, il.direction), -1.0, 1.0))))}
     textured = textured_render(model, pf, args.renderer)
-    row["fit"]["psnr_textured_db"] = psnr(textured, image, region * (alpha > 0.99) * (a > 0.99))
+    row["fit"]["psnr_textured_db"] = psnr(textured, image, masks["fit"])  # the fit's mask, as its psnr_db
     row["true_depth_mm"] = float(pose.translation_mm[2])
     row["stages"] = stage_report(pf.result.history)
     mean = model.mean_coefficients()

@@ -167,18 +167,19 @@ def write_fit_outputs(model: MorphableModel, pf: PhotoFit, out, *, renderer: str
             extent = float(np.ptp(model.vertices(p.coefficients)[:, 1]))
             f_view = 0.85 * 256 * abs(p.pose.translation_mm[2]) / max(extent, 1.0)
             vcam = dataclasses.replace(cam, width_px=256, height_px=256, focal_px=f_view, principal_point_px=None)
+            view_spp = spp * NOVEL_VIEW_SPP_FACTOR
             if tex is not None:  # the reconstruction: extracted texture, eyes, mouth and teeth, path traced
                 from ..render.relight import render_textured
                 from ..texture.reconstruction import as_photo
 
                 def view(q, p=p, i=i):
-                    v_rgb, v_alpha = render_textured(model, q, tex, camera=vcam, spp=spp * NOVEL_VIEW_SPP_FACTOR,
-                                                     seed=i, extra_colors=extra)
+                    v_rgb, v_alpha = render_textured(model, q, tex, camera=vcam, spp=view_spp, seed=i,
+                                                     extra_colors=extra)
                     return as_photo(v_rgb, p), v_alpha  # the camera's offsets and contrast: grey photo, grey views
             else:
                 view = partial(FaceRenderer(model, vcam, RenderSettings(
-                    renderer=renderer, integrator=integ, spp=spp * NOVEL_VIEW_SPP_FACTOR, pixel_filter="gaussian",
-                    segmented=p.coefficients.segmented)).render_numpy, spp=spp * NOVEL_VIEW_SPP_FACTOR)
+                    renderer=renderer, integrator=integ, spp=view_spp, pixel_filter="gaussian",
+                    segmented=p.coefficients.segmented)).render_numpy, spp=view_spp)
             recon = None
             if tex is not None:
                 r_rgb, r_alpha = render_textured(model, pr, tex, camera=cam, spp=spp, seed=i, extra_colors=extra)
