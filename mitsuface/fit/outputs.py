@@ -28,10 +28,14 @@ OUTPUT_RESOLUTION = 512
 BACKGROUND = 0.18
 """Linear grey behind the novel views."""
 NOVEL_VIEW_SPP_FACTOR = 4
-"""The novel views (three 256² tiles) are path-traced at this many times the outputs'
-``spp``: at the default 32 the fitted ambient light left visible grain on the skin of
+"""The novel views (three 256² tiles) and the report's picture of the reconstruction are
+path-traced at this many times the outputs' ``spp``: at the default 32 the fitted ambient light left visible grain on the skin of
 the textured reconstruction (a sandpaper look); at 128 it is gone for +1.3 s per tile on 2
 cores (0.56 s -> 1.86 s, measured on the demo's fit)."""
+
+
+REPORT_TILE = 256
+"""Side of the report's tiles (px)."""
 
 
 def novel_view(p: RenderParameters, azimuth_rad: float) -> RenderParameters:
@@ -88,7 +92,9 @@ def report_image(photo: np.ndarray, fit_rgb: np.ndarray, alpha: np.ndarray, view
     ``box`` = (x0, y0, size) crops the top row to the face (see ``pipeline.face_crop``).
     ``recon`` = (rgb, alpha): the reconstruction in the photo's camera (extracted texture,
     eyes, mouth and teeth) shown as the second picture instead of the fit's render, whose
-    mesh has openings there; the overlay and the residual stay the fit's.
+    mesh has openings there; the overlay and the residual stay the fit's.  It is rendered
+    already framed as the tile (the camera of ``box``, at ``tile`` px): at the outputs' 32
+    spp a 512² render cropped and shrunk kept the sandpaper grain of the novel views.
     """
     from .pipeline import _crop
 
@@ -96,7 +102,7 @@ def report_image(photo: np.ndarray, fit_rgb: np.ndarray, alpha: np.ndarray, view
         return a if box is None else _crop(a, *box)[0]
 
     photo, fit_rgb, alpha = crop(photo), crop(fit_rgb), crop(alpha)
-    shown = fit_rgb * alpha[..., None] if recon is None else crop(recon[0]) * crop(recon[1])[..., None]
+    shown = fit_rgb * alpha[..., None] if recon is None else recon[0] * recon[1][..., None]
     overlay = alpha[..., None] * fit_rgb + (1 - alpha[..., None]) * photo
     resid = np.abs(fit_rgb - photo).mean(axis=-1) * alpha
     resid_rgb = np.stack([np.clip(resid * 4, 0, 1)] * 3, -1) * np.array([1.0, 0.35, 0.1], np.float32)
@@ -181,8 +187,12 @@ def write_fit_outputs(model: MorphableModel, pf: PhotoFit, out, *, renderer: str
                     renderer=renderer, integrator=integ, spp=view_spp, pixel_filter="gaussian",
                     segmented=p.coefficients.segmented)).render_numpy, spp=view_spp)
             recon = None
-            if tex is not None:
-                r_rgb, r_alpha = render_textured(model, pr, tex, camera=cam, spp=spp, seed=i, extra_colors=extra)
+            if tex is not None:  # rendered in the report's tile: the face box's view at 256², view_spp
+                from .pipeline import _shift_camera
+
+                tcam = _shift_camera(cam, -box[0], -box[1], box[2], box[2]).scaled(REPORT_TILE)
+                r_rgb, r_alpha = render_textured(model, p.replace(camera=tcam), tex, camera=tcam, spp=view_spp,
+                                                 seed=i, extra_colors=extra)
                 recon = (as_photo(r_rgb, p), r_alpha)
             views = []
             for az in (-math.pi / 4, 0.0, math.pi / 4):
@@ -199,7 +209,7 @@ def write_fit_outputs(model: MorphableModel, pf: PhotoFit, out, *, renderer: str
                 f"novel_views{sfx}.png": lambda path: write_png(path, np.concatenate(views, axis=1)),
                 f"report{sfx}.png": lambda path: write_png(path, report_image(photo_small, rgb, alpha, views,
                                                                              pf.result.history, box=box,
-                                                                             recon=recon)),
+                                                                             tile=REPORT_TILE, recon=recon)),
             }
             for name, writer in files.items():
                 writer(tmp / name)
