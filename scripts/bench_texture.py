@@ -21,7 +21,13 @@ texture (--tex-size) is made four ways:
 * ``detail``  -- the full method with ``ExtractionSettings(detail_radius=1/64)`` (see there:
   in effect it softens the photo's structure of 2-4 texels at R = 256);
 * ``refined`` -- the full method's texture refined by differentiable rendering against the
-  photos (8 ISRA steps, :func:`mitsuface.texture.outputs.refine_from_fit`).
+  photos (8 ISRA steps, :func:`mitsuface.texture.outputs.refine_from_fit`);
+* ``truth``   -- not a method but a bound: the ground-truth texture itself on the *fitted*
+  face (shape, pose, light), scaled per colour channel to the full method's level in the
+  texels it sees (the albedo's scale is the fitted light's to choose).  What a perfect
+  extraction could give with the fit's geometry and light: the part of the relit error
+  that no texture can remove.  (On the scan it is not computed: its texture lies on
+  another mesh.)
 
 (PSNR and SSIM are given as they are, after the best gain per colour channel in the face
 region ("gain-aligned"): from one photo the albedo's scale cannot be told from the light's,
@@ -71,7 +77,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-METHODS = ("model", "naive", "divide", "full", "detail", "refined")
+METHODS = ("model", "naive", "divide", "full", "detail", "refined", "truth")
 DETAIL_RADIUS = 1.0 / 64
 """The ``detail`` method's ``ExtractionSettings.detail_radius``."""
 REFERENCE_IRRADIANCE = 2.4
@@ -292,6 +298,16 @@ def method_textures(model, photos, fitted_params, renderer, args):
              "refined": refined}, full, t_full)
 
 
+def truth_at_fit_scale(truth_tex, full, R):
+    """The bound ``truth``: the true texture at R^2 (box average), times the per-channel
+    ratio of the full method's albedo to it over the texels the photo sees well."""
+    f = truth_tex.shape[0] // R
+    T = truth_tex.reshape(R, f, R, f, 3).mean(axis=(1, 3))
+    vis = full.confidence > 0.5
+    k = np.median(full.albedo[vis] / np.maximum(T[vis], 1e-4), axis=0) if vis.any() else np.ones(3)
+    return np.clip(T * k, 0.0, 1.0).astype(np.float32)
+
+
 def albedo_errors(textures, full, truth_tex, model, R):
     # truth at the method resolution (box average)
     f = truth_tex.shape[0] // R
@@ -329,6 +345,7 @@ def run_face(model, i, args, renderer, two_photo=False):
         pf, t_fit = fit_one(model, photos, renderer, args, seed)
         fitted = pf.result.params
     textures, full, t_ex = method_textures(model, photos, fitted, renderer, args)
+    textures["truth"] = truth_at_fit_scale(truth_tex, full, args.tex_size)
     res = {"face": i, "tone": tone, "renderer": renderer, "photos": len(photos), "fit_s": round(t_fit, 1),
            "extract_s": round(t_ex, 2), "albedo": albedo_errors(textures, full, truth_tex, model, args.tex_size),
            "relit": relit_scores(model, truth, truth_tex, fitted[0], textures, args, seed + 11)}
@@ -369,7 +386,7 @@ def summarise(rows):
     gain_a = [np.mean([r["relit"]["full"][k]["psnr_aligned"] - r["relit"]["model"][k]["psnr_aligned"]
                        for k in CONDITIONS]) for r in rows]
     out["full_minus_model_psnr_aligned_median"] = float(np.median(gain_a))
-    for m in ("full", "detail", "refined"):
+    for m in ("full", "detail", "refined", "truth"):
         out[f"{m}_minus_model_psnr_relative_median"] = float(np.median(
             [np.mean([r["relit"][m][k]["psnr_relative"] - r["relit"]["model"][k]["psnr_relative"]
                       for k in CONDITIONS]) for r in rows]))
@@ -392,7 +409,8 @@ def print_table(title, summ):
           f"(gain-aligned {summ['full_minus_model_psnr_aligned_median']:+.2f} dB, relative "
           f"{summ['full_minus_model_psnr_relative_median']:+.2f} dB; relative, detail - model "
           f"{summ['detail_minus_model_psnr_relative_median']:+.2f} dB, refined - model "
-          f"{summ['refined_minus_model_psnr_relative_median']:+.2f} dB)")
+          f"{summ['refined_minus_model_psnr_relative_median']:+.2f} dB; the bound, the true texture on the fitted "
+          f"face, - model {summ['truth_minus_model_psnr_relative_median']:+.2f} dB)")
 
 
 def time_extraction(model, args):
@@ -525,11 +543,11 @@ def run_scan(model, args):
 
         Path(args.save_dir).mkdir(parents=True, exist_ok=True)
         write_png(Path(args.save_dir) / "scan_photo.png", img)
-        write_png(Path(args.save_dir) / "scan_textures.png", np.concatenate([textures[m] for m in METHODS], 1))
+        write_png(Path(args.save_dir) / "scan_textures.png", np.concatenate([textures[m] for m in textures], 1))
     print("\n## real scan (james)")
     print("| method | " + " | ".join(f"PSNR {k}" for k in CONDITIONS) + " | mean | mean gain-aligned | mean relative |")
     print("|---" * (4 + len(CONDITIONS)) + "|")
-    for m in METHODS:
+    for m in res:
         v = [res[m][k]["psnr"] for k in CONDITIONS]
         va = [res[m][k]["psnr_aligned"] for k in CONDITIONS]
         vr = [res[m][k]["psnr_relative"] for k in CONDITIONS]
