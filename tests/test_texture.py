@@ -5,6 +5,8 @@ real files read back with trimesh and Mitsuba.
 """
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -482,10 +484,42 @@ def test_detail_mode_response_per_scale():
     assert 0.4 < kept[4] < 0.65 and kept[16] > 0.8, kept  # measured 0.53, 0.86
 
 
+def test_patches_cut_off_by_outliers_at_the_edge_leave_the_texture(variant, model):
+    """What lies beyond a band of dark outliers and reaches the edge of what the photo shows
+    is the occluder's own continuation (fair hair above a fringe's dark strands): it gets no
+    confidence, however skin-like its colour.  The face below the band keeps its own, and
+    with ``detached_fraction=0`` the patch stays."""
+    from mitsuface.render.albedo_source import TextureAlbedo
+    from mitsuface.render.face_renderer import FaceRenderer, RenderSettings
+    from mitsuface.texture.extract import ExtractionSettings, extract_texture, model_albedo_texture
+
+    p = _params(model, yaw=0.0)
+    base = model_albedo_texture(model, p.coefficients, TEX_RES)
+    r = FaceRenderer(model, p.camera, RenderSettings(spp=32), albedo=TextureAlbedo(base))
+    s = ExtractionSettings(resolution=TEX_RES, ambient_spp=8)
+    plain = extract_texture(model, r.render_numpy(p, seed=1)[0], p, settings=s)
+    col = TEX_RES // 2
+    top = int(np.argmax(plain.confidence[:, col] > 0.5))
+    band = slice(top + 12, top + 24)
+    truth = base.copy()
+    truth[band] *= 0.1  # the fringe's dark strands, across the whole width
+    r = FaceRenderer(model, p.camera, RenderSettings(spp=32), albedo=TextureAlbedo(truth))
+    img = r.render_numpy(p, seed=1)[0]
+    on = extract_texture(model, img, p, settings=s)
+    off = extract_texture(model, img, p, settings=dataclasses.replace(s, detached_fraction=0.0))
+    above = (slice(top + 2, top + 8), slice(col - 10, col + 10))
+    below = (slice(top + 60, top + 90), slice(col - 20, col + 20))
+    assert off.confidence[above].mean() > 0.3
+    assert np.all(on.confidence[above] == 0.0)
+    assert on.confidence[top + 15:top + 21, col - 10:col + 10].max() < 0.1  # the band itself: outliers
+    assert np.allclose(on.confidence[below], off.confidence[below])
+    assert on.confidence[below].mean() > 0.8
+
+
 def test_extraction_settings_reject_bad_values():
     from mitsuface.texture.extract import ExtractionSettings
 
     for bad in ({"outlier_fraction": (0.5, 0.25)}, {"outlier_ratio": -0.1}, {"detail_radius": float("nan")},
-                {"outlier_radius": 1.5}):
+                {"outlier_radius": 1.5}, {"detached_fraction": 1.5}):
         with pytest.raises(ValueError):
             ExtractionSettings(**bad)

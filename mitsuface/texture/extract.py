@@ -27,7 +27,8 @@ For every texel of the model's UV layout (default 1024^2):
    the mirrored texel (``symmetric_fill``).  Where the photo agrees with the model the
    fallback is the model's albedo; texels no photo sees have no holes or seams.
    Before the blend, seen texels in regions much darker than the model (hair) lose their
-   confidence.
+   confidence, and so do the patches those regions cut off from the face where they
+   reach the edge of what the photo shows (fair hair above a fringe's dark strands).
 
 Several photos of one person are extracted separately and blended by confidence
 (:func:`blend_extractions`).
@@ -76,6 +77,11 @@ class ExtractionSettings:
         outlier_fraction: (start, full) of that fraction at which the confidence falls
             to 0, so moles and freckles (small) stay and hair (large) goes; an
             ``outlier_ratio`` of 0 turns this off.
+        detached_fraction: a patch of confident texels that the outliers cut off from
+            the face's main patch, that reaches the outer edge of what the photo shows and
+            whose confidence sums to less than this fraction of the main patch's is the
+            occluder's own continuation -- fair hair above the dark strands of a fringe --
+            and gets no confidence (:func:`detached_patches`); 0 turns this off.
         blend: ``"confidence"`` (the full method) or ``"none"`` (raw division wherever the
             camera sees the texel, model elsewhere: an ablation).
         detail_radius: if > 0 (a fraction of R), the photo's albedo is replaced by the model's
@@ -105,13 +111,14 @@ class ExtractionSettings:
     outlier_ratio: float = 0.35
     outlier_radius: float = 0.012
     outlier_fraction: tuple[float, float] = (0.25, 0.5)
+    detached_fraction: float = 0.25
     detail_radius: float = 0.0
     blend: str = "confidence"
 
     def __post_init__(self) -> None:
         if self.resolution < 16:
             raise ValueError(f"resolution must be >= 16, got {self.resolution}")
-        for k in ("outlier_ratio", "outlier_radius", "detail_radius"):
+        for k in ("outlier_ratio", "outlier_radius", "detached_fraction", "detail_radius"):
             v = getattr(self, k)
             if not (np.isfinite(v) and 0 <= v < 1):
                 raise ValueError(f"{k} must be in [0, 1), got {v!r}")
@@ -282,7 +289,11 @@ def extract_texture(model: MorphableModel, image: np.ndarray, params: RenderPara
         w = _outlier_weight(raw.reshape(R, R, 3), conf_full.reshape(R, R), Mtex.reshape(R, R, 3), s).reshape(-1)
         if model.has_ibug68:  # lashes, the eyes' openings, nostrils and the mouth are dark by nature
             w[ids] = np.maximum(w[ids], feature_exemption(model, tm.interpolate(model.shape.mean.reshape(-1, 3), ids)))
+        seen_region = conf_full.reshape(R, R) > 0
         conf_full = conf_full * w
+        if s.detached_fraction > 0:
+            cut = detached_patches(conf_full.reshape(R, R), seen_region, s.detached_fraction).reshape(-1)
+            conf_full[cut] = 0.0
         extracted *= (conf_full > 0)[:, None]
         if s.detail_radius > 0:
             raw = _detail_only(raw.reshape(R, R, 3), conf_full.reshape(R, R), Mtex.reshape(R, R, 3),
@@ -327,6 +338,31 @@ def _outlier_weight(rho, conf, M, s: ExtractionSettings) -> np.ndarray:
     r = max(1, int(round(s.outlier_radius * conf.shape[0])))
     frac = box_blur(dark.astype(np.float64), r) / np.maximum(box_blur(seen.astype(np.float64), r), 1e-6)
     return 1.0 - _ramp(frac, *s.outlier_fraction)
+
+
+def detached_patches(conf: np.ndarray, seen_region: np.ndarray, max_fraction: float) -> np.ndarray:
+    """(R, R) bool: the texels of the confident patches to drop (``ExtractionSettings.detached_fraction``).
+
+    The patches are the connected components of ``conf > 0.05``; the main one is that of
+    the largest summed confidence.  Another is dropped when its sum is below
+    ``max_fraction`` of the main one's and it touches (within 2 texels) the outside of
+    ``seen_region`` -- the texels seen before the outlier test, holes (eyes, nostrils,
+    mouth) filled -- so that a patch walled in by outliers alone (an eye behind the
+    frame of glasses) stays.
+    """
+    from scipy import ndimage
+
+    lab, n = ndimage.label(conf > 0.05)
+    if n < 2:
+        return np.zeros(conf.shape, bool)
+    idx = np.arange(1, n + 1)
+    mass = np.asarray(ndimage.sum(conf, lab, index=idx))
+    main = int(np.argmax(mass))
+    outside = ndimage.binary_dilation(~ndimage.binary_fill_holes(seen_region), iterations=2)
+    touches = np.asarray(ndimage.maximum(outside, lab, index=idx)) > 0
+    drop = touches & (mass < max_fraction * mass[main])
+    drop[main] = False
+    return np.concatenate([[False], drop])[lab]
 
 
 FEATURE_LANDMARKS = tuple(range(17, 27)) + tuple(range(31, 48)) + tuple(range(60, 68))
