@@ -26,7 +26,9 @@ default model's mean face:
   helps and where the texture misleads it;
 * ``camera_median_mm`` -- the same distances in the camera frame with no alignment at all
   (the fitted pose and scale as they are; not defined for eos' orthographic camera or the
-  mean face);
+  mean face); ``camera_true_size``, a diagnostic: the same after the fitted face is scaled
+  about the camera's centre to the scan's size (``scale`` below) -- the same image, so
+  what is left is the error that the size--depth ambiguity of one photo does not explain;
 * ``psnr_db`` -- PSNR (peak 1, linear RGB) in the face region (the ground-truth
   landmarks' :func:`~mitsuface.fit.pipeline.face_region_mask`, where both the target and
   the fit cover the pixel) between the target and the fit re-rendered by the path tracer;
@@ -373,14 +375,18 @@ def run_view(model, scan: Scan, view: View, args, eos_fit, out_dir: Path) -> dic
         V = model.vertices(c).astype(np.float64)
         d = now_error(V, model.triangles, V[model.ibug68][list(NOW_LANDMARKS)], scan.crop,
                       scan.landmarks[list(NOW_LANDMARKS)])
-        dc, _ = point_to_mesh(scan_cam, p.pose.transform(V), model.triangles)
+        Vc = p.pose.transform(V)
+        dc, _ = point_to_mesh(scan_cam, Vc, model.triangles)
+        size = spread(V[model.ibug68]) / spread(scan.landmarks)
+        dcs, _ = point_to_mesh(scan_cam, Vc / size, model.triangles)  # same image, the scan's size
         rgb, a = render_fit(model, p, args.renderer)
         renders[label] = rgb + (1 - a[..., None]) * BACKGROUND
         m = masks[label] = region * (alpha > 0.99) * (a > 0.99)
         row[label] = {"now": stats(d), "now_by_region": {k: float(np.median(d[scan.regions == k])) for k in REGIONS},
-                      "camera": stats(dc), "psnr_db": psnr(renders[label], image, m),
+                      "camera": stats(dc), "camera_true_size": stats(dcs),
+                      "psnr_db": psnr(renders[label], image, m),
                       "expression": expression_report(model, c),
-                      "scale": spread(V[model.ibug68]) / spread(scan.landmarks),
+                      "scale": size,
                       "depth_mm": float(p.pose.translation_mm[2]),
                       "light_deg": math.degrees(math.acos(float(np.clip(
                           np.dot(p.illumination.direction, il.direction), -1.0, 1.0))))}
@@ -451,6 +457,8 @@ def print_table(rows: list[dict], einstein: dict | None) -> None:
         for label in ("landmarks", "fit"):
             print(f"{'':<11} {label} NoW median by region: " + ", ".join(
                 f"{k} {v:.3f}" for k, v in r[label]["now_by_region"].items()))
+        print(f"{'':<11} camera-frame median at the scan's size (the same image): " + ", ".join(
+            f"{label} {r[label]['camera_true_size']['median']:.2f} mm" for label in ("landmarks", "fit")))
         rises = sum(1 for s in r["stages"].values() if s["max_rise"] > 0.10)
         ended = [n for n, s in r["stages"].items() if s["ended_higher"]]
         print(f"{'':<11} stages ended higher: {ended or 'none'}; rose >10 % anywhere: {rises}; "
