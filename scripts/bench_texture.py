@@ -271,8 +271,9 @@ def method_textures(model, photos, fitted_params, renderer, args):
     from mitsuface.texture.outputs import extract_from_fit
 
     R = args.tex_size
-    s_full = ExtractionSettings(resolution=R, ambient_spp=args.ambient_spp)
-    s_none = ExtractionSettings(resolution=R, ambient_spp=args.ambient_spp, blend="none")
+    base = {"resolution": R, "ambient_spp": args.ambient_spp, **args.extraction}
+    s_full = ExtractionSettings(**base)
+    s_none = ExtractionSettings(**{**base, "blend": "none"})
     imgs = [ph.image for ph in photos]
     lms = [ph.landmarks for ph in photos]
     t0 = time.perf_counter()
@@ -280,8 +281,7 @@ def method_textures(model, photos, fitted_params, renderer, args):
     t_full = time.perf_counter() - t0
     none = extract_from_fit(model, imgs, fitted_params, lms, renderer=renderer, settings=s_none)
     detail = extract_from_fit(model, imgs, fitted_params, lms, renderer=renderer,
-                              settings=ExtractionSettings(resolution=R, ambient_spp=args.ambient_spp,
-                                                          detail_radius=DETAIL_RADIUS))
+                              settings=ExtractionSettings(**{**base, "detail_radius": DETAIL_RADIUS}))
     M = model_albedo_texture(model, fitted_params[0].coefficients, R)
     # naive: the photo where seen, colour transform undone (gains/offsets), model elsewhere
     g = np.asarray(fitted_params[0].color_transform.gains)
@@ -419,7 +419,7 @@ def time_extraction(model, args):
 
     truth, _, tex, _, noise = sample_case(model, 1000 * args.seed, 0, args.n, args)
     ph = photo_of(model, truth, tex, noise[0], 16, 0)
-    s = ExtractionSettings(resolution=1024, ambient_spp=args.ambient_spp)
+    s = ExtractionSettings(**{"resolution": 1024, "ambient_spp": args.ambient_spp, **args.extraction})
     extract_texture(model, ph.image, truth, landmarks=ph.landmarks, settings=s)  # warm: raster cache, kernels
     times = []
     for k in range(3):
@@ -556,6 +556,30 @@ def run_scan(model, args):
     return {"fit_s": t_fit, "extract_s": t_ex, "relit": res}
 
 
+def parse_extraction(ap, items: list[str]) -> dict:
+    """``--extraction KEY=VALUE`` items as ExtractionSettings fields (values as Python literals)."""
+    import ast
+    import dataclasses
+
+    from mitsuface.texture.extract import ExtractionSettings
+
+    names = {f.name for f in dataclasses.fields(ExtractionSettings)}
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or key not in names:
+            ap.error(f"--extraction {item!r}: expected KEY=VALUE with KEY one of {sorted(names)}")
+        try:
+            out[key] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            out[key] = value
+    try:
+        ExtractionSettings(**out)
+    except (TypeError, ValueError) as e:
+        ap.error(f"--extraction: {e}")
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=16)
@@ -576,9 +600,12 @@ def main(argv=None):
     ap.add_argument("--no-timing", action="store_true")
     ap.add_argument("--oracle", action="store_true",
                     help="extract with the true parameters instead of fitting (the method's ceiling)")
+    ap.add_argument("--extraction", action="append", default=[], metavar="KEY=VALUE",
+                    help="an ExtractionSettings field for every method (repeatable), e.g. tone_reach=0")
     ap.add_argument("--json", default=None)
     ap.add_argument("--save-dir", default=None, help="write texture strips of the first faces here")
     args = ap.parse_args(argv)
+    args.extraction = parse_extraction(ap, args.extraction)
     if args.quick:
         args.size, args.truth_size, args.tex_size, args.fit_res = 128, 512, 256, 128
         args.schedule_scale, args.eval_size, args.eval_spp, args.spp = 0.3, 96, 16, 16

@@ -516,10 +516,31 @@ def test_patches_cut_off_by_outliers_at_the_edge_leave_the_texture(variant, mode
     assert on.confidence[below].mean() > 0.8
 
 
+def test_tone_field_tends_to_the_median_tone_far_from_the_photo():
+    """The fallback's tone: beyond the confident texels it tends to their median tone with
+    ``tone_reach`` instead of carrying the tone of their edge (a shadowed hairline, a grazing
+    silhouette) over the scalp; inside them both agree."""
+    from mitsuface.texture.extract import _tone_field
+
+    R = 256
+    M = np.full((R, R, 3), 0.5)
+    rho = M.copy()
+    conf = np.zeros((R, R))
+    conf[96:, :] = 1.0  # the photo sees the lower part
+    rho[96:112] *= 0.5  # its edge is dark (the shadow under a fringe)
+    covered = np.ones((R, R), bool)
+    edge = _tone_field(rho, conf, M, covered, 32, 0.0)
+    near = _tone_field(rho, conf, M, covered, 32, 0.06)
+    assert edge[:60].mean() < 0.85  # the dark edge's tone carried far up (push-pull alone)
+    assert np.allclose(near[:60].mean(), 1.0, atol=0.01)  # the median tone there
+    assert np.allclose(near[160:], edge[160:], atol=1e-6)  # inside the photo's texels: the same
+    assert np.allclose(near[160:], 1.0, atol=0.02)
+
+
 def test_extraction_settings_reject_bad_values():
     from mitsuface.texture.extract import ExtractionSettings
 
     for bad in ({"outlier_fraction": (0.5, 0.25)}, {"outlier_ratio": -0.1}, {"detail_radius": float("nan")},
-                {"outlier_radius": 1.5}, {"detached_fraction": 1.5}):
+                {"outlier_radius": 1.5}, {"detached_fraction": 1.5}, {"tone_reach": -0.1}):
         with pytest.raises(ValueError):
             ExtractionSettings(**bad)

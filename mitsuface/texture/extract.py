@@ -67,6 +67,12 @@ class ExtractionSettings:
         clip_high, clip_low: photo values (linear) at or beyond which a pixel is clipped.
         grey_contrast: colour contrast below which the photo is treated as grey.
         tone_resolution: side of the tone field's grid (low-pass of the fallback's tone).
+        tone_reach: how far (a fraction of R, as a Gaussian's σ on that grid) the tone
+            field carries the tone of the confident texels' edge before it tends to their
+            median tone: the edge's tone is the least trustworthy (grazing views, the
+            shadow under a fringe, the silhouette), and carried over the scalp and the
+            far cheek it painted them orange or brown on the demo.  0: the edge's tone
+            everywhere (push-pull alone).
         use_face_region: weight by the landmark face region (hair and background out).
         symmetric_fill: fill unseen texels from their mirror image first.
         outlier_ratio: a seen texel whose albedo luminance is below this fraction of the
@@ -106,6 +112,7 @@ class ExtractionSettings:
     clip_low: float = 2e-4
     grey_contrast: float = 0.05
     tone_resolution: int = 32
+    tone_reach: float = 0.06
     use_face_region: bool = True
     symmetric_fill: bool = False
     outlier_ratio: float = 0.35
@@ -118,7 +125,7 @@ class ExtractionSettings:
     def __post_init__(self) -> None:
         if self.resolution < 16:
             raise ValueError(f"resolution must be >= 16, got {self.resolution}")
-        for k in ("outlier_ratio", "outlier_radius", "detached_fraction", "detail_radius"):
+        for k in ("outlier_ratio", "outlier_radius", "detached_fraction", "detail_radius", "tone_reach"):
             v = getattr(self, k)
             if not (np.isfinite(v) and 0 <= v < 1):
                 raise ValueError(f"{k} must be in [0, 1), got {v!r}")
@@ -393,18 +400,28 @@ def _detail_only(rho, conf, M, covered, s: ExtractionSettings) -> np.ndarray:
     logr = np.log(np.maximum(rho, 1e-3)) - np.log(np.maximum(M, 1e-3))
     w = conf * covered
     low = box_blur(logr * w[..., None], r) / np.maximum(box_blur(w, r), 1e-6)[..., None]
-    tone = _tone_field(rho, conf, M, covered, s.tone_resolution)
+    tone = _tone_field(rho, conf, M, covered, s.tone_resolution, s.tone_reach)
     return np.clip(M * tone * np.exp(logr - low), 0.0, 1.0)
 
 
-def _tone_field(rho, conf, M, covered, tone_res):
-    """exp of the low-pass, push-pull filled, confidence-weighted log(rho / M)."""
+def _tone_field(rho, conf, M, covered, tone_res, reach: float = 0.0):
+    """exp of the low-pass, push-pull filled, confidence-weighted log(rho / M); with
+    ``reach`` > 0 (a fraction of R) the fill tends to the face's median tone farther than
+    about that from the confident texels instead of carrying the edge's tone everywhere."""
     R = rho.shape[0]
     logr = np.log(np.maximum(rho, 1e-3)) - np.log(np.maximum(M, 1e-3))
     x, w = logr, conf * covered
     while x.shape[0] > tone_res:
         x, w = downsample_weighted(x, w)
-    field = push_pull(x, np.clip(w * 4.0, 0.0, 1.0))
+    wl = np.clip(w * 4.0, 0.0, 1.0)
+    field = push_pull(x, wl)
+    if reach > 0 and np.any(conf > 0.5):
+        from scipy import ndimage
+
+        sig = reach * x.shape[0]
+        support = np.clip(2.0 * ndimage.gaussian_filter(wl, sig, mode="constant"), 0.0, 1.0)[..., None]
+        g = np.median(logr[conf > 0.5], axis=0)
+        field = support * field + (1.0 - support) * g
     return np.exp(upsample(field, (R, R)))
 
 
@@ -413,7 +430,7 @@ def _blend(rho, conf, M, tm, s: ExtractionSettings, seen, mean_vertices):
     if s.blend == "none":
         out = np.where(seen[..., None], rho, M)
         return fill_empty_texels(out, covered)
-    fallback = M * _tone_field(rho, conf, M, covered, s.tone_resolution)
+    fallback = M * _tone_field(rho, conf, M, covered, s.tone_resolution, s.tone_reach)
     if s.symmetric_fill:
         from .symmetry import mirror_texels
 
