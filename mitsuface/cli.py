@@ -140,13 +140,13 @@ def cmd_edit(args) -> int:
     m = _model(args.model)
     if Path(args.face_or_fit).is_dir():  # FITDIR form: edit the textured reconstruction, into the photo
         _variant(args)
-        from .texture.jobs import edit_fit
+        from .texture.jobs import RECONSTRUCTION_SPP, edit_fit
         from .texture.reconstruction import load_fit_dir
 
         fd = load_fit_dir(args.face_or_fit, m)
         files = edit_fit(m, fd, args.out, attributes=_named_values(args.attribute, "--attribute"),
                          expressions=_named_values(args.expression, "--expression"), sheet=args.sheet,
-                         spp=args.spp, name=args.name)
+                         spp=RECONSTRUCTION_SPP if args.spp is None else args.spp, name=args.name)
         for f in files.values():
             print(f)
         return 0
@@ -185,7 +185,7 @@ def cmd_texture(args) -> int:
 def cmd_relight(args) -> int:
     _variant(args)
     from .render.relight import Light
-    from .texture.jobs import parse_pose, relight_fit
+    from .texture.jobs import RECONSTRUCTION_SPP, parse_pose, relight_fit
     from .texture.reconstruction import load_fit_dir
 
     m = _model(args.model)
@@ -197,7 +197,8 @@ def cmd_relight(args) -> int:
     lights = [Light.parse(s) for s in args.light] if args.light else None
     poses = [parse_pose(s) for s in args.pose or []]
     for f in relight_fit(m, fd, args.out, lights=lights, envmap=args.env, scene=args.scene, poses=poses,
-                         turntable=args.turntable, spp=args.spp).values():
+                         turntable=args.turntable,
+                         spp=RECONSTRUCTION_SPP if args.spp is None else args.spp).values():
         print(f)
     return 0
 
@@ -427,7 +428,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--format", choices=("ply", "obj", "glb"), default="ply")
     p.add_argument("--name", default="edited")
     p.add_argument("--sheet", action="store_true", help="FITDIR form: the paper's edit sequence as one picture")
-    p.add_argument("--spp", type=int, default=64, help="FITDIR form: samples per pixel")
+    p.add_argument("--spp", type=int, default=None,
+                   help="FITDIR form: samples per pixel (default 128; the coefficient form does not render)")
     p.add_argument("--variant", default="auto")
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_edit)
@@ -453,7 +455,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--light", action="append", default=None, help="AZ,EL[,R,G,B] in degrees (repeatable; write --light=-40,10 for a negative azimuth)")
     p.add_argument("--pose", action="append", default=None, help="yaw=DEG,pitch=DEG[,roll=DEG] (repeatable)")
     p.add_argument("--turntable", type=int, default=0)
-    p.add_argument("--spp", type=int, default=64)
+    p.add_argument("--spp", type=int, default=None, help="samples per pixel (default 128)")
     p.add_argument("--variant", default="auto")
     p.set_defaults(func=cmd_relight)
 

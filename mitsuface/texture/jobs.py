@@ -14,10 +14,15 @@ from ..model.morphable import MorphableModel
 from ..params import Pose
 from .reconstruction import EDIT_SHEET, FitDir, as_photo, composite, edit_coefficients, ratio_transfer, soft_face_mask
 
-__all__ = ["parse_pose", "relight_fit", "edit_fit", "MAX_RENDER_PX"]
+__all__ = ["parse_pose", "relight_fit", "edit_fit", "MAX_RENDER_PX", "RECONSTRUCTION_SPP"]
 
 MAX_RENDER_PX = 512
 """Longer side of relit/edited renders at the photo's framing (the photo is resized)."""
+RECONSTRUCTION_SPP = 128
+"""Default samples per pixel of ``relight`` and ``edit FITDIR``: at 64 the ambient light's
+Monte Carlo noise left a visible grain on the textured skin of a 256² view (the demo's fit,
+one light), at 128 it is faint and at 256 gone; 4.7 / 6.3 / 9.0 s for one relit pose with its
+composite (2 cores).  As the fit's novel views (``fit.outputs.NOVEL_VIEW_SPP_FACTOR``)."""
 
 
 def parse_pose(spec: str) -> dict[str, float]:
@@ -88,7 +93,7 @@ def _centred(p):
 
 
 def relight_fit(model: MorphableModel, fd: FitDir, out, *, lights=None, envmap=None, scene=None,
-                poses=(), turntable: int = 0, spp: int = 64, seed: int = 0) -> dict[str, Path]:
+                poses=(), turntable: int = 0, spp: int = RECONSTRUCTION_SPP, seed: int = 0) -> dict[str, Path]:
     """Relit (and re-posed) renders of a fit's textured reconstruction; at the fitted pose
     also the composite into the photo (ratio transfer inside a soft face mask).
 
@@ -158,7 +163,7 @@ def relight_fit(model: MorphableModel, fd: FitDir, out, *, lights=None, envmap=N
 
 
 def edit_fit(model: MorphableModel, fd: FitDir, out, *, attributes=None, expressions=None, sheet: bool = False,
-             spp: int = 64, seed: int = 0, name: str = "edited") -> dict[str, Path]:
+             spp: int = RECONSTRUCTION_SPP, seed: int = 0, name: str = "edited") -> dict[str, Path]:
     """Edit a fit's reconstruction (the texture follows by correspondence) and render it
     into the photo under the fitted light: ``NAME.png`` (composite), ``NAME_render.png``,
     ``NAME.json`` (parameters), ``NAME_mesh.obj`` (+ ``.mtl``, texture ``.png``); files are
