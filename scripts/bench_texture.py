@@ -298,20 +298,23 @@ def method_textures(model, photos, fitted_params, renderer, args):
              "refined": refined}, full, t_full)
 
 
-def truth_at_fit_scale(truth_tex, full, R):
-    """The bound ``truth``: the true texture at R^2 (box average), times the per-channel
-    ratio of the full method's albedo to it over the texels the photo sees well."""
+def truth_at(truth_tex, R):
+    """The true texture at the methods' resolution R^2 (box average)."""
     f = truth_tex.shape[0] // R
-    T = truth_tex.reshape(R, f, R, f, 3).mean(axis=(1, 3))
+    return truth_tex.reshape(R, f, R, f, 3).mean(axis=(1, 3))
+
+
+def truth_at_fit_scale(truth_tex, full, R):
+    """The bound ``truth``: the true texture at R^2, times the per-channel ratio of the full
+    method's albedo to it over the texels the photo sees well."""
+    T = truth_at(truth_tex, R)
     vis = full.confidence > 0.5
     k = np.median(full.albedo[vis] / np.maximum(T[vis], 1e-4), axis=0) if vis.any() else np.ones(3)
     return np.clip(T * k, 0.0, 1.0).astype(np.float32)
 
 
 def albedo_errors(textures, full, truth_tex, model, R):
-    # truth at the method resolution (box average)
-    f = truth_tex.shape[0] // R
-    T = truth_tex.reshape(R, f, R, f, 3).mean(axis=(1, 3))
+    T = truth_at(truth_tex, R)
     inner = np.zeros((R, R), bool)
     inner[int(0.13 * R):int(0.87 * R), int(0.12 * R):int(0.88 * R)] = True  # the face island's box
     vis = full.confidence > 0.5
@@ -355,9 +358,7 @@ def run_face(model, i, args, renderer, two_photo=False):
         d = Path(args.save_dir)
         d.mkdir(parents=True, exist_ok=True)
         tag = f"{renderer}_{len(photos)}_{i:02d}"
-        R = args.tex_size
-        f = truth_tex.shape[0] // R
-        T = truth_tex.reshape(R, f, R, f, 3).mean(axis=(1, 3))
+        T = truth_at(truth_tex, args.tex_size)
         write_png(d / f"{tag}_textures.png", np.concatenate([T] + [textures[m] for m in METHODS], axis=1))
         write_png(d / f"{tag}_photo.png", photos[0].image)
     return res

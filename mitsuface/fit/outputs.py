@@ -28,14 +28,14 @@ OUTPUT_RESOLUTION = 512
 BACKGROUND = 0.18
 """Linear grey behind the novel views."""
 NOVEL_VIEW_SPP_FACTOR = 4
-"""The novel views (three 256² tiles) and the report's picture of the reconstruction are
+"""The novel views (three report tiles) and the report's picture of the reconstruction are
 path-traced at this many times the outputs' ``spp``: at the default 32 the fitted ambient light left visible grain on the skin of
 the textured reconstruction (a sandpaper look); at 128 it is gone for +1.3 s per tile on 2
 cores (0.56 s -> 1.86 s, measured on the demo's fit)."""
 
 
 REPORT_TILE = 256
-"""Side of the report's tiles (px)."""
+"""Side of the report's tiles and of the novel views (px)."""
 
 
 def novel_view(p: RenderParameters, azimuth_rad: float) -> RenderParameters:
@@ -84,7 +84,7 @@ def _curves(history, width: int, height: int) -> np.ndarray:
 
 
 def report_image(photo: np.ndarray, fit_rgb: np.ndarray, alpha: np.ndarray, views: list[np.ndarray],
-                 history, tile: int = 256, box: tuple[int, int, int] | None = None,
+                 history, tile: int = REPORT_TILE, box: tuple[int, int, int] | None = None,
                  recon: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """input | fit (or the reconstruction) | overlay | residual on top, novel views and energy
     curves below.
@@ -171,8 +171,9 @@ def write_fit_outputs(model: MorphableModel, pf: PhotoFit, out, *, renderer: str
             resid = np.abs(rgb - photo_small) * alpha[..., None]
             # frame the face: its height fills ~85 % of the tile at the fitted distance
             extent = float(np.ptp(model.vertices(p.coefficients)[:, 1]))
-            f_view = 0.85 * 256 * abs(p.pose.translation_mm[2]) / max(extent, 1.0)
-            vcam = dataclasses.replace(cam, width_px=256, height_px=256, focal_px=f_view, principal_point_px=None)
+            f_view = 0.85 * REPORT_TILE * abs(p.pose.translation_mm[2]) / max(extent, 1.0)
+            vcam = dataclasses.replace(cam, width_px=REPORT_TILE, height_px=REPORT_TILE, focal_px=f_view,
+                                       principal_point_px=None)
             view_spp = spp * NOVEL_VIEW_SPP_FACTOR
             if tex is not None:  # the reconstruction: extracted texture, eyes, mouth and teeth, path traced
                 from ..render.relight import render_textured
@@ -191,8 +192,8 @@ def write_fit_outputs(model: MorphableModel, pf: PhotoFit, out, *, renderer: str
                 from .pipeline import _shift_camera
 
                 tcam = _shift_camera(cam, -box[0], -box[1], box[2], box[2]).scaled(REPORT_TILE)
-                r_rgb, r_alpha = render_textured(model, p.replace(camera=tcam), tex, camera=tcam, spp=view_spp,
-                                                 seed=i, extra_colors=extra)
+                r_rgb, r_alpha = render_textured(model, p, tex, camera=tcam, spp=view_spp, seed=i,
+                                                 extra_colors=extra)
                 recon = (as_photo(r_rgb, p), r_alpha)
             views = []
             for az in (-math.pi / 4, 0.0, math.pi / 4):

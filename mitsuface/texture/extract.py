@@ -415,12 +415,13 @@ def _tone_field(rho, conf, M, covered, tone_res, reach: float = 0.0):
         x, w = downsample_weighted(x, w)
     wl = np.clip(w * 4.0, 0.0, 1.0)
     field = push_pull(x, wl)
-    if reach > 0 and np.any(conf > 0.5):
+    confident = conf > 0.5
+    if reach > 0 and confident.any():
         from scipy import ndimage
 
         sig = reach * x.shape[0]
         support = np.clip(2.0 * ndimage.gaussian_filter(wl, sig, mode="constant"), 0.0, 1.0)[..., None]
-        g = np.median(logr[conf > 0.5], axis=0)
+        g = np.median(logr[confident], axis=0)
         field = support * field + (1.0 - support) * g
     return np.exp(upsample(field, (R, R)))
 
