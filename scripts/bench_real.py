@@ -37,6 +37,10 @@ default model's mean face:
   (``mitsuface.texture``) instead of the colour model's albedo: how closely the textured
   reconstruction reproduces its photo (not an independent test of the texture: the target
   is the photo it was extracted from; new lights and poses are ``bench_texture.py``'s);
+  ``psnr_textured_confident_db`` / ``psnr_textured_rest_db``, a diagnostic: the same split
+  by the texture's confidence seen in the image (> 0.5: what the extraction took from the
+  photo; the rest: what it declared hair, an occluder, unseen or too near the region's
+  border and filled from the colour model), with ``confident_fraction`` of the pixels;
 * ``max_expression`` -- the largest expression weight of the fit (the scan is neutral);
 * ``scale`` -- the fitted face's size over the scan's (spread of the 51 inner landmarks);
 * ``light_deg`` -- the angle between the fitted and the true directed light;
@@ -328,11 +332,12 @@ def render_fit(model, p, renderer: str, spp: int = FIT_SPP):
     return r.render_numpy(p, seed=11)
 
 
-def textured_render(model, pf, renderer: str, spp: int = FIT_SPP) -> np.ndarray:
+def textured_render(model, pf, renderer: str, spp: int = FIT_SPP) -> tuple[np.ndarray, np.ndarray]:
     """The fit's reconstruction as ``mitsuface fit`` finishes it -- its illumination-corrected
     texture and the eyes' and teeth's colours extracted from this same photo
     (:func:`mitsuface.texture.outputs.fit_texture`, default settings) -- path-traced under
-    the fitted light and colour transform, composited over grey."""
+    the fitted light and colour transform, composited over grey; and the texture's
+    confidence seen in the image (:func:`confidence_in_image`)."""
     from mitsuface.render.relight import render_textured
     from mitsuface.texture.outputs import fit_texture
     from mitsuface.texture.reconstruction import as_photo
@@ -341,7 +346,21 @@ def textured_render(model, pf, renderer: str, spp: int = FIT_SPP) -> np.ndarray:
     tex, extras = fit_texture(model, pf, renderer=renderer)
     rgb, a = render_textured(model, p, tex.albedo, spp=spp, seed=13,
                              extra_colors=extras.colors if extras.colors.shape[0] else None)
-    return as_photo(rgb, p) * a[..., None] + (1 - a[..., None]) * BACKGROUND
+    return as_photo(rgb, p) * a[..., None] + (1 - a[..., None]) * BACKGROUND, confidence_in_image(model, p, tex.confidence)
+
+
+def confidence_in_image(model, p, confidence: np.ndarray, spp: int = 32) -> np.ndarray:
+    """(H, W) the texture's per-texel confidence as the photo's pixels see it: the face
+    rendered with the confidence for albedo over the same render with albedo 1 (direct
+    light only, the same samples, so that the shading cancels); 0 off the face and in
+    unlit pixels."""
+    from mitsuface.render.relight import render_textured
+
+    c = np.repeat(np.clip(np.asarray(confidence, np.float32), 0, 1)[..., None], 3, -1)
+    lit_c, _ = render_textured(model, p, c, spp=spp, seed=5, max_depth=2, extras=False)
+    lit_1, _ = render_textured(model, p, np.ones_like(c), spp=spp, seed=5, max_depth=2, extras=False)
+    num, den = lit_c.mean(-1), lit_1.mean(-1)
+    return np.divide(num, den, out=np.zeros_like(num), where=den > 1e-4)
 
 
 def expression_report(model, coeffs) -> dict:
@@ -390,8 +409,12 @@ def run_view(model, scan: Scan, view: View, args, eos_fit, out_dir: Path) -> dic
                       "depth_mm": float(p.pose.translation_mm[2]),
                       "light_deg": math.degrees(math.acos(float(np.clip(
                           np.dot(p.illumination.direction, il.direction), -1.0, 1.0))))}
-    textured = textured_render(model, pf, args.renderer)
+    textured, conf_px = textured_render(model, pf, args.renderer)
     row["fit"]["psnr_textured_db"] = psnr(textured, image, masks["fit"])  # the fit's mask, as its psnr_db
+    trusted = masks["fit"] * (conf_px > 0.5)
+    row["fit"]["psnr_textured_confident_db"] = psnr(textured, image, trusted)
+    row["fit"]["psnr_textured_rest_db"] = psnr(textured, image, masks["fit"] * (conf_px <= 0.5))
+    row["fit"]["confident_fraction"] = float(trusted.sum() / max(masks["fit"].sum(), 1))
     row["true_depth_mm"] = float(pose.translation_mm[2])
     row["stages"] = stage_report(pf.result.history)
     mean = model.mean_coefficients()
@@ -459,6 +482,10 @@ def print_table(rows: list[dict], einstein: dict | None) -> None:
                 f"{k} {v:.3f}" for k, v in r[label]["now_by_region"].items()))
         print(f"{'':<11} camera-frame median at the scan's size (the same image): " + ", ".join(
             f"{label} {r[label]['camera_true_size']['median']:.2f} mm" for label in ("landmarks", "fit")))
+        f = r["fit"]
+        print(f"{'':<11} textured PSNR where the texture is confident (> 0.5; {100 * f['confident_fraction']:.0f} % "
+              f"of the face region): {f['psnr_textured_confident_db']:.2f} dB, the rest "
+              f"(hair, eyes, nostrils, the region's border): {f['psnr_textured_rest_db']:.2f} dB")
         rises = sum(1 for s in r["stages"].values() if s["max_rise"] > 0.10)
         ended = [n for n, s in r["stages"].items() if s["ended_higher"]]
         print(f"{'':<11} stages ended higher: {ended or 'none'}; rose >10 % anywhere: {rises}; "
