@@ -54,10 +54,16 @@ stubble, hair and the capture's own shading) can be told from what the geometry 
 For einstein: the mean landmark error in px and in % of the inter-ocular distance (outer
 eye corners) of the full fit, the landmark-only fit and eos-py, against the ground truth.
 
+Two photos of one person: the pairs of views of :data:`PAIRS` (``--pairs``) are fitted
+jointly, as ``mitsuface fit A B`` does (one identity, a pose, light, colour transform and
+expression per photo), and scored NoW-style per photo beside their joint landmark-only
+start and the single-view fits.
+
 Usage::
 
     .venv/bin/python scripts/bench_real.py --json out/bench_real.json            # everything
-    .venv/bin/python scripts/bench_real.py --views frontal --no-einstein          # one view
+    .venv/bin/python scripts/bench_real.py --views frontal --pairs --no-einstein  # one view, no pairs
+    .venv/bin/python scripts/bench_real.py --views --no-einstein --pairs yaw+30,yaw-45  # one pair
     .venv/bin/python scripts/bench_real.py --schedule my.toml --renderer phong
 
 Renders of the scan are cached in ``out/bench_real/cache`` (keyed by the view); the
@@ -120,6 +126,8 @@ VIEWS = (
 )
 """The scan's views: yaw beyond 40 degrees (yaw-45), a strong side light with little ambient
 (side-light, light 80 degrees to the side), coloured lights."""
+PAIRS = ("frontal,yaw+30", "yaw+30,yaw-45")
+"""Pairs of views fitted jointly by default (``--pairs``): two photos of one person."""
 
 
 # ------------------------------------------------------------------ geometry helpers
@@ -392,8 +400,7 @@ def run_view(model, scan: Scan, view: View, args, eos_fit, out_dir: Path) -> dic
     for label, p in (("landmarks", pf.initial[0]), ("fit", pf.result.params[0])):
         c = p.coefficients
         V = model.vertices(c).astype(np.float64)
-        d = now_error(V, model.triangles, V[model.ibug68][list(NOW_LANDMARKS)], scan.crop,
-                      scan.landmarks[list(NOW_LANDMARKS)])
+        d = scan_now_error(model, scan, V)
         Vc = p.pose.transform(V)
         dc, _ = point_to_mesh(scan_cam, Vc, model.triangles)
         size = spread(V[model.ibug68]) / spread(scan.landmarks)
@@ -418,9 +425,7 @@ def run_view(model, scan: Scan, view: View, args, eos_fit, out_dir: Path) -> dic
     row["true_depth_mm"] = float(pose.translation_mm[2])
     row["stages"] = stage_report(pf.result.history)
     mean = model.mean_coefficients()
-    Vm = model.vertices(mean).astype(np.float64)
-    row["mean_face"] = {"now": stats(now_error(Vm, model.triangles, Vm[model.ibug68][list(NOW_LANDMARKS)], scan.crop,
-                                               scan.landmarks[list(NOW_LANDMARKS)]))}
+    row["mean_face"] = {"now": stats(scan_now_error(model, scan, model.vertices(mean).astype(np.float64)))}
     if eos_fit is not None:
         Ve, _ = eos_fit.fit(lm, IMAGE_SIZE, IMAGE_SIZE)
         lm7 = np.array([Ve[eos_fit.lm_vertex[i]] for i in NOW_LANDMARKS])
@@ -428,6 +433,36 @@ def run_view(model, scan: Scan, view: View, args, eos_fit, out_dir: Path) -> dic
                                              scan.landmarks[list(NOW_LANDMARKS)]))}
     picture(out_dir / f"{view.name}.png", [image, renders["landmarks"], renders["fit"], textured,
                                            np.abs(renders["fit"] - image) * 4 * region[..., None]])
+    return row
+
+
+def scan_now_error(model, scan: Scan, V: np.ndarray) -> np.ndarray:
+    """NoW-style distances (mm) from the cropped scan to the model mesh with vertices ``V``."""
+    return now_error(V, model.triangles, V[model.ibug68][list(NOW_LANDMARKS)], scan.crop,
+                     scan.landmarks[list(NOW_LANDMARKS)])
+
+
+def run_pair(model, scan: Scan, names: tuple[str, ...], args, out_dir: Path) -> dict:
+    """Two (or more) of the scan's views fitted jointly, as ``mitsuface fit A B`` does: one
+    identity (shape and colour) shared by the photos, a pose, light, colour transform and
+    expression per photo.  Scored per photo (its identity with its expression), NoW-style
+    as the single views, beside the joint landmark-only start."""
+    from mitsuface.fit.pipeline import Photo, fit_photos
+
+    photos = []
+    for name in names:
+        view = next(v for v in VIEWS if v.name == name)
+        image, _, lm, _, _, _ = render_view(scan, view, out_dir / "cache", args.uniform_albedo)
+        photos.append(Photo(image, lm, name))
+    t0 = time.perf_counter()
+    pf = fit_photos(model, photos, renderer=args.renderer, schedule=args.schedule_obj, seed=args.seed)
+    row = {"views": list(names), "fit_s": round(time.perf_counter() - t0, 2)}
+    for label, params in (("landmarks", pf.initial), ("fit", pf.result.params)):
+        row[label] = []
+        for p in params:
+            d = scan_now_error(model, scan, model.vertices(p.coefficients).astype(np.float64))
+            row[label].append({"now": stats(d), "expression": expression_report(model, p.coefficients)})
+    row["stages"] = stage_report(pf.result.history)
     return row
 
 
@@ -459,10 +494,11 @@ def run_einstein(model, args, eos_fit, out_dir: Path) -> dict:
     return row
 
 
-def print_table(rows: list[dict], einstein: dict | None) -> None:
-    print()
-    print(f"{'view':<11} {'method':<10} {'NoW med':>8} {'mean':>6} {'p90':>6} {'cam med':>8} {'PSNR':>6} {'PSNRtx':>6} "
-          f"{'max expr':>9} {'scale':>6} {'depth':>7} {'light':>6}")
+def print_table(rows: list[dict], einstein: dict | None, pairs: list[dict] = ()) -> None:
+    if rows:
+        print()
+        print(f"{'view':<11} {'method':<10} {'NoW med':>8} {'mean':>6} {'p90':>6} {'cam med':>8} {'PSNR':>6} {'PSNRtx':>6} "
+              f"{'max expr':>9} {'scale':>6} {'depth':>7} {'light':>6}")
     for r in rows:
         for label in ("mean_face", "eos", "landmarks", "fit"):
             if label not in r:
@@ -490,6 +526,16 @@ def print_table(rows: list[dict], einstein: dict | None) -> None:
         ended = [n for n, s in r["stages"].items() if s["ended_higher"]]
         print(f"{'':<11} stages ended higher: {ended or 'none'}; rose >10 % anywhere: {rises}; "
               f"fit {r['fit_s']} s; expression top {r['fit']['expression']['top']}")
+    if pairs:
+        print()
+        print("views fitted jointly (one identity; NoW median per photo, mm): landmark-only -> fit")
+        for r in pairs:
+            one = {x["view"]: x["fit"]["now"]["median"] for x in rows}
+            cells = [f"{v} {a['now']['median']:.3f} -> {b['now']['median']:.3f}"
+                     + (f" (alone {one[v]:.3f})" if v in one else "")
+                     for v, a, b in zip(r["views"], r["landmarks"], r["fit"])]
+            rises = sum(1 for s in r["stages"].values() if s["max_rise"] > 0.10)
+            print(f"  {' + '.join(r['views']):<20} " + "; ".join(cells) + f"; {r['fit_s']} s; stages rose >10 %: {rises}")
     if einstein:
         print()
         print(f"einstein (IOD {einstein['iod_px']:.1f} px): landmark error mean px (% IOD)")
@@ -506,6 +552,8 @@ def print_table(rows: list[dict], einstein: dict | None) -> None:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--views", nargs="*", default=[v.name for v in VIEWS], help="which scan views")
+    ap.add_argument("--pairs", nargs="*", default=list(PAIRS), metavar="VIEW,VIEW",
+                    help="views fitted jointly, comma-separated (default: %(default)s; none: --pairs with no value)")
     ap.add_argument("--no-einstein", action="store_true")
     ap.add_argument("--no-eos", action="store_true")
     ap.add_argument("--renderer", default="pbr", choices=("pbr", "phong"))
@@ -516,6 +564,11 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=str(ROOT / "out" / "bench_real"))
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
+    known = {v.name for v in VIEWS}
+    for pair in args.pairs:
+        names = pair.split(",")
+        if len(names) < 2 or len(set(names)) < len(names) or not set(names) <= known:
+            ap.error(f"--pairs: expected two or more distinct views of {sorted(known)} joined by commas, found {pair!r}")
     if not SCAN_DIR.is_dir():
         print(f"bench_real: {SCAN_DIR} is absent: this benchmark needs ../shared/data", file=sys.stderr)
         return 2
@@ -541,10 +594,16 @@ def main(argv=None) -> int:
             rows.append(run_view(model, scan, view, args, eos_fit, out_dir))
             print(f"{view.name}: NoW {rows[-1]['landmarks']['now']['median']:.3f} -> "
                   f"{rows[-1]['fit']['now']['median']:.3f} mm, {rows[-1]['fit_s']} s", flush=True)
+    pairs = []
+    for pair in args.pairs:
+        names = tuple(pair.split(","))
+        pairs.append(run_pair(model, scan, names, args, out_dir))
+        print(f"{' + '.join(names)}: NoW " + ", ".join(f"{x['now']['median']:.3f}" for x in pairs[-1]["fit"])
+              + f" mm, {pairs[-1]['fit_s']} s", flush=True)
     einstein = None if args.no_einstein else run_einstein(model, args, eos_fit, out_dir)
-    print_table(rows, einstein)
+    print_table(rows, einstein, pairs)
     if args.json:
-        payload = {"views": rows, "einstein": einstein, "renderer": args.renderer,
+        payload = {"views": rows, "pairs": pairs, "einstein": einstein, "renderer": args.renderer,
                    "uniform_albedo": bool(args.uniform_albedo),
                    "schedule": args.schedule_obj.to_dict(), "model_id": model.id,
                    "machine": platform.platform(), "time": time.strftime("%Y-%m-%d %H:%M:%S")}
