@@ -126,7 +126,7 @@ VIEWS = (
 )
 """The scan's views: yaw beyond 40 degrees (yaw-45), a strong side light with little ambient
 (side-light, light 80 degrees to the side), coloured lights."""
-PAIRS = ("frontal,yaw+30", "yaw+30,yaw-45")
+PAIRS = ("frontal,yaw+30", "yaw+30,yaw-45", "frontal,yaw-45")
 """Pairs of views fitted jointly by default (``--pairs``): two photos of one person."""
 
 
