@@ -354,7 +354,8 @@ def textured_render(model, pf, renderer: str, spp: int = FIT_SPP) -> tuple[np.nd
     tex, extras = fit_texture(model, pf, renderer=renderer)
     rgb, a = render_textured(model, p, tex.albedo, spp=spp, seed=13,
                              extra_colors=extras.colors if extras.colors.shape[0] else None)
-    return as_photo(rgb, p) * a[..., None] + (1 - a[..., None]) * BACKGROUND, confidence_in_image(model, p, tex.confidence)
+    composite = as_photo(rgb, p) * a[..., None] + (1 - a[..., None]) * BACKGROUND
+    return composite, confidence_in_image(model, p, tex.confidence)
 
 
 def confidence_in_image(model, p, confidence: np.ndarray, spp: int = 32) -> np.ndarray:
@@ -529,8 +530,8 @@ def print_table(rows: list[dict], einstein: dict | None, pairs: list[dict] = ())
     if pairs:
         print()
         print("views fitted jointly (one identity; NoW median per photo, mm): landmark-only -> fit")
+        one = {x["view"]: x["fit"]["now"]["median"] for x in rows}
         for r in pairs:
-            one = {x["view"]: x["fit"]["now"]["median"] for x in rows}
             cells = [f"{v} {a['now']['median']:.3f} -> {b['now']['median']:.3f}"
                      + (f" (alone {one[v]:.3f})" if v in one else "")
                      for v, a, b in zip(r["views"], r["landmarks"], r["fit"])]
