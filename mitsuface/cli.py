@@ -140,13 +140,13 @@ def cmd_edit(args) -> int:
     m = _model(args.model)
     if Path(args.face_or_fit).is_dir():  # FITDIR form: edit the textured reconstruction, into the photo
         _variant(args)
-        from .texture.jobs import RECONSTRUCTION_SPP, edit_fit
+        from .texture.jobs import edit_fit
         from .texture.reconstruction import load_fit_dir
 
         fd = load_fit_dir(args.face_or_fit, m)
         files = edit_fit(m, fd, args.out, attributes=_named_values(args.attribute, "--attribute"),
                          expressions=_named_values(args.expression, "--expression"), sheet=args.sheet,
-                         spp=RECONSTRUCTION_SPP if args.spp is None else args.spp, name=args.name)
+                         spp=_reconstruction_spp(args), name=args.name)
         for f in files.values():
             print(f)
         return 0
@@ -182,10 +182,17 @@ def cmd_texture(args) -> int:
     return 0
 
 
+def _reconstruction_spp(args) -> int:
+    """``--spp`` of ``relight`` and ``edit FITDIR``, or their default (``texture.jobs.RECONSTRUCTION_SPP``)."""
+    from .texture.jobs import RECONSTRUCTION_SPP
+
+    return RECONSTRUCTION_SPP if args.spp is None else args.spp
+
+
 def cmd_relight(args) -> int:
     _variant(args)
     from .render.relight import Light
-    from .texture.jobs import RECONSTRUCTION_SPP, parse_pose, relight_fit
+    from .texture.jobs import parse_pose, relight_fit
     from .texture.reconstruction import load_fit_dir
 
     m = _model(args.model)
@@ -197,8 +204,7 @@ def cmd_relight(args) -> int:
     lights = [Light.parse(s) for s in args.light] if args.light else None
     poses = [parse_pose(s) for s in args.pose or []]
     for f in relight_fit(m, fd, args.out, lights=lights, envmap=args.env, scene=args.scene, poses=poses,
-                         turntable=args.turntable,
-                         spp=RECONSTRUCTION_SPP if args.spp is None else args.spp).values():
+                         turntable=args.turntable, spp=_reconstruction_spp(args)).values():
         print(f)
     return 0
 

@@ -29,9 +29,9 @@ BACKGROUND = 0.18
 """Linear grey behind the novel views."""
 NOVEL_VIEW_SPP_FACTOR = 4
 """The novel views (three report tiles) and the report's picture of the reconstruction are
-path-traced at this many times the outputs' ``spp``: at the default 32 the fitted ambient light left visible grain on the skin of
-the textured reconstruction (a sandpaper look); at 128 it is gone for +1.3 s per tile on 2
-cores (0.56 s -> 1.86 s, measured on the demo's fit)."""
+path-traced at this many times the outputs' ``spp``: at the default 32 the fitted ambient
+light left visible grain on the skin of the textured reconstruction (a sandpaper look); at
+128 it is gone for +1.3 s per tile on 2 cores (0.56 s -> 1.86 s, measured on the demo's fit)."""
 
 
 REPORT_TILE = 256
@@ -209,8 +209,7 @@ def write_fit_outputs(model: MorphableModel, pf: PhotoFit, out, *, renderer: str
                 f"residual{sfx}.png": lambda path: write_png(path, np.clip(resid * 4, 0, 1)),
                 f"novel_views{sfx}.png": lambda path: write_png(path, np.concatenate(views, axis=1)),
                 f"report{sfx}.png": lambda path: write_png(path, report_image(photo_small, rgb, alpha, views,
-                                                                             pf.result.history, box=box,
-                                                                             tile=REPORT_TILE, recon=recon)),
+                                                                             pf.result.history, box=box, recon=recon)),
             }
             for name, writer in files.items():
                 writer(tmp / name)
