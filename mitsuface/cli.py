@@ -61,7 +61,7 @@ def _write_faces(model, named_faces, out: Path, fmt: str, sheet: bool) -> None:
 
 
 def _load_coefficients(model, path):
-    from .validate import load_params
+    from .checks import load_params
 
     return load_params(path, model)
 
@@ -140,17 +140,17 @@ def cmd_edit(args) -> int:
     m = _model(args.model)
     if Path(args.face_or_fit).is_dir():  # FITDIR form: edit the textured reconstruction, into the photo
         _variant(args)
-        from .texture.jobs import edit_fit
-        from .texture.reconstruction import load_fit_dir
+        from .results.edit import edit_fit
+        from .results.folder import read_fit_folder
 
-        fd = load_fit_dir(args.face_or_fit, m)
+        fd = read_fit_folder(args.face_or_fit, m)
         files = edit_fit(m, fd, args.out, attributes=_named_values(args.attribute, "--attribute"),
                          expressions=_named_values(args.expression, "--expression"), sheet=args.sheet,
                          spp=_reconstruction_spp(args), name=args.name)
         for f in files.values():
             print(f)
         return 0
-    from .validate import check_input_file
+    from .checks import check_input_file
 
     check_input_file("face", args.face_or_fit, "a render-parameter JSON file or a fit folder")
     if not args.attribute:
@@ -173,7 +173,7 @@ def cmd_edit(args) -> int:
 def cmd_texture(args) -> int:
     _variant(args)
     from .texture.extract import ExtractionSettings
-    from .texture.outputs import redo_fit_texture
+    from .results.write import redo_fit_texture
 
     m = _model(args.model)
     s = ExtractionSettings(resolution=args.texture_size, symmetric_fill=args.symmetric, ambient_spp=args.ambient_spp)
@@ -183,8 +183,8 @@ def cmd_texture(args) -> int:
 
 
 def _reconstruction_spp(args) -> int:
-    """``--spp`` of ``relight`` and ``edit FITDIR``, or their default (``texture.jobs.RECONSTRUCTION_SPP``)."""
-    from .texture.jobs import RECONSTRUCTION_SPP
+    """``--spp`` of ``relight`` and ``edit FITDIR``, or their default (``results.relight.RECONSTRUCTION_SPP``)."""
+    from .results.relight import RECONSTRUCTION_SPP
 
     return RECONSTRUCTION_SPP if args.spp is None else args.spp
 
@@ -192,15 +192,15 @@ def _reconstruction_spp(args) -> int:
 def cmd_relight(args) -> int:
     _variant(args)
     from .render.relight import Light
-    from .texture.jobs import parse_pose, relight_fit
-    from .texture.reconstruction import load_fit_dir
+    from .results.relight import parse_pose, relight_fit
+    from .results.folder import read_fit_folder
 
     m = _model(args.model)
     if args.env is not None and not Path(args.env).is_file():
         from .io.errors import InputFileError
 
         raise InputFileError(args.env, "an environment map (EXR)", "no such file")
-    fd = load_fit_dir(args.fit_dir, m)
+    fd = read_fit_folder(args.fit_dir, m)
     lights = [Light.parse(s) for s in args.light] if args.light else None
     poses = [parse_pose(s) for s in args.pose or []]
     for f in relight_fit(m, fd, args.out, lights=lights, envmap=args.env, scene=args.scene, poses=poses,
@@ -210,8 +210,8 @@ def cmd_relight(args) -> int:
 
 
 def cmd_register(args) -> int:
-    from .model.registration import RegistrationSettings
-    from .model.registration_outputs import register_file
+    from .scans.register import RegistrationSettings
+    from .scans.outputs import register_file
 
     def progress(stage, frac):
         print(f"\r{stage:>10s} {'#' * int(frac * 30):<30s} {frac * 100:5.1f}%", end="", file=sys.stderr)
@@ -234,7 +234,7 @@ def cmd_build_model(args) -> int:
         print(f"\r{stage:>8s} {'#' * int(frac * 30):<30s} {frac * 100:5.1f}%", end="", file=sys.stderr)
 
     if args.register:
-        from .model.build import build_model_from_scans
+        from .scans.bootstrap import build_model_from_scans
 
         m, report = build_model_from_scans(args.folder, _model(args.model), rounds=args.rounds,
                                            n_components=args.components, variance_fraction=args.variance,
@@ -246,9 +246,11 @@ def cmd_build_model(args) -> int:
         print(save_model(m, args.out))
         print(json.dumps(m.describe(), indent=1))
         return 0
-    m = build_model(args.folder, n_components=args.components, variance_fraction=args.variance,
-                    progress=progress, metadata={"name": args.name, "units": args.units,
-                                                 "provenance": f"built from {args.folder}"})
+    from .io.exemplars import load_exemplars
+
+    m = build_model(load_exemplars(args.folder, progress=progress), n_components=args.components,
+                    variance_fraction=args.variance, progress=progress,
+                    metadata={"name": args.name, "units": args.units, "provenance": f"built from {args.folder}"})
     print(file=sys.stderr)
     print(save_model(m, args.out))
     print(json.dumps(m.describe(), indent=1))
@@ -326,8 +328,8 @@ def _progress_printer():
 
 
 def _run_fit(args, images, landmarks, out) -> int:
-    from .batch.jobs import FitOptions, fit_and_write, fit_schedule, load_photos
-    from .validate import check_fit_inputs
+    from .results.run import FitOptions, fit_and_write, fit_schedule, load_photos
+    from .checks import check_fit_inputs
 
     # every input is read and checked before the variant is chosen and the fit starts
     options = FitOptions.from_args(args)
@@ -358,10 +360,10 @@ def cmd_demo(args) -> int:
 
 def cmd_fit_batch(args) -> int:
     """Exit status 0 when every job is done (or was complete already), 1 when some failed."""
-    from .batch.jobs import FitOptions
+    from .results.run import FitOptions
     from .batch.manifest import read_manifest
-    from .fit.batch import fit_batch
-    from .validate import check_int, check_output_folder, require_extra
+    from .batch.coordinator import fit_batch
+    from .checks import check_int, check_output_folder, require_extra
 
     check_output_folder("--out", args.out)
     if args.scheduler:
@@ -614,7 +616,8 @@ def _one_line(e: BaseException) -> str:
 
 def main(argv=None) -> int:
     from .io.errors import InputFileError
-    from .validate import ArgumentError, validate
+    from .checks import ArgumentError
+    from .validate import validate
 
     _install_signal_handlers()
     try:

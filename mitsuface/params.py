@@ -31,10 +31,10 @@ from typing import Any
 import numpy as np
 
 from .io.errors import InputFileError
-from .model.morphable import FaceCoefficients
+from .model.morphable import FaceCoefficients, MorphableModel
 
 __all__ = ["Pose", "Camera", "Illumination", "Material", "ColorTransform", "RenderParameters",
-           "rotation_matrix", "light_direction", "project_points", "PARAMS_FORMAT",
+           "rotation_matrix", "light_direction", "project_points", "project_landmarks", "PARAMS_FORMAT",
            "PARAMS_VERSION"]
 
 PARAMS_FORMAT = "mitsuface-render-parameters"
@@ -137,12 +137,35 @@ class Camera:
         return math.degrees(2.0 * math.atan(self.width_px / (2.0 * self.focal_px)))
 
     def scaled(self, width_px: int, height_px: int | None = None) -> "Camera":
-        """The same view at another resolution (focal length and principal point scale)."""
+        """The same view at another resolution (focal length and principal point scale by
+        the width's ratio)."""
         s = width_px / self.width_px
         h = int(round(self.height_px * s)) if height_px is None else int(height_px)
         pp = None if self.principal_point_px is None else (self.principal_point_px[0] * s,
                                                            self.principal_point_px[1] * s)
         return Camera(int(width_px), h, self.focal_px * s, pp)
+
+    def at_longer_side(self, n_px: int, *, min_px: int = 8) -> "Camera":
+        """The same view with its longer side ``n_px`` pixels (each side at least
+        ``min_px``): what an image resized to that size shows.  The principal point scales
+        with each side's own ratio, the focal length with the width's."""
+        s = n_px / max(self.width_px, self.height_px)
+        w = max(min_px, int(round(self.width_px * s)))
+        h = max(min_px, int(round(self.height_px * s)))
+        cx, cy = self.principal_point
+        sx, sy = w / self.width_px, h / self.height_px
+        return Camera(w, h, self.focal_px * sx, (cx * sx, cy * sy))
+
+    def at_most(self, n_px: int, *, min_px: int = 8) -> "Camera":
+        """This camera, or :meth:`at_longer_side` ``n_px`` where its longer side is larger."""
+        return self if max(self.width_px, self.height_px) <= n_px else self.at_longer_side(n_px, min_px=min_px)
+
+    def window(self, x0: float, y0: float, width_px: int, height_px: int) -> "Camera":
+        """The window ``width_px x height_px`` whose top-left corner is at ``(x0, y0)`` of
+        this camera's image, as a camera of its own (the principal point shifts by
+        ``-(x0, y0)``; the window may reach past the image's borders)."""
+        cx, cy = self.principal_point
+        return Camera(int(width_px), int(height_px), self.focal_px, (cx - x0, cy - y0))
 
 
 def project_points(points_cam_mm: np.ndarray, camera: Camera) -> np.ndarray:
@@ -333,3 +356,10 @@ class RenderParameters:
         if not isinstance(d, dict):
             raise InputFileError(path, "a JSON object", type(d).__name__)
         return RenderParameters.from_dict(d, str(path))
+
+
+def project_landmarks(model: MorphableModel, p: RenderParameters) -> np.ndarray:
+    """(68, 2) float64: the model's iBUG-68 landmark vertices of ``p``'s face projected
+    into ``p``'s image (image coordinates, see the module docstring)."""
+    V = model.vertices(p.coefficients)[model.ibug68]
+    return project_points(p.pose.transform(V), p.camera)

@@ -240,7 +240,7 @@ def make_schedule(args):
 # ------------------------------------------------------------------------------- fit
 def run_face(model, renders: Renders, index: int, face_seed: int, renderer: str, schedule, per_stage: bool,
              dump: Path | None = None, final_spp: int | None = None):
-    from mitsuface.fit.pipeline import Photo, fit_photos
+    from mitsuface.fit.photos import Photo, fit_photos
 
     truth, noise = sample_truth(model, face_seed)
     target, alpha = renders.render(truth, seed=1_000_003 + face_seed)
@@ -270,7 +270,7 @@ def run_face(model, renders: Renders, index: int, face_seed: int, renderer: str,
             "landmarks_px": float(np.linalg.norm(project_landmarks(model, p) - lm_frame, axis=1).mean()),
             "color": float(np.mean(np.abs(model.colors(p.coefficients).astype(np.float64) - truth_C)))}
 
-    from mitsuface.fit.pipeline import face_crop
+    from mitsuface.imaging import face_crop
 
     crop_offset = face_crop(photo.landmarks, image.shape[1], image.shape[0])[:2]
     t0 = time.perf_counter()
@@ -321,7 +321,7 @@ def run_face(model, renders: Renders, index: int, face_seed: int, renderer: str,
             dump / f"{renderer}_face{index:03d}.png")
     rec["psnr"] = psnr(rgb_fit, image, face)
     rec["psnr_ceiling"] = psnr(rgb_true2, image, face)
-    from mitsuface.fit.pipeline import face_region_mask
+    from mitsuface.imaging import face_region_mask
 
     inner = face & (face_region_mask(lm_true, IMAGE_SIZE, IMAGE_SIZE) > 0.5)
     rec["psnr_facemask"] = psnr(rgb_fit, image, inner)

@@ -30,7 +30,7 @@ default model's mean face:
   about the camera's centre to the scan's size (``scale`` below) -- the same image, so
   what is left is the error that the size--depth ambiguity of one photo does not explain;
 * ``psnr_db`` -- PSNR (peak 1, linear RGB) in the face region (the ground-truth
-  landmarks' :func:`~mitsuface.fit.pipeline.face_region_mask`, where both the target and
+  landmarks' :func:`~mitsuface.imaging.face_region_mask`, where both the target and
   the fit cover the pixel) between the target and the fit re-rendered by the path tracer;
 * ``psnr_textured_db`` (the fit only) -- the same PSNR for the reconstruction as ``mitsuface
   fit`` finishes it, with its illumination-corrected texture extracted from the same target
@@ -343,12 +343,12 @@ def render_fit(model, p, renderer: str, spp: int = FIT_SPP):
 def textured_render(model, pf, renderer: str, spp: int = FIT_SPP) -> tuple[np.ndarray, np.ndarray]:
     """The fit's reconstruction as ``mitsuface fit`` finishes it -- its illumination-corrected
     texture and the eyes' and teeth's colours extracted from this same photo
-    (:func:`mitsuface.texture.outputs.fit_texture`, default settings) -- path-traced under
+    (:func:`mitsuface.results.write.fit_texture`, default settings) -- path-traced under
     the fitted light and colour transform, composited over grey; and the texture's
     confidence seen in the image (:func:`confidence_in_image`)."""
     from mitsuface.render.relight import render_textured
-    from mitsuface.texture.outputs import fit_texture
-    from mitsuface.texture.reconstruction import as_photo
+    from mitsuface.results.compose import as_photo
+    from mitsuface.results.write import fit_texture
 
     p = pf.result.params[0]
     tex, extras = fit_texture(model, pf, renderer=renderer)
@@ -387,7 +387,8 @@ def picture(path: Path, tiles: list[np.ndarray]) -> None:
 
 
 def run_view(model, scan: Scan, view: View, args, eos_fit, out_dir: Path) -> dict:
-    from mitsuface.fit.pipeline import Photo, face_region_mask, fit_photos
+    from mitsuface.fit.photos import Photo, fit_photos
+    from mitsuface.imaging import face_region_mask
 
     image, alpha, lm, cam, pose, il = render_view(scan, view, out_dir / "cache", args.uniform_albedo)
     t0 = time.perf_counter()
@@ -448,7 +449,7 @@ def run_pair(model, scan: Scan, names: tuple[str, ...], args, out_dir: Path) -> 
     identity (shape and colour) shared by the photos, a pose, light, colour transform and
     expression per photo.  Scored per photo (its identity with its expression), NoW-style
     as the single views, beside the joint landmark-only start."""
-    from mitsuface.fit.pipeline import Photo, fit_photos
+    from mitsuface.fit.photos import Photo, fit_photos
 
     photos = []
     for name in names:
@@ -468,8 +469,8 @@ def run_pair(model, scan: Scan, names: tuple[str, ...], args, out_dir: Path) -> 
 
 
 def run_einstein(model, args, eos_fit, out_dir: Path) -> dict:
-    from mitsuface.fit.outputs import fitted_landmarks_px
-    from mitsuface.fit.pipeline import fit_photos, load_photo
+    from mitsuface.fit.photos import fit_photos, load_photo
+    from mitsuface.params import project_landmarks
 
     ph = load_photo(EINSTEIN, EINSTEIN.with_suffix(".pts"), allow_grey=True)
     gt = ph.landmarks
@@ -478,7 +479,7 @@ def run_einstein(model, args, eos_fit, out_dir: Path) -> dict:
     pf = fit_photos(model, [ph], renderer=args.renderer, schedule=args.schedule_obj, seed=args.seed)
     row = {"fit_s": round(time.perf_counter() - t0, 2), "iod_px": iod}
     for label, p in (("landmarks", pf.initial[0]), ("fit", pf.result.params[0])):
-        e = np.linalg.norm(fitted_landmarks_px(model, p) - gt, axis=1)
+        e = np.linalg.norm(project_landmarks(model, p) - gt, axis=1)
         row[label] = {"lm_px": float(e.mean()), "lm_iod_pct": float(100 * e.mean() / iod),
                       "expression": expression_report(model, p.coefficients)}
     row["stages"] = stage_report(pf.result.history)

@@ -36,14 +36,14 @@ sys.path.insert(0, str(ROOT))
 
 from mitsuface.data import load_default_model  # noqa: E402
 from mitsuface.model.morphable import FaceCoefficients  # noqa: E402
-from mitsuface.model.registration import (FitSettings, RegistrationSettings, bootstrap_model,  # noqa: E402
-                                          face_region)
+from mitsuface.scans.bootstrap import bootstrap_model
+from mitsuface.scans.register import FitSettings, RegistrationSettings, face_region
 
 JAMES = ROOT.parent / "shared" / "data" / "scans" / "james"
 
 
 def bench_james(model, methods, out: Path) -> dict:
-    from mitsuface.model.registration_outputs import register_file
+    from mitsuface.scans.outputs import register_file
 
     res = {}
     for method in methods:
@@ -71,7 +71,7 @@ def bench_james(model, methods, out: Path) -> dict:
 def bench_bootstrap(model, n: int, k: int, rounds: int, method: str, seed: int, from_mean: bool) -> dict:
     from scipy.linalg import subspace_angles
 
-    from mitsuface.model.synthetic_scans import scan_grid, synthetic_scan
+    from mitsuface.scans.synthetic import scan_grid, synthetic_scan
 
     rng = np.random.default_rng(seed)
     grid = scan_grid(model, 110, 130)

@@ -21,7 +21,7 @@ texture (--tex-size) is made four ways:
 * ``detail``  -- the full method with ``ExtractionSettings(detail_radius=1/64)`` (see there:
   in effect it softens the photo's structure of 2-4 texels at R = 256);
 * ``refined`` -- the full method's texture refined by differentiable rendering against the
-  photos (8 ISRA steps, :func:`mitsuface.texture.outputs.refine_from_fit`);
+  photos (8 ISRA steps, :func:`mitsuface.texture.multi.refine_from_fit`);
 * ``truth``   -- not a method but a bound: the ground-truth texture itself on the *fitted*
   face (shape, pose, light), scaled per colour channel to the full method's level in the
   texels it sees (the albedo's scale is the fitted light's to choose).  What a perfect
@@ -89,9 +89,9 @@ CONDITIONS = ("side", "coloured", "envmap", "pose_a", "pose_b")
 # --------------------------------------------------------------------------- truth
 def detail_texture(model, c, rng, size: int, tone: float) -> tuple[np.ndarray, np.ndarray]:
     """(truth albedo, the colour model's albedo with the same tone) at size^2."""
+    from mitsuface.imaging import box_blur
+    from mitsuface.model.uv import UVLayout
     from mitsuface.texture.extract import model_albedo_texture
-    from mitsuface.texture.fill import box_blur
-    from mitsuface.texture.layout import UVLayout
 
     base = model_albedo_texture(model, c, size).astype(np.float64)
     toned = base * np.array([tone, tone ** 1.15, tone ** 1.35])
@@ -171,7 +171,7 @@ def sample_case(model, seed: int, i: int, n: int, args):
 
 
 def photo_of(model, p, tex, noise, spp, seed):
-    from mitsuface.fit.pipeline import Photo
+    from mitsuface.fit.photos import Photo
     from mitsuface.params import project_points
     from mitsuface.render.albedo_source import TextureAlbedo
     from mitsuface.render.face_renderer import FaceRenderer, RenderSettings
@@ -186,7 +186,7 @@ def photo_of(model, p, tex, noise, spp, seed):
 
 # --------------------------------------------------------------------------- metrics
 def ssim_lum(a, b, mask, r=3):
-    from mitsuface.texture.fill import box_blur
+    from mitsuface.imaging import box_blur
 
     L = np.array([0.2126, 0.7152, 0.0722])
     x, y = a @ L, b @ L
@@ -233,7 +233,7 @@ def relative_scale(p) -> float:
 
 def relit_scores(model, truth, truth_tex, fitted, textures, args, seed):
     """PSNR/SSIM per condition and method."""
-    from mitsuface.fit.pipeline import face_region_mask
+    from mitsuface.imaging import face_region_mask
     from mitsuface.params import project_points
     from mitsuface.render.relight import render_textured
 
@@ -268,7 +268,7 @@ def relit_scores(model, truth, truth_tex, fitted, textures, args, seed):
 
 def method_textures(model, photos, fitted_params, renderer, args):
     from mitsuface.texture.extract import ExtractionSettings, model_albedo_texture
-    from mitsuface.texture.outputs import extract_from_fit
+    from mitsuface.texture.multi import extract_from_fit
 
     R = args.tex_size
     base = {"resolution": R, "ambient_spp": args.ambient_spp, **args.extraction}
@@ -291,7 +291,7 @@ def method_textures(model, photos, fitted_params, renderer, args):
     from mitsuface.texture.maps import fill_empty_texels
 
     naive = fill_empty_texels(np.where(full.covered[..., None], naive, 0), full.covered)
-    from mitsuface.texture.outputs import refine_from_fit
+    from mitsuface.texture.multi import refine_from_fit
 
     refined, _ = refine_from_fit(model, imgs, fitted_params, lms, full.albedo, renderer=renderer)
     return ({"model": M, "naive": naive, "divide": none.albedo, "full": full.albedo, "detail": detail.albedo,
@@ -325,7 +325,7 @@ def albedo_errors(textures, full, truth_tex, model, R):
 
 
 def fit_one(model, photos, renderer, args, seed):
-    from mitsuface.fit.pipeline import fit_photos
+    from mitsuface.fit.photos import fit_photos
     from mitsuface.fit.schedule import default_schedule
 
     sched = default_schedule(args.fit_res)
@@ -500,7 +500,8 @@ def props_with_bsdf(bsdf):
 def run_scan(model, args):
     """The real scan: rendered, fitted, textured; relit PSNR of model albedo vs extracted."""
     from mitsuface.fit.landmark_fit import default_camera_for_image
-    from mitsuface.fit.pipeline import Photo, face_region_mask
+    from mitsuface.fit.photos import Photo
+    from mitsuface.imaging import face_region_mask
     from mitsuface.params import Illumination, Pose, project_points
     from mitsuface.render.relight import render_textured
 

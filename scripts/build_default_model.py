@@ -51,8 +51,7 @@ sys.path.insert(0, str(ROOT))
 
 from mitsuface.data import DEFAULT_MODEL_NAME  # noqa: E402
 from mitsuface.io.model_file import load_model, save_model  # noqa: E402
-from mitsuface.model import (IBUG68_NAMES, Blendshapes, MorphableModel, PcaModel,  # noqa: E402
-                             segmentation_from_centres)
+from mitsuface.model import IBUG68_NAMES, Blendshapes, MorphableModel, PcaModel, segmentation_from_centres  # noqa: E402
 from mitsuface.model.albedo import SkinPopulation, build_color_model  # noqa: E402
 from mitsuface.model.measure import (FaceMeasures, attribute_effects, expression_attributes,  # noqa: E402
                                      learn_shape_attributes)

@@ -15,7 +15,7 @@ iBUG landmarks are known exactly:
    points included: fixed vertices, which the landmark fit slides along the outline).
    Half the renders are at 512^2 and half at 256^2 (same framing), so that a constant
    pixel offset of MediaPipe's coordinate convention can be told from a face-scale error.
-2. **MediaPipe** (:class:`mitsuface.fit.detect.MediaPipeDetector.detect_mesh`, the shipped
+2. **MediaPipe** (:class:`mitsuface.landmarks.detect.MediaPipeDetector.detect_mesh`, the shipped
    bundle) on each render; renders where it finds no face are counted and dropped.
 3. **Fit.** For each iBUG point, its ``K`` nearest MediaPipe points (mean distance over the
    renders, in inter-ocular units) and non-negative weights summing to one minimising the
@@ -49,8 +49,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from mitsuface.data import data_path, load_default_model  # noqa: E402
-from mitsuface.fit.detect import MP_BUNDLE, MediaPipeDetector  # noqa: E402
-from mitsuface.fit.mediapipe_ibug68 import MAPPING_FILE, LandmarkMapping  # noqa: E402
+from mitsuface.landmarks.detect import MP_BUNDLE, MediaPipeDetector  # noqa: E402
+from mitsuface.landmarks.mediapipe_ibug68 import MAPPING_FILE, LandmarkMapping  # noqa: E402
 
 EYE_L, EYE_R, INNER_LIPS = list(range(36, 42)), list(range(42, 48)), list(range(60, 68))
 
@@ -170,8 +170,8 @@ def errors(mapping_idx, W, offset, mp, gt):
 
 
 def check_photos(mapping: LandmarkMapping, shared: Path) -> dict:
-    from mitsuface.fit.detect import choose_detection
     from mitsuface.io.landmarks import read_pts
+    from mitsuface.landmarks.detect import choose_detection
 
     det = MediaPipeDetector(mapping=mapping)
     out = {}

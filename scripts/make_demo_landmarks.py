@@ -24,8 +24,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from mitsuface.data import data_path  # noqa: E402
-from mitsuface.fit.detect import detect_face, get_detector  # noqa: E402
 from mitsuface.io.landmarks import write_pts  # noqa: E402
+from mitsuface.landmarks.detect import detect_face, get_detector  # noqa: E402
 
 
 def draw_check(image: np.ndarray, points: np.ndarray, box, path: Path, zoom: int = 2) -> None:

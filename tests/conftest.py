@@ -12,8 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mitsuface.model import (Blendshapes, IBUG68_NAMES, MorphableModel, PcaModel,
-                             segmentation_from_centres)
+from mitsuface.model import IBUG68_NAMES, Blendshapes, MorphableModel, PcaModel, segmentation_from_centres
 
 SHARED = Path(os.environ.get("MITSUFACE_SHARED", Path(__file__).resolve().parents[1].parent / "shared"))
 SHARED_DATA = SHARED / "data"

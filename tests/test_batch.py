@@ -19,11 +19,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import QUICK_COARSE_STAGE, run_cli
 from PIL import Image
 
 from mitsuface.data import data_path, default_model_path
-
-from conftest import QUICK_COARSE_STAGE, run_cli
 
 pytestmark = pytest.mark.skipif(not default_model_path().exists(), reason="default model not built")
 
@@ -167,8 +166,9 @@ def test_local_pool_matches_sequential_fits_and_survives_a_killed_worker_and_a_c
 def test_a_rerun_skips_complete_jobs_and_checks_their_key(data, local_run):
     """The rerun goes to a Dask scheduler by its address (``--scheduler tcp://...``): only delta runs."""
     distributed = pytest.importorskip("distributed")
-    from mitsuface.batch.jobs import FitOptions, is_complete, job_key
+    from mitsuface.batch.jobs import is_complete, job_key
     from mitsuface.batch.manifest import read_manifest
+    from mitsuface.results.run import FitOptions
 
     out = local_run["out"]
     before = {j: (out / j / "job.json").stat().st_mtime_ns for j in GOOD_JOBS}
@@ -191,8 +191,8 @@ def test_a_rerun_skips_complete_jobs_and_checks_their_key(data, local_run):
     assert is_complete(out / "alpha", key)
     other = dict(key, options={**key["options"], "seed": 1})
     assert not is_complete(out / "alpha", other)
-    from mitsuface.fit.batch import _model_id
-    from mitsuface.batch.jobs import fit_schedule
+    from mitsuface.batch.coordinator import _model_id
+    from mitsuface.results.run import fit_schedule
 
     opts = FitOptions(schedule=str(data["schedule"]), renderer="phong", spp=1, deterministic=True)
     assert job_key(jobs["alpha"], _model_id(None), opts.key(fit_schedule(opts))) == key
@@ -201,8 +201,8 @@ def test_a_rerun_skips_complete_jobs_and_checks_their_key(data, local_run):
 
 def test_dask_cluster_matches_sequential_fits_and_records_a_killed_worker(data, tmp_path):
     distributed = pytest.importorskip("distributed")
+    from mitsuface.batch.coordinator import FitOptions, fit_batch
     from mitsuface.batch.manifest import read_manifest
-    from mitsuface.fit.batch import FitOptions, fit_batch
 
     jobs = read_manifest(data["manifest"])
     opts = FitOptions(schedule=str(data["schedule"]), renderer="phong", spp=1, deterministic=True)

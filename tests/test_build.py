@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 
 from mitsuface.io import InputFileError, save_mesh
+from mitsuface.io.exemplars import cylinder_to_mesh, load_exemplars
 from mitsuface.io.image import srgb_encode
 from mitsuface.io.mesh import orient_outward
 from mitsuface.model import FaceCoefficients
-from mitsuface.model.build import (Exemplars, build_model, cylinder_to_mesh, load_exemplars,
-                                   project_exemplars)
+from mitsuface.model.build import Exemplars, build_model, project_exemplars
 
 
 def _samples(model, m, seed):
@@ -53,7 +53,7 @@ def test_build_from_folder_of_ply(tmp_path, tiny_model):
     np.testing.assert_allclose(model.shape.instance(cs[3]), ex.shapes[3], atol=1e-3)
     np.testing.assert_allclose(model.color.instance(cc[3]), ex.colors[3], atol=1e-5)
     # building straight from the folder gives the same model
-    again = build_model(tmp_path, n_components=5)
+    again = build_model(load_exemplars(tmp_path), n_components=5)
     assert again.shape.n_components == 5
     np.testing.assert_allclose(again.shape.std, model.shape.std[:5], rtol=1e-4)
     # variance_fraction keeps the fewest components explaining that much

@@ -6,11 +6,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import QUICK_COARSE_STAGE, run_cli
 from PIL import Image
 
 from mitsuface.data import data_path, default_model_path
-
-from conftest import QUICK_COARSE_STAGE, run_cli
 
 pytestmark = pytest.mark.skipif(not default_model_path().exists(), reason="default model not built")
 
@@ -94,7 +93,7 @@ def test_bad_input_is_reported_and_outputs_untouched(tmp_path):
 
 @pytest.mark.parametrize("kind", ["grey", "rgba", "16bit", "tiny"])
 def test_load_photo_rejects_bad_images(tmp_path, kind):
-    from mitsuface.fit.pipeline import load_photo
+    from mitsuface.fit.photos import load_photo
     from mitsuface.io.errors import InputFileError
 
     p = tmp_path / f"{kind}.png"
@@ -111,7 +110,7 @@ def test_load_photo_rejects_bad_images(tmp_path, kind):
 
 
 def test_grey_photo_allowed_starts_with_zero_contrast(tmp_path):
-    from mitsuface.fit.pipeline import load_photo
+    from mitsuface.fit.photos import load_photo
 
     src = np.asarray(Image.open(data_path("astronaut.png")).convert("L"))
     p = tmp_path / "grey.png"
@@ -121,7 +120,7 @@ def test_grey_photo_allowed_starts_with_zero_contrast(tmp_path):
 
 
 def test_landmark_file_with_wrong_count(tmp_path):
-    from mitsuface.fit.pipeline import load_photo
+    from mitsuface.fit.photos import load_photo
     from mitsuface.io.errors import InputFileError
 
     pts = tmp_path / "few.pts"

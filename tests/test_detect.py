@@ -6,13 +6,12 @@ import sys
 
 import numpy as np
 import pytest
-
 from conftest import shared_file
+
 from mitsuface.data import data_path
-from mitsuface.fit.detect import (Detection, DetectorUnavailableError, LandmarkDetector, NoFaceError,
-                                  choose_detection, detect_face, detect_landmarks, get_detector,
-                                  to_srgb_uint8)
 from mitsuface.io.landmarks import read_pts
+from mitsuface.landmarks.detect import (Detection, DetectorUnavailableError, LandmarkDetector, NoFaceError,
+                                        choose_detection, detect_face, detect_landmarks, get_detector, to_srgb_uint8)
 
 
 def _has_dlib() -> bool:
@@ -99,7 +98,7 @@ def test_no_face_error_tells_how_to_give_landmarks():
 def test_the_largest_face_is_chosen_and_the_others_reported(caplog):
     big, small = _fake((300, 200), 120, 0.4), _fake((80, 80), 40, 2.0)
     img = np.zeros((400, 600, 3), np.uint8)
-    with caplog.at_level("WARNING", logger="mitsuface.fit.detect"):
+    with caplog.at_level("WARNING", logger="mitsuface.landmarks.detect"):
         det, notes = detect_face(img, _FixedDetector([small, big]), source="group.jpg")
     assert det is big
     assert any("2 faces found" in n for n in notes)
@@ -184,7 +183,7 @@ def _iod(points: np.ndarray) -> float:
 
 @pytest.fixture(scope="module")
 def mp_detector():
-    from mitsuface.fit.detect import MediaPipeDetector
+    from mitsuface.landmarks.detect import MediaPipeDetector
 
     return MediaPipeDetector()
 
@@ -278,7 +277,7 @@ def test_no_face_in_a_real_picture_is_an_input_error(mp_detector, tmp_path):
 
     from PIL import Image
 
-    from mitsuface.fit.pipeline import load_photo
+    from mitsuface.fit.photos import load_photo
     from mitsuface.io.errors import InputFileError
 
     rng = np.random.default_rng(3)
@@ -305,7 +304,7 @@ def test_the_shipped_map_is_complete_affine_and_matches_the_bundle():
     import hashlib
 
     from mitsuface.data import load_default_model
-    from mitsuface.fit.mediapipe_ibug68 import N_MEDIAPIPE, default_mapping
+    from mitsuface.landmarks.mediapipe_ibug68 import N_MEDIAPIPE, default_mapping
 
     m = default_mapping()
     assert m.indices.shape[0] == 68 and m.weights.shape == m.indices.shape
@@ -326,8 +325,8 @@ def test_the_shipped_map_is_complete_affine_and_matches_the_bundle():
 def test_a_corrupt_map_file_is_an_input_error(tmp_path):
     import json
 
-    from mitsuface.fit.mediapipe_ibug68 import load_mapping
     from mitsuface.io.errors import InputFileError
+    from mitsuface.landmarks.mediapipe_ibug68 import load_mapping
 
     d = json.loads(data_path("mediapipe_ibug68.json").read_text())
     bad = dict(d, format_version=99)
@@ -355,7 +354,7 @@ def test_the_bundle_ships_with_its_licence():
 
 
 def test_crop_warp_is_an_exact_crop_for_a_shift():
-    from mitsuface.fit.detect import _square_frame, _warp
+    from mitsuface.landmarks.detect import _square_frame, _warp
 
     img = np.random.default_rng(0).integers(0, 255, (60, 80, 3), dtype=np.uint8)
     A, c = _square_frame((40.0, 30.0), 20.0, 0.0, 20)

@@ -96,7 +96,7 @@ def test_unseen_extras_keep_their_default_colours(model, case):
 def test_extras_file_round_trip_and_bad_files(tmp_path, model, case):
     from mitsuface.io.errors import InputFileError
     from mitsuface.io.image import write_exr
-    from mitsuface.texture.outputs import read_extras
+    from mitsuface.results.folder import read_extras
 
     p, truth, defaults, part, ex, ex0 = case
     write_exr(tmp_path / "extras.exr", ex.colors[None], {"confidence": ex.confidence[None]})

@@ -6,10 +6,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from mitsuface.model import FaceCoefficients
-from mitsuface.params import Camera, Illumination, Pose, RenderParameters, project_points
 from mitsuface.fit.schedule import Schedule, Stage, default_schedule, load_schedule
 from mitsuface.io.errors import InputFileError
+from mitsuface.model import FaceCoefficients
+from mitsuface.params import Camera, Illumination, Pose, RenderParameters, project_points
 
 
 @pytest.fixture(scope="module")

@@ -17,9 +17,9 @@ import math
 import numpy as np
 import pytest
 
+from mitsuface.fit.schedule import EnergyWeights, Stage
 from mitsuface.model import FaceCoefficients
 from mitsuface.params import Camera, ColorTransform, Illumination, Pose, RenderParameters, project_points
-from mitsuface.fit.schedule import EnergyWeights, Stage
 
 
 @pytest.fixture(scope="module")
@@ -210,7 +210,7 @@ def _landmarks(model, p):
 
 
 def test_neutral_face_with_texture_detail_stays_neutral(variant, default_model):
-    from mitsuface.fit.pipeline import Photo, fit_photos
+    from mitsuface.fit.photos import Photo, fit_photos
 
     m = default_model
     truth = _truth(m)
@@ -231,7 +231,7 @@ def test_neutral_face_with_texture_detail_stays_neutral(variant, default_model):
 
 
 def test_occluder_leaves_the_shape_close_to_the_unoccluded_fit(variant, default_model):
-    from mitsuface.fit.pipeline import Photo, fit_photos
+    from mitsuface.fit.photos import Photo, fit_photos
 
     m = default_model
     truth = _truth(m, seed=9)
@@ -286,7 +286,7 @@ def test_face_region_covers_nose_and_mouth_of_a_turned_face(default_model):
     """Landmarks projected from a mesh (MediaPipe's map, a scan) put the far jaw inside the
     outline of a turned face: the region must still hold the nose and the mouth."""
     from mitsuface.fit.landmark_fit import default_camera_for_image
-    from mitsuface.fit.pipeline import face_region_mask
+    from mitsuface.imaging import face_region_mask
     from mitsuface.model.geometry import inside_polygon
 
     m = default_model
@@ -331,7 +331,7 @@ def test_convex_hull_2d():
 
 
 def test_face_region_of_degenerate_landmarks_is_empty():
-    from mitsuface.fit.pipeline import face_region_mask
+    from mitsuface.imaging import face_region_mask
 
     assert face_region_mask(np.full((68, 2), 5.0), 10, 10).sum() == 0.0
 

@@ -15,8 +15,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from mitsuface.params import Camera, Illumination, Pose, RenderParameters, project_points
 from mitsuface.fit.schedule import Schedule, Stage
+from mitsuface.params import Camera, Illumination, Pose, RenderParameters, project_points
 
 GEO = ("shape", "expression", "rotation", "translation", "color", "ambient", "directed", "light", "offsets")
 

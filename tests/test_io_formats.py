@@ -6,14 +6,15 @@ import shutil
 
 import numpy as np
 import pytest
-
 from conftest import shared_file
+
 from mitsuface.io import InputFileError, save_model
 from mitsuface.io.bfm import BFM2009_SEGMENTS, load_bfm2009, load_bfm_h5
-from mitsuface.io.eos import DEFAULT_SKIN_ALBEDO, load_eos
+from mitsuface.io.eos import load_eos
 from mitsuface.io.formats import load_any_model, sniff_model_kind
 from mitsuface.io.image import srgb_decode, srgb_encode
 from mitsuface.model import IBUG68_NAMES, Blendshapes
+from mitsuface.model.albedo import DEFAULT_SKIN_ALBEDO
 
 sio = pytest.importorskip("scipy.io")
 h5py = pytest.importorskip("h5py")

@@ -6,12 +6,11 @@ import zlib
 
 import numpy as np
 import pytest
+from conftest import shared_file
 from PIL import Image
 
-from conftest import shared_file
 from mitsuface.io import InputFileError
-from mitsuface.io.image import (atomic_output, read_exr, read_image, srgb_decode, srgb_encode, write_exr,
-                                write_png)
+from mitsuface.io.image import atomic_output, read_exr, read_image, srgb_decode, srgb_encode, write_exr, write_png
 from mitsuface.io.landmarks import read_pts, write_pts
 from mitsuface.io.mesh import load_mesh, orient_outward, save_mesh
 

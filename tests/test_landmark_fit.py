@@ -4,16 +4,14 @@ from __future__ import annotations
 import math
 
 import numpy as np
-
-from mitsuface.model.expressions import ExpressionPrior
 import pytest
 
-from mitsuface.fit.landmark_fit import (BROW_LANDMARKS, BROW_SIGMA_FACTOR, DEFAULT_FOCAL_FACTOR,
-                                        EXPRESSION_BOUNDS, JAW_LANDMARKS, JAW_SIGMA_FACTOR,
-                                        NASION_LANDMARK, NASION_SIGMA_FACTOR, LandmarkFit,
-                                        default_camera_for_image, definition_weights, estimate_pose,
+from mitsuface.fit.landmark_fit import (BROW_LANDMARKS, BROW_SIGMA_FACTOR, DEFAULT_FOCAL_FACTOR, EXPRESSION_BOUNDS,
+                                        JAW_LANDMARKS, JAW_SIGMA_FACTOR, NASION_LANDMARK, NASION_SIGMA_FACTOR,
+                                        LandmarkFit, default_camera_for_image, definition_weights, estimate_pose,
                                         fit_landmarks, model_landmarks, validate_landmarks)
-from mitsuface.model import Blendshapes, IBUG68_NAMES, MorphableModel, PcaModel
+from mitsuface.model import IBUG68_NAMES, Blendshapes, MorphableModel, PcaModel
+from mitsuface.model.expressions import ExpressionPrior
 from mitsuface.params import Camera, Pose, project_points
 
 CAM = Camera(640, 480, DEFAULT_FOCAL_FACTOR * 640)

@@ -13,18 +13,17 @@ import warnings
 
 import numpy as np
 import pytest
-
 from conftest import shared_file
+
 from mitsuface.data import load_default_model
 from mitsuface.io import InputFileError, save_mesh
-from mitsuface.io.scan import (ScanWarning, check_landmarks_on_scan, detect_units_to_mm, load_scan,
-                               load_scan_landmarks)
+from mitsuface.io.scan import ScanWarning, check_landmarks_on_scan, detect_units_to_mm, load_scan, load_scan_landmarks
 from mitsuface.model.morphable import FaceCoefficients
-from mitsuface.model.registration import (FitSettings, RegistrationSettings, bootstrap_model, face_region,
-                                          outer_face_region, register_scan)
 from mitsuface.model.rigid import Similarity, umeyama
-from mitsuface.model.surface import SurfaceQuery, closest_on_triangles, view_directions, visible_vertices
-from mitsuface.model.synthetic_scans import scan_grid, synthetic_scan
+from mitsuface.scans.bootstrap import bootstrap_model
+from mitsuface.scans.register import FitSettings, RegistrationSettings, face_region, outer_face_region, register_scan
+from mitsuface.scans.surface import SurfaceQuery, closest_on_triangles, view_directions, visible_vertices
+from mitsuface.scans.synthetic import scan_grid, synthetic_scan
 
 
 @pytest.fixture(scope="module")
@@ -68,7 +67,7 @@ def test_closest_points_match_brute_force(monkeypatch):
     assert np.allclose(c.distance, d, atol=1e-9)
     assert np.allclose(np.abs(np.linalg.norm(c.points, axis=1)), 50.0, atol=0.6)  # on the sphere (chords)
     # large queries run in blocks: the same answer
-    import mitsuface.model.surface as surface
+    import mitsuface.scans.surface as surface
 
     monkeypatch.setattr(surface, "_QUERY_CHUNK", 64)
     cb = SurfaceQuery(V, T).query(P)

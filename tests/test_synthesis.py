@@ -9,8 +9,8 @@ import pytest
 
 from mitsuface.model import FaceCoefficients, attribute_from_labels
 from mitsuface.model.preview import contact_sheet, rasterize, render_preview
-from mitsuface.model.synthesis import (anti_face, apply_attribute, at_distance, average_face, caricature,
-                                       fit_length, morph, random_face)
+from mitsuface.model.synthesis import (anti_face, apply_attribute, at_distance, average_face, caricature, fit_length,
+                                       morph, random_face)
 
 
 def test_random_face_is_seeded_full_length_and_distinct(tiny_model):

@@ -49,7 +49,7 @@ def _detail(model, p, R=TEX_RES):
 
 
 def test_uv_layout_has_no_overlaps_and_few_seams(model):
-    from mitsuface.texture.layout import layout_report
+    from mitsuface.model.uv import layout_report
 
     rep = layout_report(model, resolution=256)
     assert rep["texels_covered_twice"] == 0
@@ -215,7 +215,7 @@ def test_multi_photo_blend_covers_both_sides(variant, model):
 
 @pytest.fixture(scope="module")
 def written(tmp_path_factory, variant, model, extraction_case):
-    from mitsuface.texture.outputs import write_texture_files
+    from mitsuface.results.write import write_texture_files
 
     p, base, truth, e1, e2 = extraction_case
     d = tmp_path_factory.mktemp("tex")
@@ -271,7 +271,7 @@ def test_scene_xml_renders_to_the_fit(written, model):
 
 def test_corrupt_texture_is_a_clear_error(tmp_path, model):
     from mitsuface.io.errors import InputFileError
-    from mitsuface.texture.outputs import read_texture
+    from mitsuface.results.folder import read_texture
 
     bad = tmp_path / "albedo.exr"
     bad.write_bytes(b"not an exr")
@@ -386,7 +386,7 @@ def test_ratio_transfer_keeps_the_photo_detail_and_stays_sane_in_the_dark():
     where the fitted render is black (a mouth) the relit render is used instead of a ratio
     of noise, and a grey photo stays grey."""
     from mitsuface.params import ColorTransform
-    from mitsuface.texture.reconstruction import ratio_transfer
+    from mitsuface.results.compose import ratio_transfer
 
     rng = np.random.default_rng(0)
     H = W = 64

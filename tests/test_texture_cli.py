@@ -6,12 +6,10 @@ import json
 
 import numpy as np
 import pytest
+from conftest import run_cli
 
 from mitsuface.model.morphable import FaceCoefficients
 from mitsuface.params import Camera, Illumination, Pose, RenderParameters
-
-from conftest import run_cli
-
 
 run = run_cli
 
@@ -20,9 +18,9 @@ run = run_cli
 def fit_dir(tmp_path_factory):
     """params.json, summary.json, landmarks.pts and the photo (a 96^2 render) of a face."""
     from mitsuface.data import load_default_model
-    from mitsuface.fit.outputs import fitted_landmarks_px
     from mitsuface.io.image import write_png
     from mitsuface.io.landmarks import write_pts
+    from mitsuface.params import project_landmarks
     from mitsuface.render.face_renderer import FaceRenderer, RenderSettings
     from mitsuface.render.variant import choose_variant
 
@@ -38,7 +36,7 @@ def fit_dir(tmp_path_factory):
     photo = d.parent / "photo.png"
     write_png(photo, img * alpha[..., None] + 0.2 * (1 - alpha[..., None]))
     p.save(d / "params.json")
-    write_pts(d / "landmarks.pts", fitted_landmarks_px(m, p))
+    write_pts(d / "landmarks.pts", project_landmarks(m, p))
     (d / "summary.json").write_text(json.dumps({"renderer": "pbr", "images": [{"image": str(photo)}]}))
     return d
 

@@ -1,6 +1,6 @@
 """Fitting datasets: many fits, resumable, on a local pool of warm workers or on Dask.
 
-The entry point is :func:`mitsuface.fit.batch.fit_batch` (``mitsuface fit-batch`` on the
+The entry point is :func:`mitsuface.batch.coordinator.fit_batch` (``mitsuface fit-batch`` on the
 command line).  The modules here are its parts:
 
 * :mod:`.jobs` -- fit options, one job (the photos of one person), running one fit into

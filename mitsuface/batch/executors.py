@@ -1,6 +1,6 @@
 """Where batch jobs run: a local pool of warm worker processes, or a Dask distributed cluster.
 
-Both give the coordinator (:func:`mitsuface.fit.batch.fit_batch`) the same small interface:
+Both give the coordinator (:func:`mitsuface.batch.coordinator.fit_batch`) the same small interface:
 ``start(setup)`` (set every worker up; their identities), ``free(in_flight)`` (how many more
 jobs to hand out now), ``submit(spec)``, ``outcome(handle)`` once ``handle.done()``,
 ``after_death(handle)``, ``stop()`` (Ctrl-C) and ``close()``.

@@ -26,6 +26,17 @@ from importlib import metadata
 from pathlib import Path
 from typing import Any
 
+from .. import __version__
+from ..checks import ArgumentError, check_fit_inputs
+from ..data import load_default_model
+from ..fit.landmark_fit import default_camera_for_image
+from ..io.errors import InputFileError
+from ..io.formats import load_any_model
+from ..model.synthesis import average_face
+from ..params import Pose, RenderParameters
+from ..results.run import fit_and_write, fit_schedule
+from .jobs import job_document
+
 __all__ = ["WorkerSetup", "set_up", "identity", "run_job", "code_digest", "STATE_DIR", "JOB_FAILED_INPUT"]
 
 STATE_DIR = ".mitsuface-batch"
@@ -78,9 +89,6 @@ def _set_up(setup: WorkerSetup) -> dict:
         raise RuntimeError(f"this worker process was set up for another batch ({_STATE['setup']}, not {setup}): "
                            "a process keeps one variant and thread mode; restart the workers (or use other ones) "
                            "for a batch with another model, variant or --deterministic")
-    from .. import __version__
-    from ..data import load_default_model
-    from ..io.formats import load_any_model
     from ..render.variant import choose_variant, set_deterministic
 
     t0 = time.perf_counter()
@@ -100,9 +108,6 @@ def _warm_up(model) -> None:
     """One small render: starts the JIT backend and compiles the renderer's first kernels."""
     import numpy as np
 
-    from ..fit.landmark_fit import default_camera_for_image
-    from ..model.synthesis import average_face
-    from ..params import Pose, RenderParameters
     from ..render.face_renderer import FaceRenderer, RenderSettings
 
     cam = default_camera_for_image(32, 32)
@@ -139,7 +144,7 @@ def _marker(spec: dict) -> Path:
 
 
 def run_job(spec: dict, setup: WorkerSetup) -> dict:
-    """Run one job (``spec`` from :func:`mitsuface.fit.batch.fit_batch`) in this worker.
+    """Run one job (``spec`` from :func:`mitsuface.batch.coordinator.fit_batch`) in this worker.
 
     Returns a dict: ``status`` ``done`` (with ``summary``) or ``failed`` (with ``error`` and
     ``kind``, for bad inputs: not retried); ``worker`` (the identity); ``died_before`` (markers
@@ -169,11 +174,6 @@ def run_job(spec: dict, setup: WorkerSetup) -> dict:
 
 
 def _run(spec: dict, ident: dict) -> dict:
-    from ..io.errors import InputFileError
-    from ..validate import ArgumentError, check_fit_inputs
-    from .jobs import fit_and_write, job_document
-
-    from .jobs import fit_schedule
 
     job, options = spec["job"], spec["options"]
     schedule = fit_schedule(options)  # rebuilt here (a Schedule holds mapping proxies, which do not pickle)
@@ -188,7 +188,7 @@ def _run(spec: dict, ident: dict) -> dict:
     try:
         lms = check_fit_inputs(list(job.images), list(job.landmarks), no_limits=options.no_limits,
                                detector=options.detector)
-        from .jobs import load_photos
+        from ..results.run import load_photos
 
         photos = load_photos(job.images, lms, options)
     except (InputFileError, ArgumentError) as e:

@@ -57,6 +57,7 @@ import numpy as np
 
 from ..model.expressions import Blendshapes, symmetric_pairs
 from ..model.morphable import MorphableModel
+from ..imaging import resize_image
 from ..params import Camera, RenderParameters
 from .albedo_ratio import smooth_log_albedo_ratio
 from .energy import light_chroma_prior, landmark_error, rho_prior, robust_image_error, sum_of_squares
@@ -64,7 +65,7 @@ from .schedule import Schedule, Stage
 
 __all__ = ["FitTarget", "FitEvent", "StageEnd", "FitResult", "FitDivergedError", "fit", "BOUNDS",
            "IdentityVariables", "ImageVariables", "FitVariables", "assemble_energy", "stage_energy",
-           "resize_image", "stage_camera", "mix_seed", "occlusion_mask", "write_views", "adam_direction",
+           "mix_seed", "occlusion_mask", "write_views", "adam_direction",
            "freezing_enabled", "frozen_recordings", "stage_gradient", "counting_window", "level_of_detail"]
 
 BOUNDS = {
@@ -234,27 +235,6 @@ class FitVariables:
 
 
 # ------------------------------------------------------------------ helpers
-def stage_camera(camera: Camera, resolution: int) -> Camera:
-    """The image camera at a stage's resolution (longer side = resolution px)."""
-    s = resolution / max(camera.width_px, camera.height_px)
-    w = max(8, int(round(camera.width_px * s)))
-    h = max(8, int(round(camera.height_px * s)))
-    pp = camera.principal_point
-    sx, sy = w / camera.width_px, h / camera.height_px
-    return Camera(w, h, camera.focal_px * sx, (pp[0] * sx, pp[1] * sy))
-
-
-def resize_image(image: np.ndarray, width: int, height: int) -> np.ndarray:
-    """Area-average resize of a linear (H, W[, C]) float image."""
-    from PIL import Image
-
-    img = np.asarray(image, np.float32)
-    chans = img[..., None] if img.ndim == 2 else img
-    out = np.stack([np.asarray(Image.fromarray(np.ascontiguousarray(chans[..., c]), mode="F")
-                               .resize((width, height), Image.BOX)) for c in range(chans.shape[-1])], -1)
-    return out[..., 0] if img.ndim == 2 else out
-
-
 LOD_VERTICES_PER_PIXEL = 0.5
 """Vertices of the mesh a stage renders per pixel of its (square) resolution: at 64 px
 about 2,000 of the default model's 9,094 (see :func:`level_of_detail`)."""
@@ -616,7 +596,7 @@ def _prepare_views(model, targets, state, stage, renderers, renderer_name):
 
     views, dicts = [], []
     for ti, (tgt, p) in enumerate(zip(targets, state)):
-        cam = stage_camera(tgt.camera, stage.resolution)
+        cam = tgt.camera.at_longer_side(stage.resolution)
         img = resize_image(tgt.image, cam.width_px, cam.height_px)
         valid = (np.ones(img.shape[:2], np.float32) if tgt.valid is None
                  else resize_image(tgt.valid.astype(np.float32), cam.width_px, cam.height_px))

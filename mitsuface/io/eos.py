@@ -33,17 +33,15 @@ from pathlib import Path
 
 import numpy as np
 
+from ..model.albedo import DEFAULT_SKIN_ALBEDO
 from ..model.expressions import Blendshapes
 from ..model.morphable import IBUG68_NAMES, MorphableModel
 from ..model.pca import PcaModel
 from .errors import InputFileError
 from .mesh import orient_outward
 
-__all__ = ["load_eos", "read_eos_blendshapes", "read_eos_landmark_mapping", "DEFAULT_SKIN_ALBEDO"]
+__all__ = ["load_eos", "read_eos_blendshapes", "read_eos_landmark_mapping"]
 
-DEFAULT_SKIN_ALBEDO = (0.45, 0.30, 0.24)
-"""Linear RGB albedo used as the constant colour of a model without a colour model: a
-plausible mid skin tone (sRGB roughly (178, 149, 135))."""
 
 _MAX_DIM = 1 << 28  # refuse absurd sizes before allocating (damaged headers)
 

@@ -68,11 +68,16 @@ from .geometry import distance_to_polyline, inside_polygon
 from .pca import PcaModel, pca_from_data
 
 __all__ = [
+    "DEFAULT_SKIN_ALBEDO",
     "WAVELENGTHS_NM", "eumelanin_absorption", "pheomelanin_absorption", "baseline_absorption",
     "blood_absorption", "dermal_scattering", "skin_reflectance", "reflectance_to_linear_srgb",
     "skin_albedo", "melanin_for_luminance", "SkinPopulation", "face_region_weights",
     "sample_albedo_exemplars", "build_color_model",
 ]
+
+DEFAULT_SKIN_ALBEDO = (0.45, 0.30, 0.24)
+"""Linear RGB albedo used as the constant colour of a model without a colour model: a
+plausible mid skin tone (sRGB roughly (178, 149, 135))."""
 
 WAVELENGTHS_NM = np.arange(380.0, 781.0, 10.0)
 """(41,) wavelengths of the spectral computation, nm (10 nm: CIE's coarsest recommended
@@ -541,3 +546,4 @@ def build_color_model(vertices: np.ndarray, triangles: np.ndarray, ibug68: np.nd
         },
     }
     return pca, info
+

@@ -24,7 +24,7 @@ from .expressions import Blendshapes
 from .morphable import FaceCoefficients, MorphableModel
 
 __all__ = ["random_face", "at_distance", "average_face", "morph", "caricature", "anti_face",
-           "apply_attribute", "fit_length", "EXPRESSION_ACTIVE_PROBABILITY"]
+           "apply_attribute", "edit_coefficients", "fit_length", "EXPRESSION_ACTIVE_PROBABILITY"]
 
 EXPRESSION_ACTIVE_PROBABILITY = 0.2
 """Chance that one blendshape is active in a random expression (see random_face)."""
@@ -193,3 +193,33 @@ def apply_attribute(model: MorphableModel, c: FaceCoefficients, name: str, stren
         m = min(max(cur.shape[-1], d.shape[0]), k)
         out[key] = fit_length(cur, m) + s * fit_length(d, m)
     return FaceCoefficients(**out)
+
+
+def edit_coefficients(model: MorphableModel, c: FaceCoefficients, attributes: dict[str, float] | None = None,
+                      expressions: dict[str, float] | None = None, *, keep_others: bool = True) -> FaceCoefficients:
+    """Attribute edits (added, :func:`mitsuface.model.synthesis.apply_attribute`) and
+    expression edits: a blendshape name (``jawOpen``) or a left/right pair by its base name
+    (``mouthSmile`` = ``mouthSmile_L`` + ``_R``) is *set* to the weight; an expression
+    attribute of the model (``smile``, ``frown``, ``mouth_open``) is added.
+
+    Raises:
+        ValueError: an unknown name (the message lists the known ones).
+    """
+    for name, s in (attributes or {}).items():
+        c = apply_attribute(model, c, name, float(s), keep_others=keep_others)
+    names = list(model.expressions.names) if model.expressions is not None else []
+    attrs = [a.name for a in model.attributes]
+    for name, w in (expressions or {}).items():
+        ids = [i for i, n in enumerate(names) if n == name or n in (f"{name}_L", f"{name}_R")]
+        if ids:
+            e = np.array(c.expression, np.float32, copy=True)
+            if e.shape[0] < len(names):
+                e = np.pad(e, (0, len(names) - e.shape[0]))
+            e[ids] = float(w)
+            c = c.replace(expression=e)
+        elif name in attrs:
+            c = apply_attribute(model, c, name, float(w), keep_others=keep_others)
+        else:
+            raise ValueError(f"--expression {name!r}: not a blendshape or expression attribute of the model "
+                             f"(attributes {attrs}; blendshapes e.g. {names[:6]})")
+    return c

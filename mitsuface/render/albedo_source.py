@@ -12,7 +12,7 @@ are written into the scene each iteration.  Both sources are differentiable.
 * :class:`TextureAlbedo`: a linear RGB bitmap on the model's UV layout (``bitmap``
   texture, ``raw``, bilinear), its texels the variable ``texture`` (flat H*W*3, row 0 at
   the top = v 1).  The mesh is split along the UV seams (one Mitsuba vertex per UV,
-  :class:`mitsuface.texture.layout.UVLayout`); the split vertices get the normals of the
+  :class:`mitsuface.model.uv.UVLayout`); the split vertices get the normals of the
   unsplit surface, so the seam does not show in the shading.
 """
 from __future__ import annotations
@@ -22,6 +22,7 @@ import mitsuba as mi
 import numpy as np
 
 from ..model.morphable import MorphableModel
+from ..model.uv import UVLayout
 
 __all__ = ["AlbedoSource", "VertexAlbedo", "TextureAlbedo", "ConstantAlbedo", "gather3"]
 
@@ -115,8 +116,6 @@ class TextureAlbedo(AlbedoSource):
         return tuple(self.texture.shape)
 
     def prepare(self, model) -> None:
-        from ..texture.layout import UVLayout
-
         self.layout = UVLayout.from_model(model)
         self.vertex_ids = self.layout.uv_vertex
         # Dr.Jit index arrays for normals of the unsplit surface

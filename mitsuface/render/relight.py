@@ -23,7 +23,10 @@ import mitsuba as mi
 import numpy as np
 
 from ..model.morphable import MorphableModel
+from ..model.uv import UVLayout
 from ..params import Camera, RenderParameters, light_direction
+from .scene_file import FACE_ID, _rotation_y, head_extras, load_face_scene, write_face_ply
+from .texture_queries import vertex_normals
 
 __all__ = ["Light", "textured_head", "render_textured", "render_textured_in_scene", "EXTRAS_MATERIAL",
            "CAVITY_MATERIAL"]
@@ -87,10 +90,6 @@ def textured_head(model: MorphableModel, coefficients, texture: np.ndarray, *, e
     Raises:
         ValueError: ``extra_colors`` of another length than this model's extras.
     """
-    from ..texture.layout import UVLayout
-    from .scene_file import head_extras
-    from .texture_queries import vertex_normals
-
     lay = UVLayout.from_model(model)
     V = np.asarray(model.vertices(coefficients), np.float64)
     N = vertex_normals(V, model.triangles)
@@ -228,8 +227,6 @@ def render_textured_in_scene(model: MorphableModel, coefficients, texture: np.nd
     the textured mesh under the hook's ``to_world``; see :func:`.scene_file.render_in_scene`)."""
     import tempfile
     from pathlib import Path
-
-    from .scene_file import FACE_ID, _rotation_y, load_face_scene, write_face_ply
 
     head = textured_head(model, coefficients, texture, extra_colors=extra_colors)
     V = head.vertices_mm * MM

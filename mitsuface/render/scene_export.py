@@ -21,7 +21,9 @@ import mitsuba as mi
 import numpy as np
 
 from ..model.morphable import MorphableModel
+from ..model.uv import UVLayout
 from ..params import RenderParameters
+from .texture_queries import vertex_normals
 
 __all__ = ["write_fit_scene", "write_uv_ply"]
 
@@ -30,9 +32,6 @@ MM = 1.0e-3
 
 def write_uv_ply(path, model: MorphableModel, V_mm: np.ndarray) -> Path:
     """The mesh split per UV (Mitsuba texcoords, v down) with unsplit normals, as PLY (metres)."""
-    from ..texture.layout import UVLayout
-    from .texture_queries import vertex_normals
-
     lay = UVLayout.from_model(model)
     N = vertex_normals(V_mm, model.triangles)[lay.uv_vertex]
     V = np.asarray(V_mm, np.float64)[lay.uv_vertex] * MM

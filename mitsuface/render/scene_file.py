@@ -50,6 +50,7 @@ import mitsuba as mi
 import numpy as np
 
 from ..io.errors import InputFileError
+from ..io.mesh import load_mesh
 from ..model.morphable import MorphableModel
 from ..params import RenderParameters
 
@@ -342,8 +343,6 @@ def _face_geometry(model: MorphableModel | None, face, eyes: bool = False):
             return V, T, C
         Vx, Tx, Cx, _ = head_extras(model, V)
         return np.concatenate([V, Vx]), np.concatenate([T, Tx + V.shape[0]]), np.concatenate([C, Cx])
-    from ..io.mesh import load_mesh
-
     mesh = load_mesh(face)  # raises InputFileError for a missing or bad file
     colors = mesh.colors
     if colors is None:

@@ -26,6 +26,12 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from ..imaging import box_blur
+from ..model.geometry import vertex_normals as _vn
+from ..params import ColorTransform, Illumination
+from .albedo_source import ConstantAlbedo
+from .face_renderer import FaceRenderer, RenderSettings
+
 __all__ = ["rasterise_uv", "visibility_and_shadow", "directed_shading", "ambient_shading_images",
            "ambient_occlusion", "vertex_normals"]
 
@@ -78,8 +84,6 @@ def rasterise_uv(uv: np.ndarray, triangles: np.ndarray, resolution: int) -> tupl
 
 def vertex_normals(V: np.ndarray, T: np.ndarray) -> np.ndarray:
     """(n, 3) unit vertex normals, corner-angle weighted (as Mitsuba computes them)."""
-    from ..model.geometry import vertex_normals as _vn
-
     return _vn(V, T, weighting="angle")
 
 
@@ -200,8 +204,6 @@ def directed_shading(points_mm: np.ndarray, normals: np.ndarray, light_dir: np.n
 
 def _smooth_inside(img: np.ndarray, mask: np.ndarray, radius: int) -> np.ndarray:
     """Normalised box blur (2 passes) of ``img`` over ``mask`` (noise smoothing)."""
-    from ..texture.fill import box_blur
-
     w = mask.astype(np.float64)
     num = img * w[..., None]
     den = w
@@ -222,10 +224,6 @@ def ambient_shading_images(model, params, camera, *, renderer: str = "pbr", spp:
     Returns:
         S (H, W, 3), B (H, W, 3) float32 and the face coverage (H, W) at ``camera``.
     """
-    from ..params import ColorTransform, Illumination
-    from .albedo_source import ConstantAlbedo
-    from .face_renderer import FaceRenderer, RenderSettings
-
     il = params.illumination
     p = params.replace(camera=camera, color_transform=ColorTransform(),
                        illumination=Illumination(il.ambient_rgb, (0.0, 0.0, 0.0), il.light_azimuth_rad,

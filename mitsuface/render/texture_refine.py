@@ -24,6 +24,8 @@ import mitsuba as mi
 import numpy as np
 
 from ..model.morphable import MorphableModel
+from .albedo_source import TextureAlbedo
+from .face_renderer import FaceRenderer, RenderSettings
 
 __all__ = ["RefineSettings", "refine_texture"]
 
@@ -73,9 +75,6 @@ def refine_texture(model: MorphableModel, images, params, masks, texture: np.nda
     Returns:
         (the refined texture, the weighted mean squared error before each step and after the last).
     """
-    from .albedo_source import TextureAlbedo
-    from .face_renderer import FaceRenderer, RenderSettings
-
     tex = tex0 = np.clip(np.asarray(texture, np.float64), 0.0, 1.0)
     if settings.iterations == 0:
         return tex.astype(np.float32), []

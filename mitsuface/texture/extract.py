@@ -40,10 +40,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..imaging import box_blur, face_region_mask, soft_border
 from ..model.morphable import MorphableModel
 from ..params import LUMINANCE_WEIGHTS, RenderParameters, project_points
-from .fill import box_blur, downsample_weighted, push_pull, soft_border, upsample
-from .maps import fill_empty_texels, texel_map
+from .fill import downsample_weighted, push_pull, upsample
+from .maps import bake_vertex_data, fill_empty_texels, texel_map
+from .symmetry import mirror_texels
 
 __all__ = ["ExtractionSettings", "TextureExtraction", "extract_texture", "blend_extractions",
            "sample_bilinear", "model_albedo_texture"]
@@ -179,8 +181,6 @@ def sample_bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray
 
 def model_albedo_texture(model: MorphableModel, coefficients, resolution: int = 1024) -> np.ndarray:
     """The colour model's albedo of ``coefficients`` on the layout, (R, R, 3) linear."""
-    from .maps import bake_vertex_data
-
     return np.clip(bake_vertex_data(model, np.clip(model.colors(coefficients), 0, 1), resolution), 0, 1)
 
 
@@ -212,8 +212,7 @@ def extract_texture(model: MorphableModel, image: np.ndarray, params: RenderPara
         landmarks: (68, 2) the photo's landmarks (for the face-region weight), or None.
         renderer: the renderer of the fit (``pbr`` or ``phong``): its shading is divided out.
     """
-    from ..render.texture_queries import (ambient_shading_images, directed_shading, vertex_normals,
-                                          visibility_and_shadow)
+    from ..render.texture_queries import ambient_shading_images, directed_shading, vertex_normals, visibility_and_shadow
 
     t0 = time.perf_counter()
     s = settings
@@ -267,8 +266,6 @@ def extract_texture(model: MorphableModel, image: np.ndarray, params: RenderPara
     sil = soft_border(alpha > 0.5, r_border)
     conf *= sample_bilinear(sil, ax, ay)
     if s.use_face_region and landmarks is not None:
-        from ..fit.pipeline import face_region_mask
-
         region = face_region_mask(np.asarray(landmarks) * acam.width_px / W, acam.width_px, acam.height_px)
         conf *= sample_bilinear(soft_border(region > 0.5, r_border), ax, ay)
     SL = S @ LUM
@@ -433,8 +430,6 @@ def _blend(rho, conf, M, tm, s: ExtractionSettings, seen, mean_vertices):
         return fill_empty_texels(out, covered)
     fallback = M * _tone_field(rho, conf, M, covered, s.tone_resolution, s.tone_reach)
     if s.symmetric_fill:
-        from .symmetry import mirror_texels
-
         mids = mirror_texels(tm, mean_vertices)
         R = covered.shape[0]
         fr, fc = rho.reshape(-1, 3), conf.reshape(-1)

@@ -31,8 +31,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..model.geometry import distance_to_polyline, inside_polygon
 from ..model.morphable import MorphableModel
-from ..params import Camera, RenderParameters, project_points
+from ..params import Camera, RenderParameters, project_landmarks, project_points
+from .extract import LUM, ExtractionSettings, _clipped, _inverse_color_transform, _ramp, _undo_contrast, sample_bilinear
 
 __all__ = ["ExtrasAlbedo", "extract_extras", "blend_extras", "OUTLINES"]
 
@@ -62,8 +64,6 @@ class ExtrasAlbedo:
 
 def _depth_inside(xy: np.ndarray, polygon: np.ndarray) -> np.ndarray:
     """Distance (px) of points inside ``polygon`` to its outline; 0 outside."""
-    from ..model.geometry import distance_to_polyline, inside_polygon
-
     return np.where(inside_polygon(xy, polygon), distance_to_polyline(xy, polygon, closed=True), 0.0)
 
 
@@ -87,9 +87,6 @@ def extract_extras(model: MorphableModel, image: np.ndarray, params: RenderParam
     from ..render.relight import CAVITY_MATERIAL, EXTRAS_MATERIAL
     from ..render.scene_file import head_extras
     from ..render.texture_queries import ambient_occlusion, directed_shading, vertex_normals, visibility_and_shadow
-    from .extract import (LUM, ExtractionSettings, _clipped, _inverse_color_transform, _ramp, _undo_contrast,
-                          sample_bilinear)
-
     t0 = time.perf_counter()
     s = settings or ExtractionSettings()
     img = np.asarray(image, np.float32)
@@ -140,9 +137,7 @@ def extract_extras(model: MorphableModel, image: np.ndarray, params: RenderParam
     conf *= _ramp((S @ LUM) / max(full, 1e-9), *s.shading_fraction)
     conf *= ~_clipped(img, xy, s.clip_low, s.clip_high)
     if landmarks is None:
-        from ..fit.outputs import fitted_landmarks_px
-
-        landmarks = fitted_landmarks_px(model, params)
+        landmarks = project_landmarks(model, params)
     L = np.asarray(landmarks, np.float64)
     for pid, ids in OUTLINES.items():
         sel = part == pid

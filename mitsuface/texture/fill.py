@@ -1,4 +1,4 @@
-"""Filling and smoothing on texture images (numpy): box blur, push-pull, mirrored fill.
+"""Filling texture images (numpy): push-pull over a weighted pyramid.
 
 Push-pull (Gortler et al. 1996, "The Lumigraph"): a weighted image pyramid is built by
 averaging 2x2 blocks of ``w * x`` and ``w`` (push), then each level's holes are filled from
@@ -9,32 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["box_blur", "push_pull", "soft_border", "upsample", "downsample_weighted"]
-
-
-def box_blur(img: np.ndarray, radius: int) -> np.ndarray:
-    """Mean over a (2r+1)^2 box, edges clamped; (H, W[, C])."""
-    r = int(radius)
-    if r <= 0:
-        return np.asarray(img, np.float64)
-    a = np.asarray(img, np.float64)
-    for axis in (0, 1):
-        n = a.shape[axis]
-        pad = [(0, 0)] * a.ndim
-        pad[axis] = (r + 1, r)
-        c = np.cumsum(np.pad(a, pad, mode="edge"), axis=axis)
-        hi = np.take(c, np.arange(2 * r + 1, 2 * r + 1 + n), axis=axis)
-        lo = np.take(c, np.arange(0, n), axis=axis)
-        a = (hi - lo) / (2 * r + 1)
-    return a
-
-
-def soft_border(mask: np.ndarray, radius: int) -> np.ndarray:
-    """(H, W) in [0, 1]: 0 outside ``mask`` and on its border, rising to 1 about ``radius``
-    pixels inside it (a distance-to-border weight without a distance transform)."""
-    m = np.asarray(mask, np.float64)
-    b = box_blur(m, max(1, int(radius)))
-    return np.clip(2.0 * b - 1.0, 0.0, 1.0) * (m > 0.5)
+__all__ = ["push_pull", "upsample", "downsample_weighted"]
 
 
 def downsample_weighted(x: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

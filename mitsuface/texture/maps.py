@@ -11,7 +11,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..model.morphable import MorphableModel
-from .layout import UVLayout
+from ..model.uv import UVLayout
+from .fill import push_pull
 
 __all__ = ["TexelMap", "texel_map", "bake_vertex_data", "fill_empty_texels"]
 
@@ -69,8 +70,6 @@ def texel_map(model: MorphableModel, resolution: int = 1024) -> TexelMap:
 def fill_empty_texels(tex: np.ndarray, covered: np.ndarray) -> np.ndarray:
     """Push-pull the texels outside the layout from those inside (no dark bleeding at
     UV borders under bilinear filtering or mip-mapping)."""
-    from .fill import push_pull
-
     return push_pull(tex, covered.astype(np.float64)).astype(np.float32)
 
 

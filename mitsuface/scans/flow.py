@@ -22,7 +22,9 @@ from typing import Callable
 
 import numpy as np
 
+from ..io.scan import scan_vertex_colors
 from .cylinder import CylinderGrid, cylindrical_map, from_cylinder, sample_map, to_cylinder
+from .nicp import edges_of
 
 __all__ = ["FlowSettings", "flow_register", "cylinder_flow"]
 
@@ -147,8 +149,6 @@ def _harmonic_fill(values, known, triangles):
     import scipy.sparse as sp
     from scipy.sparse.linalg import spsolve
 
-    from .nicp import edges_of
-
     n = values.shape[0]
     E = edges_of(triangles)
     A = sp.coo_matrix((np.ones(2 * len(E)), (np.r_[E[:, 0], E[:, 1]], np.r_[E[:, 1], E[:, 0]])), shape=(n, n)).tocsr()
@@ -176,8 +176,6 @@ def flow_register(fitted_scan_frame, triangles, scan_mm, similarity, *, settings
     Returns:
         (n, 3) refined vertices, scan frame.
     """
-    from ..io.scan import scan_vertex_colors
-
     s = settings
     inv = similarity.inverse()
     Tm = inv.apply(fitted_scan_frame)

@@ -2,7 +2,7 @@
 
 The scan is rendered (orthographic, its texture or vertex colours, soft Lambert shading)
 from a ring of directions about its y axis and from above/below; a 2D landmark detector
-(:func:`mitsuface.fit.detect.get_detector`, MediaPipe or dlib, whichever is installed)
+(:func:`mitsuface.landmarks.detect.get_detector`, MediaPipe or dlib, whichever is installed)
 runs on each view, and the view where it finds a face is rendered again looking straight
 at it (the direction is taken from the similarity between the model's landmark vertices
 and the lifted points).  The 68 detected points are lifted to the surface by ray casting:
@@ -14,7 +14,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from .preview import rasterize, vertex_normals
+from ..data import load_default_model
+from ..io.errors import InputFileError
+from ..io.scan import sample_texture, scan_vertex_colors
+from ..landmarks.detect import NoFaceError, detect_landmarks, get_detector
+from ..model.preview import rasterize, vertex_normals
+from ..model.rigid import umeyama
 
 __all__ = ["render_view", "lift_points", "scan_landmarks_auto", "view_rotation"]
 
@@ -40,8 +45,6 @@ def render_view(scan, R: np.ndarray, size: int = VIEW_SIZE):
         (image (size, size, 3) linear RGB, tri_id (size, size), bary (size, size, 3),
         (n, 2) the scan vertices' pixel positions).
     """
-    from ..io.scan import sample_texture, scan_vertex_colors
-
     V = np.asarray(scan.vertices, np.float64) @ R.T
     lo, hi = V.min(axis=0), V.max(axis=0)
     centre = 0.5 * (lo + hi)
@@ -112,14 +115,9 @@ def scan_landmarks_auto(scan, *, detector: str = "auto", model=None):
     Returns:
         ((68, 3) landmarks in the scan frame, info dict: view direction, detector, warnings).
     Raises:
-        mitsuface.fit.detect.DetectorUnavailableError: no detector installed.
+        mitsuface.landmarks.detect.DetectorUnavailableError: no detector installed.
         InputFileError: no face found in any view.
     """
-    from ..data import load_default_model
-    from ..fit.detect import NoFaceError, detect_landmarks, get_detector
-    from ..io.errors import InputFileError
-    from .rigid import umeyama
-
     det = get_detector(detector)
     model = model or load_default_model()
     dirs = [np.array([np.sin(a), 0.0, np.cos(a)]) for a in np.deg2rad(np.arange(0, 360, 45))]

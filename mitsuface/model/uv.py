@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..model.morphable import MorphableModel
+from .morphable import MorphableModel
 
 __all__ = ["UVLayout", "layout_report", "texel_centres"]
 

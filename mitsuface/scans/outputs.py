@@ -25,7 +25,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .preview import BACKGROUND, render_preview
+from ..io.image import write_png
+from ..io.mesh import save_mesh
+from ..io.scan import check_landmarks_on_scan, load_scan, load_scan_landmarks, scan_vertex_colors
+from ..model.preview import BACKGROUND, render_preview
+from ..params import RenderParameters
+from .auto_landmarks import scan_landmarks_auto
+from .register import REGISTRATION_FORMAT, REGISTRATION_VERSION, RegistrationSettings, face_region, register_scan
 
 __all__ = ["write_registration", "report_image", "residual_colors", "RESIDUAL_SCALE_MM"]
 
@@ -93,12 +99,6 @@ def write_registration(out, model, reg, scan, *, extra: dict | None = None,
     Returns:
         name -> final path of each file.
     """
-    from ..io.image import write_png
-    from ..io.mesh import save_mesh
-    from ..io.scan import scan_vertex_colors
-    from ..params import RenderParameters
-    from .registration import REGISTRATION_FORMAT, REGISTRATION_VERSION, face_region
-
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
@@ -152,7 +152,7 @@ def register_file(scan_path, landmarks, out, model, *, settings=None, detector: 
     Args:
         scan_path: ``.obj`` / ``.ply`` / ``.glb``.
         landmarks: a landmark file (``.ljson`` or ``x y z`` text), or ``"auto"`` (render the
-            scan, detect 2D landmarks, lift them to the surface: :mod:`mitsuface.model.auto_landmarks`).
+            scan, detect 2D landmarks, lift them to the surface: :mod:`mitsuface.scans.auto_landmarks`).
         out: the output folder.
     Returns:
         (the :class:`Registration`, name -> path of each file written).
@@ -161,16 +161,11 @@ def register_file(scan_path, landmarks, out, model, *, settings=None, detector: 
     """
     import time
 
-    from ..io.scan import check_landmarks_on_scan, load_scan, load_scan_landmarks
-    from .registration import RegistrationSettings, register_scan
-
     t0 = time.perf_counter()
     scan = load_scan(scan_path)
     extra = {}
     use = None
     if str(landmarks) == "auto":
-        from .auto_landmarks import scan_landmarks_auto
-
         L, info = scan_landmarks_auto(scan, detector=detector)
         use = np.arange(68) >= 17  # detected jaw points lie on the silhouette, not on the jaw
         extra["landmarks"] = {"source": "auto", "used": "17-67 (not the jaw)", **info}

@@ -11,33 +11,35 @@ Steps (:func:`register_scan`):
    scan-border and far matches) and a linear MAP solve with the model's prior
    (coefficients in standard deviations, so the prior is ``|c|^2``).
 3. **Non-rigid refinement** of the fitted template onto the scan, by optimal-step
-   non-rigid ICP (:mod:`mitsuface.model.nicp`, the default) or by the paper's optic flow
-   between cylindrical maps (:mod:`mitsuface.model.cylinder_flow`).
+   non-rigid ICP (:mod:`mitsuface.scans.nicp`, the default) or by the paper's optic flow
+   between cylindrical maps (:mod:`mitsuface.scans.flow`).
 4. **Texture transfer**: per-vertex colour from the scan's closest surface point, and a
    UV map on the model's layout with a mask of where the scan had no data.
 
 The registered vertices are in correspondence with the model's (vertex i is the same
 point of every registered face), so a folder of registered scans can be fed to
-:func:`mitsuface.model.build.build_model`; :func:`bootstrap_model` runs the paper's
-bootstrapping (register, build, refit, refine, rebuild).
+:func:`mitsuface.model.build.build_model`; :func:`mitsuface.scans.bootstrap.bootstrap_model`
+runs the paper's bootstrapping (register, build, refit, refine, rebuild).
 """
 from __future__ import annotations
 
-import dataclasses
 import time
 import warnings
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
+from typing import Callable
 
 import numpy as np
 
-from .morphable import FaceCoefficients, MorphableModel
+from ..io.scan import ScanWarning, detect_units_to_mm, sample_texture
+from ..model.morphable import FaceCoefficients, MorphableModel
+from ..model.preview import rasterize
+from ..model.rigid import Similarity, rodrigues, skew, umeyama
+from .flow import FlowSettings, flow_register
 from .nicp import NicpSettings, nicp
-from .rigid import Similarity, rodrigues, skew, umeyama
 from .surface import SurfaceQuery, vertex_normals, view_directions, visible_vertices
 
 __all__ = ["FitSettings", "RegistrationSettings", "Registration", "register_scan", "fit_model_to_surface",
-           "face_region", "outer_face_region", "surface_distances", "transfer_colors", "uv_texture", "bootstrap_model",
+           "face_region", "outer_face_region", "surface_distances", "transfer_colors", "uv_texture",
            "METHODS", "REGISTRATION_FORMAT", "REGISTRATION_VERSION"]
 
 REGISTRATION_FORMAT = "mitsuface-registration"
@@ -171,7 +173,7 @@ def outer_face_region(model: MorphableModel) -> np.ndarray:
     """(n,) bool: the face region's outer surface, the part a face scanner can record.
 
     :func:`face_region` less the vertices that no view from the front half of the head
-    sees on the mean face (:func:`~mitsuface.model.surface.visible_vertices` from ear to
+    sees on the mean face (:func:`~mitsuface.scans.surface.visible_vertices` from ear to
     ear and 45 degrees up and down): the inner surfaces of the lips, the insides of the
     nostrils and the eye sockets behind the lids.  A scan has no data there, so distances
     from those vertices to the scan measure how deep they lie, not how well they are
@@ -185,6 +187,15 @@ def outer_face_region(model: MorphableModel) -> np.ndarray:
     if model.id:  # a model without an id is not cached (an object id could be reused)
         _OUTER_CACHE[model.id] = outer.copy()
     return outer
+
+
+def _project_colors(model: MorphableModel, colors, valid) -> np.ndarray:
+    """Colour coefficients of the transferred colours (valid vertices only, with the prior)."""
+    B = model.color.scaled_basis.astype(np.float64).reshape(model.n_vertices, 3, -1)[valid].reshape(-1, model.color.n_components)
+    r = (np.asarray(colors, np.float64)[valid] - model.color.mean.reshape(-1, 3)[valid]).reshape(-1)
+    sigma2 = 0.05 ** 2 * max(1.0, B.shape[0] / 3000.0)
+    H = B.T @ B / sigma2 + np.eye(B.shape[1])
+    return np.linalg.solve(H, B.T @ r / sigma2).astype(np.float32)
 
 
 def _sub_triangles(triangles, keep) -> np.ndarray:
@@ -390,8 +401,6 @@ def transfer_colors(points_scan, scan, max_distance: float):
         ((k, 3) float32 linear RGB, (k,) bool valid: a closest point not on the scan's
         border and nearer than ``max_distance`` in scan units, on a coloured scan).
     """
-    from ..io.scan import sample_texture
-
     P = np.asarray(points_scan, np.float64)
     sq = SurfaceQuery(scan.vertices, scan.triangles)
     c = sq.query(P)
@@ -419,8 +428,6 @@ def uv_texture(model: MorphableModel, vertices_scan, scan, size: int, max_distan
         ((size, size, 3) float32 linear RGB, row 0 at v = 1; (size, size) bool mask of
         texels with scan data), or (None, None) without UVs or colour.
     """
-    from .preview import rasterize
-
     if model.texcoords is None or not scan.has_color or size <= 0:
         return None, None
     uv = model.texcoords.astype(np.float64)
@@ -442,8 +449,6 @@ def uv_texture(model: MorphableModel, vertices_scan, scan, size: int, max_distan
 
 # ---------------------------------------------------------------- the pipeline
 def _as_mm(scan, landmarks, units_to_mm: float | None):
-    from ..io.scan import ScanWarning, detect_units_to_mm
-
     L = np.asarray(landmarks, np.float64)
     f = detect_units_to_mm(L) if units_to_mm is None else float(units_to_mm)
     if f != 1.0 and units_to_mm is None:
@@ -498,8 +503,6 @@ def register_scan(model: MorphableModel, scan, landmarks, *,
         reg_s = nicp(fitted_s, model.triangles, target, settings=settings.nicp, landmark_vertices=lv,
                      landmark_targets=L[use], progress=progress)
     elif settings.method == "flow":
-        from .cylinder_flow import FlowSettings, flow_register
-
         reg_s = flow_register(fitted_s, model.triangles, scan_mm, sim, settings=settings.flow or FlowSettings(),
                               region=region, progress=progress)
     else:
@@ -543,73 +546,6 @@ def register_scan(model: MorphableModel, scan, landmarks, *,
                         metrics)
 
 
-def _project_colors(model: MorphableModel, colors, valid) -> np.ndarray:
-    """Colour coefficients of the transferred colours (valid vertices only, with the prior)."""
-    B = model.color.scaled_basis.astype(np.float64).reshape(model.n_vertices, 3, -1)[valid].reshape(-1, model.color.n_components)
-    r = (np.asarray(colors, np.float64)[valid] - model.color.mean.reshape(-1, 3)[valid]).reshape(-1)
-    sigma2 = 0.05 ** 2 * max(1.0, B.shape[0] / 3000.0)
-    H = B.T @ B / sigma2 + np.eye(B.shape[1])
-    return np.linalg.solve(H, B.T @ r / sigma2).astype(np.float32)
-
-
 # ---------------------------------------------------------------- bootstrapping
-def _colour_exemplars(good, reference: MorphableModel):
-    """(m, n, 3) colours; where a scan had no data, the mean of the scans that had (else the
-    reference's mean colour), so the colour PCA sees no holes."""
-    C = np.stack([x.colors for x in good]).astype(np.float64)
-    M = np.stack([x.color_valid for x in good])
-    cnt = M.sum(axis=0)
-    mean = np.where(cnt[:, None] > 0, (C * M[..., None]).sum(axis=0) / np.maximum(cnt, 1)[:, None],
-                    reference.color.mean.reshape(-1, 3))
-    return np.where(M[..., None], C, mean[None]).astype(np.float32)
 
 
-def bootstrap_model(reference: MorphableModel, scans: Sequence, landmarks: Sequence, *, rounds: int = 1,
-                    n_components: int | None = None, variance_fraction: float | None = None,
-                    settings: RegistrationSettings = RegistrationSettings(), use_landmarks=None,
-                    progress: Callable[[str, float], None] | None = None):
-    """The paper's bootstrapping: register every scan, build a model, refit, refine, rebuild.
-
-    Args:
-        reference: the starting model (its mean is the reference face; its components,
-            if any, guide the first model fit).  It supplies the topology, landmarks, UVs,
-            expressions and face region of every model built.
-        scans, landmarks: the scans and their (68, 3) landmarks.
-        rounds: how many build-and-register-again rounds follow the first registration
-            (0: register once and build).
-        n_components / variance_fraction: components of each built model (default: all).
-    Returns:
-        (the final model, list with a :class:`Registration` or the exception per scan, of
-        the last round).  A scan that fails is skipped, not fatal.
-    """
-    from .build import Exemplars, build_model
-
-    model = reference
-    results: list = []
-    for r in range(rounds + 1):
-        results = []
-        for i, (sc, lm) in enumerate(zip(scans, landmarks)):
-            try:
-                results.append(register_scan(model, sc, lm, settings=settings, use_landmarks=use_landmarks))
-            except (ValueError, np.linalg.LinAlgError) as e:
-                results.append(e)
-            if progress:
-                progress(f"round {r}: registering", (i + 1) / len(scans))
-        good = [x for x in results if isinstance(x, Registration)]
-        if len(good) < 3:
-            raise ValueError(f"only {len(good)} of {len(scans)} scans registered; a model needs at least 3")
-        V = np.stack([x.vertices for x in good])
-        has_colour = all(np.any(x.color_valid) for x in good)
-        C = _colour_exemplars(good, reference) if has_colour else None
-        ex = Exemplars.from_arrays(V, reference.triangles, C)
-        k = None if n_components is None else min(n_components, len(good) - 1)
-        built = build_model(ex, n_components=k, variance_fraction=variance_fraction,
-                            metadata={"provenance": f"bootstrapped from {len(good)} registered scans "
-                                                    f"({r + 1} registration rounds)"})
-        meta = {k2: v for k2, v in reference.metadata.items() if k2 not in ("id", "attributes", "attribute_check")}
-        meta.update({"name": "bootstrapped", "provenance": built.metadata["provenance"],
-                     "color_model": built.metadata["color_model"] if C is not None else
-                     reference.metadata.get("color_model", ""), "exemplars": list(built.metadata["exemplars"])})
-        model = dataclasses.replace(reference, shape=built.shape, color=built.color if C is not None else reference.color,
-                                    attributes=(), metadata=meta)
-    return model, results

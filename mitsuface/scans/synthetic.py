@@ -1,7 +1,7 @@
 """Synthetic scans with known correspondence, for testing registration and bootstrapping.
 
 A face of a model is "scanned" the way the paper's Cyberware scanner saw faces: sampled
-on a cylindrical (h, phi) grid (:mod:`mitsuface.model.cylinder`), so the scan has its own
+on a cylindrical (h, phi) grid (:mod:`mitsuface.scans.cylinder`), so the scan has its own
 vertex count, order (shuffled) and triangles; radius noise is added, and the scan is put
 in a random frame by a similarity.  The truth (the face's vertices in the scan's frame) is
 returned with it, so a registration can be scored vertex by vertex.
@@ -12,9 +12,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..io.scan import Scan
+from ..io.exemplars import cylinder_to_mesh
+from ..model.morphable import FaceCoefficients, MorphableModel
+from ..model.rigid import Similarity
+from ..params import rotation_matrix
 from .cylinder import CylinderGrid, cylindrical_map
-from .morphable import FaceCoefficients, MorphableModel
-from .rigid import Similarity
 
 __all__ = ["SyntheticScan", "synthetic_scan", "scan_grid"]
 
@@ -44,8 +47,6 @@ def scan_grid(model: MorphableModel, rows: int = 160, cols: int = 180) -> Cylind
 
 
 def _rotation(rng, max_deg: float) -> np.ndarray:
-    from ..params import rotation_matrix
-
     a = np.deg2rad(rng.uniform(-max_deg, max_deg, 3))
     return rotation_matrix(*a)
 
@@ -60,9 +61,6 @@ def synthetic_scan(model: MorphableModel, coefficients: FaceCoefficients, rng: n
         landmark_noise_mm: std of the noise added to each landmark coordinate.
         scale: scan units per mm (e.g. 0.001 for a scan in metres).
     """
-    from ..io.scan import Scan
-    from .build import cylinder_to_mesh
-
     grid = grid or scan_grid(model)
     V = model.vertices(coefficients).astype(np.float64)
     C = model.colors(coefficients)

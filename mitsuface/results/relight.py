@@ -1,6 +1,7 @@
-"""What ``mitsuface relight`` and ``mitsuface edit FITDIR`` do (the CLI only parses).
+"""``mitsuface relight``: a fit's textured reconstruction relit, re-posed and put back into the photo.
 
 Outputs go into a folder replaced as a set (:func:`mitsuface.io.atomic.atomic_folder`).
+The framing helpers here serve ``mitsuface edit FITDIR`` too (:mod:`.edit`).
 """
 from __future__ import annotations
 
@@ -10,11 +11,15 @@ from pathlib import Path
 
 import numpy as np
 
+from ..imaging import composite, crop_square, face_crop, resize_image
+from ..io.atomic import atomic_folder
+from ..io.image import write_exr, write_png
 from ..model.morphable import MorphableModel
-from ..params import Pose
-from .reconstruction import EDIT_SHEET, FitDir, as_photo, composite, edit_coefficients, ratio_transfer, soft_face_mask
+from ..params import Camera, Pose
+from .compose import as_photo, ratio_transfer, soft_face_mask
+from .folder import FitFolder
 
-__all__ = ["parse_pose", "relight_fit", "edit_fit", "MAX_RENDER_PX", "RECONSTRUCTION_SPP"]
+__all__ = ["parse_pose", "relight_fit", "MAX_RENDER_PX", "RECONSTRUCTION_SPP"]
 
 MAX_RENDER_PX = 512
 """Longer side of relit/edited renders at the photo's framing (the photo is resized)."""
@@ -22,7 +27,7 @@ RECONSTRUCTION_SPP = 128
 """Default samples per pixel of ``relight`` and ``edit FITDIR``: at 64 the ambient light's
 Monte Carlo noise left a visible grain on the textured skin of a 256² view (the demo's fit,
 one light), at 128 it is faint and at 256 gone; 4.7 / 6.3 / 9.0 s for one relit pose with its
-composite (2 cores).  As the fit's novel views (``fit.outputs.NOVEL_VIEW_SPP_FACTOR``)."""
+composite (2 cores).  As the fit's novel views (:data:`mitsuface.results.report.NOVEL_VIEW_SPP_FACTOR`)."""
 
 
 def parse_pose(spec: str) -> dict[str, float]:
@@ -56,10 +61,6 @@ def _framing(p):
 def _face_view(p, photo, lm):
     """The photo's square crop around the face (``face_crop``) at up to MAX_RENDER_PX:
     (camera of the crop, photo crop or None, landmarks in the crop or None)."""
-    from ..fit.optimize import resize_image
-    from ..fit.pipeline import _crop, face_crop
-    from ..params import Camera
-
     cam = p.camera
     if lm is None:
         c, s = _framing(p)
@@ -69,13 +70,11 @@ def _face_view(p, photo, lm):
     k = n / size
     cx, cy = cam.principal_point
     vcam = Camera(n, n, cam.focal_px * k, ((cx - x0) * k, (cy - y0) * k))
-    crop = None if photo is None else resize_image(_crop(photo, x0, y0, size)[0], n, n)
+    crop = None if photo is None else resize_image(crop_square(photo, x0, y0, size)[0], n, n)
     return vcam, crop, (np.asarray(lm, np.float64) - np.array([x0, y0])) * k
 
 
 def _photo_small(photo, cam):
-    from ..fit.optimize import resize_image
-
     return resize_image(photo, cam.width_px, cam.height_px)
 
 
@@ -83,8 +82,6 @@ def _view_camera(model, p, size: int = 256):
     """A centred camera framing the face (its height ~85 % of the image) at the fitted distance."""
     extent = float(np.ptp(model.vertices(p.coefficients)[:, 1]))
     f = 0.85 * size * abs(p.pose.translation_mm[2]) / max(extent, 1.0)
-    from ..params import Camera
-
     return Camera(size, size, f)
 
 
@@ -92,7 +89,7 @@ def _centred(p):
     return p.replace(pose=dataclasses.replace(p.pose, translation_mm=(0.0, 0.0, p.pose.translation_mm[2])))
 
 
-def relight_fit(model: MorphableModel, fd: FitDir, out, *, lights=None, envmap=None, scene=None,
+def relight_fit(model: MorphableModel, fd: FitFolder, out, *, lights=None, envmap=None, scene=None,
                 poses=(), turntable: int = 0, spp: int = RECONSTRUCTION_SPP, seed: int = 0) -> dict[str, Path]:
     """Relit (and re-posed) renders of a fit's textured reconstruction; at the fitted pose
     also the composite into the photo (ratio transfer inside a soft face mask).
@@ -105,8 +102,6 @@ def relight_fit(model: MorphableModel, fd: FitDir, out, *, lights=None, envmap=N
     back), ``scene.png`` / ``scene_turn_NNN.png`` for a scene file.  Lights given without
     RGB get the fitted directed light's mean irradiance, white.
     """
-    from ..io.atomic import atomic_folder
-    from ..io.image import write_exr, write_png
     from ..render.relight import render_textured, render_textured_in_scene
 
     p = fd.params[0]
@@ -162,52 +157,3 @@ def relight_fit(model: MorphableModel, fd: FitDir, out, *, lights=None, envmap=N
     return {n: Path(out) / n for n in written}
 
 
-def edit_fit(model: MorphableModel, fd: FitDir, out, *, attributes=None, expressions=None, sheet: bool = False,
-             spp: int = RECONSTRUCTION_SPP, seed: int = 0, name: str = "edited") -> dict[str, Path]:
-    """Edit a fit's reconstruction (the texture follows by correspondence) and render it
-    into the photo under the fitted light: ``NAME.png`` (composite), ``NAME_render.png``,
-    ``NAME.json`` (parameters), ``NAME_mesh.obj`` (+ ``.mtl``, texture ``.png``); files are
-    added to ``out`` as the JSON form of ``edit`` does; ``--sheet``: ``sheet.png`` with
-    the paper's sequence (original, heavier, thinner, frowning, smiling) as composites."""
-    from ..io.image import write_png
-    from ..io.mesh import save_mesh
-    from ..render.relight import render_textured
-
-    p = fd.params[0]
-    cam, photo, lm = _face_view(p, fd.photos[0], fd.landmarks[0])
-
-    def into_photo(c, seed_):
-        q = p.replace(coefficients=c)
-        rgb, alpha = render_textured(model, q, fd.texture, camera=cam, spp=spp, seed=seed_,
-                                     extra_colors=fd.extra_colors)
-        if photo is None:
-            return rgb * alpha[..., None] + 0.18 * (1 - alpha[..., None]), rgb, alpha
-        return composite(photo, as_photo(rgb, p), soft_face_mask(alpha, lm)), rgb, alpha
-
-    c = edit_coefficients(model, p.coefficients, attributes, expressions)
-    tmp = Path(out)  # like the JSON form of edit, files are added to the folder (each written atomically)
-    tmp.mkdir(parents=True, exist_ok=True)
-    names = []
-    comp, rgb, alpha = into_photo(c, seed)
-    write_png(tmp / f"{name}.png", comp)
-    write_png(tmp / f"{name}_render.png", rgb * alpha[..., None])
-    p.replace(coefficients=c, model_id=model.id).save(tmp / f"{name}.json")
-    save_mesh(tmp / f"{name}_mesh.obj", model.vertices(c), model.triangles, texcoords=model.texcoords,
-              face_texcoords=model.face_texcoords, texture=fd.texture)
-    if sheet:
-        tiles = []
-        for i, (label, at, ex) in enumerate(EDIT_SHEET):
-            cc = edit_coefficients(model, p.coefficients, at, ex)
-            tiles.append(_resized(into_photo(cc, seed + 1 + i)[0]))
-        write_png(tmp / "sheet.png", np.concatenate(tiles, axis=1))
-        names.append("sheet.png")
-    names += [f"{name}.png", f"{name}_render.png", f"{name}.json", f"{name}_mesh.obj", f"{name}_mesh.mtl",
-              f"{name}_mesh.png"]
-    return {n: tmp / n for n in sorted(names)}
-
-
-def _resized(img, size: int = 320):
-    from ..fit.optimize import resize_image
-
-    h, w = img.shape[:2]
-    return resize_image(img, size, max(1, int(round(size * h / w))))

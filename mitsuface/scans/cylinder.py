@@ -14,6 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..model.preview import rasterize
+
 __all__ = ["CylinderGrid", "CylinderMap", "cylindrical_map", "to_cylinder", "from_cylinder", "sample_map"]
 
 
@@ -96,8 +98,6 @@ def cylindrical_map(vertices, triangles, grid: CylinderGrid, colors=None) -> Cyl
 
     Triangles that straddle phi = ±pi (the back of the head) are skipped.
     """
-    from .preview import rasterize
-
     V = np.asarray(vertices, np.float64)
     T = np.asarray(triangles, np.int64)
     h, phi, r = to_cylinder(V)

@@ -81,7 +81,7 @@ def nicp(template, triangles, target: SurfaceQuery, *, settings: NicpSettings = 
     Args:
         template: (n, 3) template vertices, same frame and units as the target.
         triangles: (F, 3) template triangles (their edges define the stiffness term).
-        target: the scan surface, :class:`~mitsuface.model.surface.SurfaceQuery`.
+        target: the scan surface, :class:`~mitsuface.scans.surface.SurfaceQuery`.
         landmark_vertices: optional (L,) template vertex ids; landmark_targets (L, 3).
         active: optional (n,) bool: only these vertices look for matches (the others
             follow through the stiffness term).

@@ -21,13 +21,17 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from ..imaging import crop_square, face_crop, face_region_mask, resize_image
+from ..io.errors import InputFileError
+from ..io.image import read_image
+from ..io.landmarks import read_pts
 from ..model.morphable import FaceCoefficients, MorphableModel
-from ..params import Camera, ColorTransform, Illumination, RenderParameters
+from ..params import ColorTransform, Illumination, RenderParameters
 from .landmark_fit import LandmarkFit, default_camera_for_image, fit_landmarks
-from .optimize import FitEvent, FitResult, FitTarget, StageEnd, fit, resize_image, stage_camera
+from .optimize import FitEvent, FitResult, FitTarget, StageEnd, fit
 from .schedule import Schedule, default_schedule
 
-__all__ = ["Photo", "load_photo", "face_region_mask", "initial_parameters", "PhotoFit", "fit_photos"]
+__all__ = ["Photo", "load_photo", "initial_parameters", "PhotoFit", "fit_photos"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -48,15 +52,11 @@ def load_photo(path, landmarks: str | Path | None = None, *, allow_grey: bool = 
     Raises:
         InputFileError: bad image or landmark file, or no face found.
     """
-    from ..io.errors import InputFileError
-    from ..io.image import read_image
-    from ..io.landmarks import read_pts
-
     path = Path(path)
     img = read_image(path, allow_grey=allow_grey)
     grey = bool(np.allclose(img[..., 0], img[..., 1]) and np.allclose(img[..., 1], img[..., 2]))
     if landmarks is None or str(landmarks) == "auto":
-        from .detect import detect_landmarks, get_detector
+        from ..landmarks.detect import detect_landmarks, get_detector
 
         lm = detect_landmarks(img, get_detector(detector_name), source=path)
     else:
@@ -67,32 +67,6 @@ def load_photo(path, landmarks: str | Path | None = None, *, allow_grey: bool = 
             raise InputFileError(landmarks, f"landmarks inside the {w}x{h} image {path.name}",
                                  f"{int((~inside).sum())} points far outside it")
     return Photo(img, np.asarray(lm, np.float64), path.stem, grey, str(path))
-
-
-def face_region_mask(landmarks: np.ndarray, width: int, height: int, *, forehead: float = 0.25) -> np.ndarray:
-    """(H, W) float32 mask of the face: the convex hull of the 68 landmarks and of the
-    brows raised by ``forehead`` x the face height (keeps background and most hair out of E_I).
-
-    The hull, not the jaw line closed over the brows: the jaw landmarks of a turned face
-    lie on its outline in a 2-D annotation, but on the 3-D jaw, inside the outline, when
-    they come from a mesh (MediaPipe's map, a scan's projected landmarks), and a polygon
-    through them would cut the nose and the mouth out of the face.
-    """
-    from PIL import Image, ImageDraw
-
-    from ..model.geometry import convex_hull_2d
-
-    lm = np.asarray(landmarks, np.float64)
-    brows = lm[17:27].copy()
-    face_h = np.linalg.norm(lm[8] - 0.5 * (lm[19] + lm[24]))
-    up = lm[27] - lm[8]
-    up /= max(np.linalg.norm(up), 1e-6)
-    brows += up * forehead * face_h
-    poly = [tuple(p) for p in convex_hull_2d(np.vstack([lm, brows]))]
-    im = Image.new("L", (width, height), 0)
-    if len(poly) >= 3:  # coincident or collinear landmarks enclose no pixel
-        ImageDraw.Draw(im).polygon(poly, fill=255)
-    return np.asarray(im, np.float32) / 255.0
 
 
 def initial_parameters(model: MorphableModel, photo: Photo, *, n_shape: int = 30,
@@ -112,7 +86,7 @@ def initial_parameters(model: MorphableModel, photo: Photo, *, n_shape: int = 30
 def _match_brightness(model, p: RenderParameters, photo: Photo, renderer: str) -> RenderParameters:
     from ..render.face_renderer import FaceRenderer, RenderSettings
 
-    cam = stage_camera(p.camera, 64)
+    cam = p.camera.at_longer_side(64)
     r = FaceRenderer(model, cam, RenderSettings(renderer=renderer, spp=4))
     rgb, alpha = r.render_numpy(p.replace(camera=p.camera))
     target = resize_image(photo.image, cam.width_px, cam.height_px)
@@ -129,41 +103,6 @@ def _match_brightness(model, p: RenderParameters, photo: Photo, renderer: str) -
                                                tuple(np.array(il.directed_rgb) * lum),
                                                il.light_azimuth_rad, il.light_elevation_rad),
                      color_transform=ColorTransform(gains, (0, 0, 0), p.color_transform.contrast))
-
-
-def face_crop(landmarks: np.ndarray, width: int, height: int, *, scale: float = 1.9) -> tuple[int, int, int]:
-    """A square box ``(x0, y0, size)`` around the face, in pixels of the photo.
-
-    Centred on the landmarks, ``scale`` x their larger extent (room for the forehead).
-    The fit runs on this crop so that a stage's resolution is the face's, whatever the
-    size of the face in the photo.  The box may extend past the photo's borders.
-    """
-    lm = np.asarray(landmarks, np.float64)
-    lo, hi = lm.min(axis=0), lm.max(axis=0)
-    centre = 0.5 * (lo + hi)
-    centre[1] -= 0.1 * (hi[1] - lo[1])  # the forehead lies above the landmarks
-    size = int(np.ceil(scale * max(hi - lo)))
-    size = max(32, min(size, 4 * max(width, height)))
-    x0, y0 = int(np.floor(centre[0] - size / 2)), int(np.floor(centre[1] - size / 2))
-    return x0, y0, size
-
-
-def _crop(image: np.ndarray, x0: int, y0: int, size: int) -> tuple[np.ndarray, np.ndarray]:
-    """The crop (zero outside the photo) and its in-photo mask."""
-    h, w = image.shape[:2]
-    out = np.zeros((size, size) + image.shape[2:], np.float32)
-    inside = np.zeros((size, size), np.float32)
-    xs, ys = max(0, x0), max(0, y0)
-    xe, ye = min(w, x0 + size), min(h, y0 + size)
-    if xe > xs and ye > ys:
-        out[ys - y0:ye - y0, xs - x0:xe - x0] = image[ys:ye, xs:xe]
-        inside[ys - y0:ye - y0, xs - x0:xe - x0] = 1.0
-    return out, inside
-
-
-def _shift_camera(cam: Camera, dx: float, dy: float, width: int, height: int) -> Camera:
-    cx, cy = cam.principal_point
-    return Camera(width, height, cam.focal_px, (cx + dx, cy + dy))
 
 
 @dataclass(frozen=True)
@@ -199,16 +138,16 @@ def fit_photos(model: MorphableModel, photos: Sequence[Photo], *, renderer: str 
     targets, crop_inits, boxes = [], [], []
     for ph, p in zip(photos, inits):
         x0, y0, size = face_crop(ph.landmarks, ph.image.shape[1], ph.image.shape[0])
-        img, inside = _crop(ph.image, x0, y0, size)
+        img, inside = crop_square(ph.image, x0, y0, size)
         lm = ph.landmarks - np.array([x0, y0], np.float64)
         valid = face_region_mask(lm, size, size) * inside
-        cam = _shift_camera(p.camera, -x0, -y0, size, size)
+        cam = p.camera.window(x0, y0, size, size)
         targets.append(FitTarget(img, lm, cam, valid, ph.name))
         crop_inits.append(p.replace(camera=cam))
         boxes.append((x0, y0))
     res = fit(model, targets, crop_inits, schedule, renderer=renderer, seed=seed, callback=callback,
               on_stage_end=on_stage_end, freeze=freeze)
-    params = tuple(p.replace(camera=_shift_camera(p.camera, x0, y0, ph.image.shape[1], ph.image.shape[0]))
+    params = tuple(p.replace(camera=p.camera.window(-x0, -y0, ph.image.shape[1], ph.image.shape[0]))
                    for p, ph, (x0, y0) in zip(res.params, photos, boxes))
     res = dataclasses.replace(res, params=params)
     return PhotoFit(res, tuple(photos), tuple(lfs), tuple(inits))

@@ -8,7 +8,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .geometry import vertex_normals as _normals
+from ..model.geometry import vertex_normals as _normals
+from ..model.preview import rasterize
 
 __all__ = ["closest_on_triangles", "SurfaceQuery", "boundary_vertices", "vertex_normals", "Closest"]
 
@@ -179,8 +180,6 @@ def visible_vertices(vertices, triangles, directions, *, pixel_mm: float = 0.5,
     nearest surface at its pixel.  Surfaces that no scanner records (the inner lips, the
     insides of the nostrils, the eye sockets behind the lids) come out unseen.
     """
-    from .preview import rasterize
-
     V = np.asarray(vertices, np.float64)
     T = np.asarray(triangles, np.int64)
     N = vertex_normals(V, T)

@@ -2,7 +2,7 @@
 
 ``fit_batch(jobs, out, executor=...)`` (``mitsuface fit-batch MANIFEST --out DIR``) runs one
 fit per job -- the photos of one person, see :mod:`mitsuface.batch.manifest` -- with the same
-:class:`~mitsuface.batch.jobs.FitOptions` for every job:
+:class:`~mitsuface.results.run.FitOptions` for every job:
 
 * **Where.** By default a local pool of warm worker processes
   (:class:`~mitsuface.batch.executors.LocalPool`: each loads the model and Mitsuba once and
@@ -34,12 +34,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterable
 
-from ..batch.executors import IDENTITY_FIELDS, WorkerMismatchError, check_identities, make_executor
-from ..batch.jobs import FitOptions, Job, fit_schedule, is_complete, job_key, read_job_file, result_fields
-from ..batch.progress import Progress
-from ..batch.report import write_results
-from ..batch.worker import STATE_DIR, WorkerSetup, code_digest
+from .. import __version__
+from ..data import load_default_model
+from ..io.atomic import is_replaceable_result
 from ..io.errors import InputFileError
+from ..io.formats import load_any_model
+from ..results.run import FitOptions, fit_schedule
+from .executors import IDENTITY_FIELDS, WorkerMismatchError, check_identities, make_executor
+from .jobs import Job, is_complete, job_key, read_job_file, result_fields
+from .progress import Progress
+from .report import write_results
+from .worker import STATE_DIR, WorkerSetup, code_digest
 
 __all__ = ["fit_batch", "BatchResult", "FitOptions", "Job", "DEFAULT_RETRIES"]
 
@@ -65,9 +70,6 @@ class BatchResult:
 
 
 def _model_id(path) -> str:
-    from ..data import load_default_model
-    from ..io.formats import load_any_model
-
     return (load_default_model() if path in (None, "default") else load_any_model(path)).id
 
 
@@ -128,9 +130,6 @@ def fit_batch(jobs: Iterable[Job], out, *, options: FitOptions | None = None, ex
         WorkerMismatchError: a worker differs from the batch (mitsuface, model, variant).
         KeyboardInterrupt: after the clean-up (results written for what finished).
     """
-    from .. import __version__
-    from ..io.atomic import is_replaceable_result
-
     t_start = time.perf_counter()
     out = Path(out)
     if out.exists() and not out.is_dir():

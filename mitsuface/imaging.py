@@ -1,0 +1,110 @@
+"""Numpy image helpers: resizing, square crops around the face, face masks, blurs, compositing.
+
+Images are linear float32 RGB (H, W, 3) or masks (H, W), row 0 at the top, pixel (i, j)
+with centre (i + 0.5, j + 0.5) (the image coordinates of :mod:`mitsuface.params`).  No
+Mitsuba or Dr.Jit here: the fit, the texture and the results all use these.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .model.geometry import convex_hull_2d
+
+__all__ = ["resize_image", "crop_square", "face_crop", "face_region_mask", "box_blur", "soft_border",
+           "composite"]
+
+
+def resize_image(image: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Area-average resize of a linear (H, W[, C]) float image."""
+    from PIL import Image
+
+    img = np.asarray(image, np.float32)
+    chans = img[..., None] if img.ndim == 2 else img
+    out = np.stack([np.asarray(Image.fromarray(np.ascontiguousarray(chans[..., c]), mode="F")
+                               .resize((width, height), Image.BOX)) for c in range(chans.shape[-1])], -1)
+    return out[..., 0] if img.ndim == 2 else out
+
+
+def face_region_mask(landmarks: np.ndarray, width: int, height: int, *, forehead: float = 0.25) -> np.ndarray:
+    """(H, W) float32 mask of the face: the convex hull of the 68 landmarks and of the
+    brows raised by ``forehead`` x the face height (keeps background and most hair out of E_I).
+
+    The hull, not the jaw line closed over the brows: the jaw landmarks of a turned face
+    lie on its outline in a 2-D annotation, but on the 3-D jaw, inside the outline, when
+    they come from a mesh (MediaPipe's map, a scan's projected landmarks), and a polygon
+    through them would cut the nose and the mouth out of the face.
+    """
+    from PIL import Image, ImageDraw
+
+    lm = np.asarray(landmarks, np.float64)
+    brows = lm[17:27].copy()
+    face_h = np.linalg.norm(lm[8] - 0.5 * (lm[19] + lm[24]))
+    up = lm[27] - lm[8]
+    up /= max(np.linalg.norm(up), 1e-6)
+    brows += up * forehead * face_h
+    poly = [tuple(p) for p in convex_hull_2d(np.vstack([lm, brows]))]
+    im = Image.new("L", (width, height), 0)
+    if len(poly) >= 3:  # coincident or collinear landmarks enclose no pixel
+        ImageDraw.Draw(im).polygon(poly, fill=255)
+    return np.asarray(im, np.float32) / 255.0
+
+
+def face_crop(landmarks: np.ndarray, width: int, height: int, *, scale: float = 1.9) -> tuple[int, int, int]:
+    """A square box ``(x0, y0, size)`` around the face, in pixels of the photo.
+
+    Centred on the landmarks, ``scale`` x their larger extent (room for the forehead).
+    The fit runs on this crop so that a stage's resolution is the face's, whatever the
+    size of the face in the photo.  The box may extend past the photo's borders.
+    """
+    lm = np.asarray(landmarks, np.float64)
+    lo, hi = lm.min(axis=0), lm.max(axis=0)
+    centre = 0.5 * (lo + hi)
+    centre[1] -= 0.1 * (hi[1] - lo[1])  # the forehead lies above the landmarks
+    size = int(np.ceil(scale * max(hi - lo)))
+    size = max(32, min(size, 4 * max(width, height)))
+    x0, y0 = int(np.floor(centre[0] - size / 2)), int(np.floor(centre[1] - size / 2))
+    return x0, y0, size
+
+
+def crop_square(image: np.ndarray, x0: int, y0: int, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """The crop (zero outside the photo) and its in-photo mask."""
+    h, w = image.shape[:2]
+    out = np.zeros((size, size) + image.shape[2:], np.float32)
+    inside = np.zeros((size, size), np.float32)
+    xs, ys = max(0, x0), max(0, y0)
+    xe, ye = min(w, x0 + size), min(h, y0 + size)
+    if xe > xs and ye > ys:
+        out[ys - y0:ye - y0, xs - x0:xe - x0] = image[ys:ye, xs:xe]
+        inside[ys - y0:ye - y0, xs - x0:xe - x0] = 1.0
+    return out, inside
+
+
+def box_blur(img: np.ndarray, radius: int) -> np.ndarray:
+    """Mean over a (2r+1)^2 box, edges clamped; (H, W[, C])."""
+    r = int(radius)
+    if r <= 0:
+        return np.asarray(img, np.float64)
+    a = np.asarray(img, np.float64)
+    for axis in (0, 1):
+        n = a.shape[axis]
+        pad = [(0, 0)] * a.ndim
+        pad[axis] = (r + 1, r)
+        c = np.cumsum(np.pad(a, pad, mode="edge"), axis=axis)
+        hi = np.take(c, np.arange(2 * r + 1, 2 * r + 1 + n), axis=axis)
+        lo = np.take(c, np.arange(0, n), axis=axis)
+        a = (hi - lo) / (2 * r + 1)
+    return a
+
+
+def soft_border(mask: np.ndarray, radius: int) -> np.ndarray:
+    """(H, W) in [0, 1]: 0 outside ``mask`` and on its border, rising to 1 about ``radius``
+    pixels inside it (a distance-to-border weight without a distance transform)."""
+    m = np.asarray(mask, np.float64)
+    b = box_blur(m, max(1, int(radius)))
+    return np.clip(2.0 * b - 1.0, 0.0, 1.0) * (m > 0.5)
+
+
+def composite(photo: np.ndarray, render: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Soft-mask blend: ``mask * render + (1 - mask) * photo``, (H, W, 3) linear."""
+    m = np.asarray(mask, np.float32)[..., None]
+    return (m * np.asarray(render, np.float32) + (1 - m) * np.asarray(photo, np.float32)).astype(np.float32)

@@ -1,0 +1,120 @@
+"""The fit's report picture and its novel views of the reconstruction.
+
+``report.png`` is input | the reconstruction in the photo's camera | the fit's overlay |
+its residual on top, three novel views of the textured reconstruction (with its eyes and
+teeth, path traced) and the energy curves per stage below (:func:`report_image`).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..imaging import crop_square, resize_image
+from ..io.image import srgb_decode
+from ..model.morphable import MorphableModel
+from ..params import Camera, Pose, RenderParameters
+
+__all__ = ["report_image", "novel_view", "view_camera", "novel_views", "NOVEL_VIEW_AZIMUTHS_RAD",
+           "REPORT_TILE", "NOVEL_VIEW_SPP_FACTOR", "BACKGROUND"]
+
+BACKGROUND = 0.18
+"""Linear grey behind the novel views."""
+NOVEL_VIEW_SPP_FACTOR = 4
+"""The novel views (three report tiles) and the report's picture of the reconstruction are
+path-traced at this many times the outputs' ``spp``: at the default 32 the fitted ambient
+light left visible grain on the skin of the textured reconstruction (a sandpaper look); at
+128 it is gone for +1.3 s per tile on 2 cores (0.56 s -> 1.86 s, measured on the demo's fit)."""
+REPORT_TILE = 256
+"""Side of the report's tiles and of the novel views (px)."""
+NOVEL_VIEW_AZIMUTHS_RAD = (-math.pi / 4, 0.0, math.pi / 4)
+"""The novel views' azimuths."""
+
+
+def novel_view(p: RenderParameters, azimuth_rad: float) -> RenderParameters:
+    """The fitted face seen from another azimuth, frontal elevation, centred."""
+    dist = abs(p.pose.translation_mm[2])
+    return p.replace(pose=Pose(azimuth_rad, 0.0, 0.0, (0.0, 0.0, -dist)))
+
+
+def view_camera(model: MorphableModel, p: RenderParameters, size: int = REPORT_TILE) -> Camera:
+    """A centred square camera framing the face of ``p`` at its fitted distance: the face's
+    height fills about 85 % of the ``size`` px image."""
+    extent = float(np.ptp(model.vertices(p.coefficients)[:, 1]))
+    return Camera(size, size, 0.85 * size * abs(p.pose.translation_mm[2]) / max(extent, 1.0))
+
+
+def novel_views(render, p: RenderParameters, camera: Camera) -> list[np.ndarray]:
+    """The face of ``p`` from each of :data:`NOVEL_VIEW_AZIMUTHS_RAD` over the grey
+    :data:`BACKGROUND`: ``render(params) -> (rgb, alpha)`` renders one view in ``camera``."""
+    views = []
+    for az in NOVEL_VIEW_AZIMUTHS_RAD:
+        rgb, alpha = render(novel_view(p, az).replace(camera=camera))
+        views.append(rgb * alpha[..., None] + BACKGROUND * (1.0 - alpha[..., None]))
+    return views
+
+
+def _tile(img: np.ndarray, size: int) -> np.ndarray:
+    """``img`` shrunk to fit a ``size`` x ``size`` tile, centred on black."""
+    h, w = img.shape[:2]
+    s = size / max(h, w)
+    small = resize_image(img, max(1, int(round(w * s))), max(1, int(round(h * s))))
+    out = np.zeros((size, size, 3), np.float32)
+    y0, x0 = (size - small.shape[0]) // 2, (size - small.shape[1]) // 2
+    out[y0:y0 + small.shape[0], x0:x0 + small.shape[1]] = small
+    return out
+
+
+def _curves(history, width: int, height: int) -> np.ndarray:
+    """Energy per iteration (log scale), one colour per stage, as a linear image."""
+    from PIL import Image, ImageDraw
+
+    im = Image.new("RGB", (width, height), (255, 255, 255))
+    d = ImageDraw.Draw(im)
+    if history:
+        e = np.log10(np.maximum([h.energy for h in history], 1e-9))
+        lo, hi = float(e.min()), float(e.max()) + 1e-9
+        colours = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189)]
+        n = len(e)
+        pts = [(10 + (width - 20) * i / max(n - 1, 1), height - 20 - (height - 40) * (v - lo) / (hi - lo))
+               for i, v in enumerate(e)]
+        for i in range(1, n):
+            d.line([pts[i - 1], pts[i]], fill=colours[history[i].stage_index % len(colours)], width=2)
+        seen = set()
+        for i, h in enumerate(history):
+            if h.stage not in seen:
+                seen.add(h.stage)
+                d.text((pts[i][0] + 2, 4 + 12 * (len(seen) - 1)), h.stage,
+                       fill=colours[h.stage_index % len(colours)])
+        d.text((10, height - 16), f"log10 E: {lo:.2f} .. {hi:.2f}", fill=(0, 0, 0))
+    return srgb_decode(np.asarray(im, np.float32) / 255.0).astype(np.float32)
+
+
+def report_image(photo: np.ndarray, fit_rgb: np.ndarray, alpha: np.ndarray, views: list[np.ndarray],
+                 history, tile: int = REPORT_TILE, box: tuple[int, int, int] | None = None,
+                 recon: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """input | fit (or the reconstruction) | overlay | residual on top, novel views and energy
+    curves below.
+
+    ``box`` = (x0, y0, size) crops the top row to the face (see :func:`mitsuface.imaging.face_crop`).
+    ``recon`` = (rgb, alpha): the reconstruction in the photo's camera (extracted texture,
+    eyes, mouth and teeth) shown as the second picture instead of the fit's render, whose
+    mesh has openings there; the overlay and the residual stay the fit's.  It is rendered
+    already framed as the tile (the camera of ``box``, at ``tile`` px): at the outputs' 32
+    spp a 512² render cropped and shrunk kept the sandpaper grain of the novel views.
+    """
+    def crop(a):
+        return a if box is None else crop_square(a, *box)[0]
+
+    photo, fit_rgb, alpha = crop(photo), crop(fit_rgb), crop(alpha)
+    shown = fit_rgb * alpha[..., None] if recon is None else recon[0] * recon[1][..., None]
+    overlay = alpha[..., None] * fit_rgb + (1 - alpha[..., None]) * photo
+    resid = np.abs(fit_rgb - photo).mean(axis=-1) * alpha
+    resid_rgb = np.stack([np.clip(resid * 4, 0, 1)] * 3, -1) * np.array([1.0, 0.35, 0.1], np.float32)
+    top = np.concatenate([_tile(photo, tile), _tile(shown, tile), _tile(overlay, tile),
+                          _tile(resid_rgb, tile)], axis=1)
+    bottom_tiles = [_tile(v, tile) for v in views[:3]]
+    while len(bottom_tiles) < 3:
+        bottom_tiles.append(np.zeros((tile, tile, 3), np.float32))
+    bottom = np.concatenate(bottom_tiles + [_curves(history, tile, tile)], axis=1)
+    return np.concatenate([top, bottom], axis=0)

@@ -1,0 +1,106 @@
+"""One fit into its folder: the fit options, the schedule they ask for, the photos, and
+:func:`fit_and_write`, the one place that fits photos and writes the result folder
+(``mitsuface fit`` and every batch job run it)."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+from ..checks import check_schedule_limits
+from ..fit.schedule import default_schedule, load_schedule
+from ..io.image import exif_orientation
+from .folder import SUMMARY_FILE, fit_summary
+
+__all__ = ["FitOptions", "fit_schedule", "load_photos", "fit_and_write", "json_normal"]
+
+
+@dataclass(frozen=True)
+class FitOptions:
+    """The ``fit`` options that apply to every job of a batch (and to ``mitsuface fit``)."""
+
+    model: str | None = None
+    renderer: str = "pbr"
+    schedule: str | None = None
+    """A schedule TOML file; None: the default schedule ending at ``resolution``."""
+    resolution: int = 256
+    iterations_scale: float = 1.0
+    seed: int = 0
+    spp: int = 32
+    variant: str = "auto"
+    deterministic: bool = False
+    allow_grey: bool = False
+    detector: str = "auto"
+    no_limits: bool = False
+
+    @classmethod
+    def from_args(cls, args) -> "FitOptions":
+        """From a parsed ``fit``/``demo``/``fit-batch`` command line (missing flags keep their defaults)."""
+        kw = {}
+        for f in dataclasses.fields(cls):
+            v = getattr(args, f.name, None)
+            if v is not None:
+                kw[f.name] = v
+        return cls(**kw)
+
+    def key(self, schedule) -> dict[str, Any]:
+        """What changes a result: everything but the model path (its id stands for it) and the limits."""
+        return json_normal({"renderer": self.renderer, "schedule": schedule.to_dict(), "seed": int(self.seed),
+                       "spp": int(self.spp), "variant": self.variant, "deterministic": bool(self.deterministic),
+                       "allow_grey": bool(self.allow_grey), "detector": self.detector})
+
+
+def json_normal(d):
+    """JSON-normal form (tuples -> lists), so a key read back from a file compares equal."""
+    return json.loads(json.dumps(d))
+
+
+def fit_schedule(options: FitOptions):
+    """The schedule the options ask for, checked against the limits."""
+    schedule = load_schedule(options.schedule) if options.schedule else default_schedule(options.resolution)
+    if options.iterations_scale != 1.0:
+        schedule = schedule.scaled(options.iterations_scale)
+    check_schedule_limits(schedule, options.schedule or "--resolution/--iterations-scale",
+                          no_limits=options.no_limits)
+    return schedule
+
+
+def load_photos(images: Sequence, landmarks: Sequence[str], options: FitOptions) -> list:
+    """Read every photo and its landmarks (``"auto"``: detected); raises InputFileError."""
+    from ..fit.photos import load_photo
+
+    return [load_photo(img, None if lm == "auto" else lm, allow_grey=options.allow_grey,
+                       detector_name=options.detector) for img, lm in zip(images, landmarks)]
+
+
+def fit_and_write(model, photos, images: Sequence, out, options: FitOptions, schedule, *,
+                  callback: Callable | None = None,
+                  extra_files: Mapping[str, Callable[[Path, dict], object]] | None = None) -> tuple[dict, dict]:
+    """Fit ``photos`` (one person) and write the result folder ``out`` as a set.
+
+    Args:
+        images: the photos' files (their EXIF orientation is recorded in the summary).
+        extra_files: name -> writer(path, summary) of more files written inside the same
+            atomic step (a batch job's ``job.json``).
+    Returns:
+        (name -> path of every file written, the summary).
+    """
+    from ..fit.photos import fit_photos  # (Dr.Jit: not imported by a batch's coordinator)
+    from .write import write_fit_folder
+
+    t0 = time.perf_counter()
+    pf = fit_photos(model, photos, renderer=options.renderer, schedule=schedule, seed=options.seed,
+                    callback=callback)
+    summary = fit_summary(model, pf, time.perf_counter() - t0)
+    summary["deterministic"] = bool(options.deterministic)
+    summary["seed"] = int(options.seed)
+    for entry, img in zip(summary["images"], images):
+        entry["exif_orientation"] = exif_orientation(img)  # applied on reading (1 = none)
+    writers = {SUMMARY_FILE: lambda path: path.write_text(json.dumps(summary, indent=1))}
+    for name, w in (extra_files or {}).items():
+        writers[name] = lambda path, w=w: w(path, summary)
+    files = write_fit_folder(model, pf, out, renderer=options.renderer, spp=options.spp, extra_files=writers)
+    return files, summary

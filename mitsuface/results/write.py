@@ -1,0 +1,219 @@
+"""Writing a fit folder (:mod:`.folder` lists its files): parameters, meshes, renders, texture, report.
+
+The results are replaced as a set (:func:`mitsuface.io.atomic.atomic_folder`): every
+file, the caller's extra files such as ``summary.json`` included, is written into a fresh
+folder beside ``out``, which is then swapped in; the earlier result is moved aside by the
+swap and removed afterwards, so no stale file of an earlier fit (e.g. the ``*_1`` files of
+a two-photo fit) survives, and a failure or a signal leaves the earlier result as it was.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+from functools import partial
+from pathlib import Path
+from typing import Callable, Mapping
+
+import numpy as np
+
+from ..imaging import face_crop, resize_image
+from ..io.atomic import atomic_folder
+from ..io.image import srgb_decode, write_exr, write_png
+from ..io.landmarks import write_pts
+from ..io.mesh import save_mesh
+from ..model.morphable import MorphableModel
+from ..params import RenderParameters, project_landmarks
+from ..texture.extract import ExtractionSettings, TextureExtraction
+from ..texture.extras import ExtrasAlbedo
+from ..texture.multi import extract_from_fit, extras_from_fit, refine_from_fit
+from .compose import as_photo
+from .folder import TEXTURE_FILES, TEXTURE_FORMAT, TEXTURE_VERSION, image_file, read_fit_folder
+from .report import NOVEL_VIEW_SPP_FACTOR, REPORT_TILE, novel_views, report_image, view_camera
+
+__all__ = ["write_fit_folder", "write_texture_files", "fit_texture", "redo_fit_texture", "OUTPUT_RESOLUTION"]
+
+OUTPUT_RESOLUTION = 512
+"""Longer side of the output renders (px)."""
+
+
+def write_fit_folder(model: MorphableModel, pf, out, *, renderer: str = "pbr", final_integrator: str = "path",
+                     spp: int = 32, extra_files: Mapping[str, Callable[[Path], object]] | None = None
+                     ) -> dict[str, Path]:
+    """Render and write all outputs of a :class:`mitsuface.fit.photos.PhotoFit` as the
+    folder ``out`` (see the module docstring).
+
+    Args:
+        extra_files: name -> writer(path) of more files written inside the same atomic
+            step (the CLI's ``summary.json``).
+    Returns:
+        name -> final path of every file written.
+    """
+    out = Path(out)
+    with atomic_folder(out) as tmp:
+        p0 = pf.result.params[0]
+        V, C = model.vertices(p0.coefficients), model.colors(p0.coefficients)
+        save_mesh(tmp / "face.ply", V, model.triangles, colors=C)
+        save_mesh(tmp / "face.obj", V, model.triangles, colors=C, texcoords=model.texcoords,
+                  face_texcoords=model.face_texcoords)  # replaced by the textured one below, if any
+        textured = None
+        if model.texcoords is not None:  # albedo/confidence/lit textures, textured OBJ and GLB, scene.xml
+            ex, extras = fit_texture(model, pf, renderer=renderer)
+            write_texture_files(model, ex, p0, tmp, renderer=renderer, extras=extras)
+            textured = (ex.albedo, extras.colors if extras.colors.shape[0] else None)
+        integrator = final_integrator if renderer == "pbr" else "direct"
+        for i, (photo, p) in enumerate(zip(pf.photos, pf.result.params)):
+            files = _photo_files(model, photo, p, i, pf.result.history, renderer=renderer, integrator=integrator,
+                                 spp=spp, textured=textured)
+            for name, writer in files.items():
+                writer(tmp / image_file(name, i))
+        for name, writer in (extra_files or {}).items():
+            writer(tmp / name)
+        names = sorted(e.name for e in tmp.iterdir())
+    return {name: out / name for name in names}
+
+
+def _photo_files(model: MorphableModel, photo, p: RenderParameters, i: int, history, *, renderer: str,
+                 integrator: str, spp: int, textured) -> dict[str, Callable[[Path], object]]:
+    """Photo ``i``'s files (name for the first photo -> writer): its parameters and
+    landmarks, the fit's render over the photo, its residual, the novel views and the report.
+
+    ``textured``: (albedo texture, the extras' colours or None) of the reconstruction, or
+    None (a model without a UV layout): the novel views then show the colour model's albedo.
+    """
+    from ..render.face_renderer import FaceRenderer, RenderSettings
+
+    h, w = photo.image.shape[:2]
+    cam = p.camera.at_longer_side(min(OUTPUT_RESOLUTION, max(w, h)))
+    pr = p.replace(camera=cam)
+    r = FaceRenderer(model, cam, RenderSettings(renderer=renderer, integrator=integrator, spp=spp,
+                                                pixel_filter="gaussian", segmented=p.coefficients.segmented))
+    rgb, alpha = r.render_numpy(pr, spp=spp)
+    aov = r.aovs_numpy(pr)
+    photo_small = resize_image(photo.image, cam.width_px, cam.height_px)
+    box = face_crop(photo.landmarks * cam.width_px / w, cam.width_px, cam.height_px)
+    over = alpha[..., None] * rgb + (1 - alpha[..., None]) * photo_small
+    resid = np.abs(rgb - photo_small) * alpha[..., None]
+    vcam = view_camera(model, p)
+    view_spp = spp * NOVEL_VIEW_SPP_FACTOR
+    recon = None
+    if textured is not None:  # the reconstruction: extracted texture, eyes, mouth and teeth, path traced
+        from ..render.relight import render_textured
+
+        tex, extra = textured
+
+        def view(q):
+            v_rgb, v_alpha = render_textured(model, q, tex, camera=vcam, spp=view_spp, seed=i, extra_colors=extra)
+            return as_photo(v_rgb, p), v_alpha  # the camera's offsets and contrast: grey photo, grey views
+
+        # rendered in the report's tile: the face box's view at 256², view_spp
+        tcam = cam.window(box[0], box[1], box[2], box[2]).scaled(REPORT_TILE)
+        r_rgb, r_alpha = render_textured(model, p, tex, camera=tcam, spp=view_spp, seed=i, extra_colors=extra)
+        recon = (as_photo(r_rgb, p), r_alpha)
+    else:
+        view = partial(FaceRenderer(model, vcam, RenderSettings(
+            renderer=renderer, integrator=integrator, spp=view_spp, pixel_filter="gaussian",
+            segmented=p.coefficients.segmented)).render_numpy, spp=view_spp)
+    views = novel_views(view, p, vcam)
+    return {
+        "params.json": lambda path: p.save(path),
+        "landmarks.pts": lambda path: write_pts(path, project_landmarks(model, p)),
+        "fit.png": lambda path: write_png(path, over),
+        "fit.exr": lambda path: write_exr(path, rgb, {"albedo": aov["albedo"], "normals": aov["normals"],
+                                                      "depth": aov["depth"], "mask": alpha}),
+        "render.png": lambda path: write_png(path, rgb * alpha[..., None]),
+        "residual.png": lambda path: write_png(path, np.clip(resid * 4, 0, 1)),
+        "novel_views.png": lambda path: write_png(path, np.concatenate(views, axis=1)),
+        "report.png": lambda path: write_png(path, report_image(photo_small, rgb, alpha, views, history, box=box,
+                                                                recon=recon)),
+    }
+
+
+def write_texture_files(model: MorphableModel, ex: TextureExtraction, params, folder, *, renderer: str = "pbr",
+                        settings: ExtractionSettings = ExtractionSettings(),
+                        extras: ExtrasAlbedo | None = None, refined: dict | None = None) -> dict[str, Path]:
+    """Write the texture's files (:data:`mitsuface.results.folder.TEXTURE_FILES`) into
+    ``folder``; returns name -> path.
+    ``refined``: what a refinement did (recorded in ``texture.json``)."""
+    from ..render.scene_export import write_fit_scene
+
+    folder = Path(folder)
+    out: dict[str, Path] = {}
+    out["albedo.exr"] = write_exr(folder / "albedo.exr", ex.albedo)
+    out["albedo.png"] = write_png(folder / "albedo.png", ex.albedo)
+    # confidence stored as is (PNG value = confidence): pre-decode so write_png's sRGB
+    # encoding gives back the linear number
+    conf_rgb = np.repeat(np.clip(ex.confidence, 0, 1)[..., None], 3, -1)
+    out["confidence.png"] = write_png(folder / "confidence.png", srgb_decode(conf_rgb).astype(np.float32))
+    out["lit.png"] = write_png(folder / "lit.png", np.clip(ex.lit, 0, 1))
+    c = params.coefficients
+    V = model.vertices(c)
+    out["face.obj"] = save_mesh(folder / "face.obj", V, model.triangles, texcoords=model.texcoords,
+                                face_texcoords=model.face_texcoords, texture=ex.albedo)
+    out["face.mtl"], out["face.png"] = folder / "face.mtl", folder / "face.png"
+    out["face.glb"] = save_mesh(folder / "face.glb", V, model.triangles, texcoords=model.texcoords,
+                                face_texcoords=model.face_texcoords, texture=ex.albedo)
+    out.update(write_fit_scene(model, params, folder, texture_file="albedo.exr", renderer=renderer))
+    if extras is not None and extras.colors.shape[0]:
+        out["extras.exr"] = write_exr(folder / "extras.exr", extras.colors[None],
+                                      {"confidence": extras.confidence[None]})
+    meta = {"format": TEXTURE_FORMAT, "format_version": TEXTURE_VERSION, "model_id": model.id,
+            "resolution": int(ex.albedo.shape[0]),
+            "colour_spaces": {"albedo.exr": "linear Rec.709 RGB", "albedo.png": "sRGB", "face.png": "sRGB",
+                              "lit.png": "sRGB (the photo as seen, colour transform not undone)",
+                              "confidence.png": "confidence in [0, 1] stored as the 8-bit value (no transfer curve)",
+                              "extras.exr": "linear Rec.709 RGB, one colour per eye/mouth/teeth vertex"},
+            "grey_photo_luminance_only": bool(ex.grey), "renderer": renderer,
+            "settings": {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(settings).items()},
+            "extraction_seconds": round(float(ex.seconds), 3),
+            "confident_fraction": float((ex.confidence[ex.covered] > 0.5).mean())}
+    if refined is not None:
+        meta["refine"] = refined
+    if "extras.exr" in out:
+        meta["extras"] = {"vertices": int(extras.colors.shape[0]),
+                          "confident_fraction": float((extras.confidence > 0.5).mean()),
+                          "seconds": round(float(extras.seconds), 3)}
+    (folder / "texture.json").write_text(json.dumps(meta, indent=1))
+    out["texture.json"] = folder / "texture.json"
+    return out
+
+
+def fit_texture(model: MorphableModel, pf, *, renderer: str = "pbr",
+                settings: ExtractionSettings = ExtractionSettings()) -> tuple[TextureExtraction, ExtrasAlbedo]:
+    """The texture and the extras' colours of a :class:`mitsuface.fit.photos.PhotoFit`
+    (all its photos, blended)."""
+    views = ([ph.image for ph in pf.photos], pf.result.params, [ph.landmarks for ph in pf.photos])
+    ex = extract_from_fit(model, *views, renderer=renderer, settings=settings)
+    return ex, extras_from_fit(model, *views, renderer=renderer, settings=settings, texture=ex.albedo)
+
+
+def redo_fit_texture(model: MorphableModel, fit_dir, *, settings: ExtractionSettings = ExtractionSettings(),
+                     image: str | None = None, refine: int = 0) -> dict[str, Path]:
+    """Extract the texture of an earlier fit again (other settings) and replace the fit
+    folder's texture files; the folder is replaced as a set (:func:`mitsuface.io.atomic.atomic_folder`),
+    so a failure leaves it as it was.  ``refine``: that many steps of differentiable
+    refinement of the texture against the photos (:func:`refine_from_fit`; 0: none).
+
+    Raises:
+        InputFileError: not a fit folder, another model's parameters, the photo missing.
+    """
+    fd = read_fit_folder(fit_dir, model, need_texture=False, need_photo=True, image=image)
+    lms = list(fd.landmarks)
+    views = (list(fd.photos), list(fd.params), lms)
+    ex = extract_from_fit(model, *views, renderer=fd.renderer, settings=settings)
+    refined = None
+    if refine > 0:
+        tex, errors = refine_from_fit(model, *views, ex.albedo, renderer=fd.renderer, iterations=refine)
+        kept = errors[-1] < errors[0]  # a refinement that did not lower the error is not kept
+        refined = {"iterations": int(refine), "image_errors": [round(e, 7) for e in errors], "kept": bool(kept)}
+        if kept:
+            ex = dataclasses.replace(ex, albedo=tex)
+    extras = extras_from_fit(model, *views, renderer=fd.renderer, settings=settings, texture=ex.albedo)
+    fit_dir = Path(fit_dir)
+    with atomic_folder(fit_dir) as tmp:
+        for f in fit_dir.iterdir():
+            if f.is_file() and f.name not in TEXTURE_FILES:
+                shutil.copy2(f, tmp / f.name)
+        written = write_texture_files(model, ex, fd.params[0], tmp, renderer=fd.renderer, settings=settings,
+                                      extras=extras, refined=refined)
+    return {name: fit_dir / name for name in written}
