@@ -55,7 +55,7 @@ from mitsuface.model import IBUG68_NAMES, Blendshapes, MorphableModel, PcaModel,
 from mitsuface.model.albedo import SkinPopulation, build_color_model  # noqa: E402
 from mitsuface.model.measure import (FaceMeasures, attribute_effects, expression_attributes,  # noqa: E402
                                      learn_shape_attributes)
-from mitsuface.model.preview import vertex_normals  # noqa: E402
+from mitsuface.model.geometry import vertex_normals  # noqa: E402
 
 DEFAULT_SOURCE = ROOT.parent / "shared" / "data" / "ict_facekit" / "ict_head.npz"
 LICENCE_SOURCE_NAME = "LICENSE"
@@ -220,7 +220,7 @@ def segments(mean_vertices: np.ndarray, ibug: np.ndarray):
 def _png(path: Path, image: np.ndarray) -> None:
     from PIL import Image
 
-    from mitsuface.model.preview import to_srgb8
+    from mitsuface.io.image import to_srgb8
 
     Image.fromarray(to_srgb8(image)).save(path)
 
@@ -264,7 +264,7 @@ def main(argv=None) -> int:
     assert np.all(vsrc[:narrow_prefix, 0] < n_narrow) and np.all(vsrc[:narrow_prefix, 2] == 0)
     texcoords = resample(tsrc, z["uv"][None])[0] if tsrc.size else None
     # winding: normals must point out of the face (+z at the nose tip)
-    normals = vertex_normals(mean, tris)
+    normals = vertex_normals(mean, tris).astype(np.float32)
     tip = ibug[30]
     if normals[tip, 2] < 0:
         tris = tris[:, ::-1].copy()

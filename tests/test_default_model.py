@@ -9,7 +9,7 @@ from mitsuface.data import default_model_path, load_default_model
 from mitsuface.model import IBUG68_NAMES, Blendshapes
 from mitsuface.model.albedo import WAVELENGTHS_NM, reflectance_to_linear_srgb, skin_albedo, skin_reflectance
 from mitsuface.model.measure import FaceMeasures, face_length, fullness
-from mitsuface.model.preview import vertex_normals
+from mitsuface.model.geometry import vertex_normals
 from mitsuface.model.synthesis import anti_face, apply_attribute, average_face, caricature, morph, random_face
 
 SRGB_Y = np.array([0.2126, 0.7152, 0.0722])  # linear sRGB -> luminance

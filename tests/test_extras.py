@@ -81,12 +81,12 @@ def test_unseen_extras_keep_their_default_colours(model, case):
     """The backs of the eyeballs, and whatever the lids and lips hide, have confidence 0 and
     keep the default colour exactly."""
     from mitsuface.render.scene_file import head_extras
-    from mitsuface.render.texture_queries import vertex_normals
+    from mitsuface.model.geometry import vertex_normals
 
     p, truth, defaults, part, ex, ex0 = case
     Vx, Tx, _, _ = head_extras(model, model.vertices(p.coefficients))
     P = p.pose.transform(Vx)
-    away = np.einsum("ij,ij->i", vertex_normals(P, Tx), -P) < 0
+    away = np.einsum("ij,ij->i", vertex_normals(P, Tx, weighting="angle"), -P) < 0
     assert away.sum() > 500
     assert np.all(ex.confidence[away] == 0)
     assert np.allclose(ex.colors[away], defaults[away])

@@ -151,7 +151,7 @@ def test_confidence_is_zero_where_the_camera_cannot_see(variant, model, extracti
     """Texels facing away from the camera, or hidden behind nearer surface (their depth
     5 mm behind every depth of a numpy z-buffer around their pixel -- an independent check
     of the Mitsuba ray queries) have confidence 0."""
-    from mitsuface.render.texture_queries import vertex_normals
+    from mitsuface.model.geometry import vertex_normals
     from mitsuface.texture.maps import texel_map
 
     p, base, truth, e1, e2 = extraction_case
@@ -159,7 +159,7 @@ def test_confidence_is_zero_where_the_camera_cannot_see(variant, model, extracti
     V = p.pose.transform(model.vertices(p.coefficients))
     ids = tm.ids
     P = tm.interpolate(V, ids)
-    N = tm.interpolate(vertex_normals(V, model.triangles), ids)
+    N = tm.interpolate(vertex_normals(V, model.triangles, weighting="angle"), ids)
     away = np.einsum("ij,ij->i", N, -P) < 0
     conf = e1.confidence.reshape(-1)[ids]
     assert away.sum() > 1000

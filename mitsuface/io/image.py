@@ -25,7 +25,7 @@ import numpy as np
 from .atomic import atomic_output
 from .errors import InputFileError
 
-__all__ = ["read_image", "exif_orientation", "write_png", "write_exr", "read_exr", "srgb_decode", "srgb_encode",
+__all__ = ["read_image", "exif_orientation", "write_png", "write_exr", "read_exr", "srgb_decode", "srgb_encode", "to_srgb8",
            "atomic_output", "MIN_IMAGE_SIDE", "MAX_IMAGE_SIDE"]
 
 MIN_IMAGE_SIDE = 32
@@ -59,8 +59,8 @@ def srgb_encode(linear) -> np.ndarray:
     return np.asarray(_colour().cctf_encoding(np.asarray(linear, np.float64), "sRGB"), np.float32)
 
 
-def _to_srgb8(linear) -> np.ndarray:
-    """Linear values -> sRGB 8-bit (clipped to [0, 1] first, rounded)."""
+def to_srgb8(linear) -> np.ndarray:
+    """Linear values -> sRGB 8-bit uint8 (clipped to [0, 1] first, rounded to the nearest)."""
     x = np.clip(np.asarray(linear, np.float64), 0.0, 1.0)
     return np.clip(np.rint(srgb_encode(x).astype(np.float64) * 255.0), 0, 255).astype(np.uint8)
 
@@ -235,7 +235,7 @@ def write_png(path, linear_rgb) -> Path:
     a = _check_rgb(a)
     if not np.all(np.isfinite(a)):
         raise ValueError("image contains NaN or infinity; refusing to write it")
-    data = _to_srgb8(a)
+    data = to_srgb8(a)
     path = Path(path)
     with atomic_output(path, ".png") as tmp:
         Image.fromarray(data, "RGB").save(tmp, format="PNG")

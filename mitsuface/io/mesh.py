@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputFileError
-from .image import _to_srgb8, atomic_output, srgb_decode, srgb_encode, write_png
+from .image import to_srgb8, atomic_output, srgb_decode, srgb_encode, write_png
 
 __all__ = ["Mesh", "save_mesh", "load_mesh", "orient_outward", "MESH_SUFFIXES"]
 
@@ -201,7 +201,7 @@ def _write_ply(path, V, T, C, UV, FT, TEX) -> None:
     vert = np.empty(n, dtype=vfields)
     vert["x"], vert["y"], vert["z"] = V[:, 0], V[:, 1], V[:, 2]
     if C is not None:
-        c8 = _to_srgb8(C)
+        c8 = to_srgb8(C)
         vert["red"], vert["green"], vert["blue"] = c8[:, 0], c8[:, 1], c8[:, 2]
     if per_vertex_uv:
         vert["s"], vert["t"] = UV[:, 0], UV[:, 1]
@@ -296,7 +296,7 @@ def _write_glb(path, V, T, C, UV, FT, TEX) -> None:
         verts, tri, uv, cols = V, T, None, C
     mesh = trimesh.Trimesh(vertices=verts, faces=tri, process=False, validate=False)
     if TEX is not None:
-        img = Image.fromarray(_to_srgb8(TEX), "RGB")
+        img = Image.fromarray(to_srgb8(TEX), "RGB")
         material = trimesh.visual.material.PBRMaterial(baseColorTexture=img, metallicFactor=0.0,
                                                        roughnessFactor=1.0)
         mesh.visual = trimesh.visual.TextureVisuals(uv=uv, material=material)

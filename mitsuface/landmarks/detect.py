@@ -54,6 +54,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from ..io.errors import InputFileError
+from ..io.image import to_srgb8
 
 __all__ = ["Detection", "LandmarkDetector", "DlibDetector", "MediaPipeDetector", "MeshFace",
            "DetectorUnavailableError",
@@ -174,9 +175,7 @@ def to_srgb_uint8(image: np.ndarray) -> np.ndarray:
     if a.dtype == np.uint8:
         return np.ascontiguousarray(a)
     if np.issubdtype(a.dtype, np.floating):
-        from ..io.image import srgb_encode
-
-        return np.ascontiguousarray(np.round(np.clip(srgb_encode(a), 0.0, 1.0) * 255.0).astype(np.uint8))
+        return np.ascontiguousarray(to_srgb8(a))
     raise ValueError(f"image must be uint8 sRGB or float linear RGB, got dtype {a.dtype}")
 
 

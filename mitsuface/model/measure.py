@@ -31,6 +31,7 @@ from typing import Callable
 import numpy as np
 
 from .attributes import Attribute, attribute_from_labels
+from .geometry import inside_polygon
 from .expressions import Blendshapes
 from .morphable import FaceCoefficients, MorphableModel
 
@@ -81,15 +82,6 @@ def face_length(vertices: np.ndarray, ibug68) -> float:
     return face_height(vertices, ibug68) / face_width(vertices, ibug68)
 
 
-def _inside_xy(points: np.ndarray, polygon: np.ndarray) -> np.ndarray:
-    x, y = points[:, 0][:, None], points[:, 1][:, None]
-    px, py = polygon[:, 0], polygon[:, 1]
-    qx, qy = np.roll(px, -1), np.roll(py, -1)
-    dy = np.where(qy == py, 1e-12, qy - py)
-    crosses = ((py > y) != (qy > y)) & (x < (qx - px) * (y - py) / dy + px)
-    return (np.sum(crosses, axis=1) % 2) == 1
-
-
 def cheek_jaw_region(vertices: np.ndarray, ibug68, *, margin_mm: float = 3.0) -> np.ndarray:
     """Vertex ids of the cheeks and jaw, chosen once on a reference mesh (the mean).
 
@@ -104,7 +96,7 @@ def cheek_jaw_region(vertices: np.ndarray, ibug68, *, margin_mm: float = 3.0) ->
     V = np.asarray(vertices, np.float64).reshape(-1, 3)
     lm = _lm(V, ibug68)
     mid_x = 0.5 * (lm[_EYE_OUTER[0], 0] + lm[_EYE_OUTER[1], 0])
-    inside = _inside_xy(V, lm[0:17])
+    inside = inside_polygon(V, lm[0:17])
     below_eyes = V[:, 1] < lm[list(_LOWER_LIDS), 1].mean() - margin_mm
     mouth_half = 0.5 * abs(lm[_MOUTH_CORNERS[0], 0] - lm[_MOUTH_CORNERS[1], 0])
     lateral = np.abs(V[:, 0] - mid_x) > mouth_half + margin_mm

@@ -16,20 +16,15 @@ from typing import Sequence
 
 import numpy as np
 
-from .geometry import vertex_normals as _normals
+from .geometry import vertex_normals
 
-__all__ = ["rasterize", "render_preview", "contact_sheet", "vertex_normals", "to_srgb8", "BACKGROUND"]
+__all__ = ["rasterize", "render_preview", "contact_sheet", "BACKGROUND"]
 
 BACKGROUND = np.array([0.08, 0.08, 0.09], np.float32)
 """Linear RGB of the background of previews."""
 
 _LIGHT_DIR = np.array([-0.35, 0.45, 1.0])  # towards the light: from the front, above, the image's left
 _AMBIENT = 0.25
-
-
-def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals, (n, 3) float32 (outward for CCW triangles)."""
-    return _normals(vertices, triangles).astype(np.float32)
 
 
 def rasterize(xy: np.ndarray, depth: np.ndarray, triangles: np.ndarray, width: int, height: int):
@@ -127,7 +122,7 @@ def render_preview(vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarr
     t = np.deg2rad(yaw_deg)
     R = np.array([[np.cos(t), 0, np.sin(t)], [0, 1, 0], [-np.sin(t), 0, np.cos(t)]])
     Vr = V @ R.T
-    N = vertex_normals(Vr, T).astype(np.float64)
+    N = vertex_normals(Vr, T)
     col = (np.full((V.shape[0], 3), 0.7) if colors is None
            else np.clip(np.asarray(colors, np.float64).reshape(-1, 3), 0.0, 1.0))
     if centre is None:
@@ -190,11 +185,3 @@ def contact_sheet(model, coefficients_list: Sequence, size: int = 256, *, column
         x0 = gap + q * (size + gap)
         sheet[y0:y0 + size, x0:x0 + size] = tile
     return sheet
-
-
-def to_srgb8(image: np.ndarray) -> np.ndarray:
-    """Linear RGB float image -> (H, W, 3) uint8 sRGB (for writing a file; colour-science)."""
-    import colour
-
-    enc = colour.cctf_encoding(np.clip(np.asarray(image, np.float64), 0.0, 1.0), function="sRGB")
-    return np.clip(np.round(enc * 255.0), 0, 255).astype(np.uint8)

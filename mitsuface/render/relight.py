@@ -22,11 +22,11 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from ..model.geometry import vertex_normals
 from ..model.morphable import MorphableModel
 from ..model.uv import UVLayout
 from ..params import Camera, RenderParameters, light_direction
 from .scene_file import FACE_ID, _rotation_y, head_extras, load_face_scene, write_face_ply
-from .texture_queries import vertex_normals
 
 __all__ = ["Light", "textured_head", "render_textured", "render_textured_in_scene", "EXTRAS_MATERIAL",
            "CAVITY_MATERIAL"]
@@ -92,7 +92,7 @@ def textured_head(model: MorphableModel, coefficients, texture: np.ndarray, *, e
     """
     lay = UVLayout.from_model(model)
     V = np.asarray(model.vertices(coefficients), np.float64)
-    N = vertex_normals(V, model.triangles)
+    N = vertex_normals(V, model.triangles, weighting="angle")
     Vf, Nf = V[lay.uv_vertex], N[lay.uv_vertex]
     uv = np.stack([lay.uv[:, 0], 1.0 - lay.uv[:, 1]], 1).astype(np.float32)
     tex = np.asarray(texture, np.float32)
@@ -105,7 +105,7 @@ def textured_head(model: MorphableModel, coefficients, texture: np.ndarray, *, e
             raise ValueError(f"extra_colors: expected {Cx.shape} (this model's eyes, mouth and teeth), "
                              f"got {extra_colors.shape}")
         Cx = extra_colors
-    Nx = vertex_normals(Vx, Tx) if Vx.shape[0] else np.zeros((0, 3))
+    Nx = vertex_normals(Vx, Tx, weighting="angle") if Vx.shape[0] else np.zeros((0, 3))
     return TexturedHead(Vf, lay.triangles, uv, Nf, tex, Vx, Tx, Nx, np.clip(Cx, 0.0, 1.0), part)
 
 

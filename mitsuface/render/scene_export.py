@@ -20,10 +20,10 @@ from pathlib import Path
 import mitsuba as mi
 import numpy as np
 
+from ..model.geometry import vertex_normals
 from ..model.morphable import MorphableModel
 from ..model.uv import UVLayout
 from ..params import RenderParameters
-from .texture_queries import vertex_normals
 
 __all__ = ["write_fit_scene", "write_uv_ply"]
 
@@ -33,7 +33,7 @@ MM = 1.0e-3
 def write_uv_ply(path, model: MorphableModel, V_mm: np.ndarray) -> Path:
     """The mesh split per UV (Mitsuba texcoords, v down) with unsplit normals, as PLY (metres)."""
     lay = UVLayout.from_model(model)
-    N = vertex_normals(V_mm, model.triangles)[lay.uv_vertex]
+    N = vertex_normals(V_mm, model.triangles, weighting="angle")[lay.uv_vertex]
     V = np.asarray(V_mm, np.float64)[lay.uv_vertex] * MM
     uv = np.stack([lay.uv[:, 0], 1.0 - lay.uv[:, 1]], 1)
     mesh = mi.Mesh("face", V.shape[0], lay.triangles.shape[0], has_vertex_normals=True, has_vertex_texcoords=True)

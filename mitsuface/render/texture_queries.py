@@ -27,13 +27,12 @@ import mitsuba as mi
 import numpy as np
 
 from ..imaging import box_blur
-from ..model.geometry import vertex_normals as _vn
 from ..params import ColorTransform, Illumination
 from .albedo_source import ConstantAlbedo
 from .face_renderer import FaceRenderer, RenderSettings
 
 __all__ = ["rasterise_uv", "visibility_and_shadow", "directed_shading", "ambient_shading_images",
-           "ambient_occlusion", "vertex_normals"]
+           "ambient_occlusion"]
 
 MM = 1.0e-3
 
@@ -80,11 +79,6 @@ def rasterise_uv(uv: np.ndarray, triangles: np.ndarray, resolution: int) -> tupl
     bary /= np.maximum(bary.sum(1, keepdims=True), 1e-12)
     bary[tri < 0] = 0.0
     return tri, bary.astype(np.float32)
-
-
-def vertex_normals(V: np.ndarray, T: np.ndarray) -> np.ndarray:
-    """(n, 3) unit vertex normals, corner-angle weighted (as Mitsuba computes them)."""
-    return _vn(V, T, weighting="angle")
 
 
 def visibility_and_shadow(V_cam_mm: np.ndarray, T: np.ndarray, points_mm: np.ndarray, normals: np.ndarray,

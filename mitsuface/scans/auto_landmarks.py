@@ -18,7 +18,8 @@ from ..data import load_default_model
 from ..io.errors import InputFileError
 from ..io.scan import sample_texture, scan_vertex_colors
 from ..landmarks.detect import NoFaceError, detect_landmarks, get_detector
-from ..model.preview import rasterize, vertex_normals
+from ..model.geometry import vertex_normals
+from ..model.preview import rasterize
 from ..model.rigid import umeyama
 
 __all__ = ["render_view", "lift_points", "scan_landmarks_auto", "view_rotation"]
@@ -62,7 +63,7 @@ def render_view(scan, R: np.ndarray, size: int = VIEW_SIZE):
     else:
         C = scan_vertex_colors(scan)
         col = np.full((hit.sum(), 3), 0.6) if C is None else np.einsum("kj,kjc->kc", w, C[T[tri[hit]]])
-    N = vertex_normals(V, T).astype(np.float64)
+    N = vertex_normals(V, T)
     n = np.einsum("kj,kjc->kc", w, N[T[tri[hit]]])
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
     shade = 0.55 + 0.45 * np.abs(n[:, 2])

@@ -20,7 +20,8 @@ from typing import Callable
 
 import numpy as np
 
-from .surface import SurfaceQuery, vertex_normals
+from ..model.geometry import vertex_normals
+from .surface import SurfaceQuery
 
 __all__ = ["NicpSettings", "nicp", "edges_of"]
 

@@ -36,7 +36,8 @@ from ..model.preview import rasterize
 from ..model.rigid import Similarity, rodrigues, skew, umeyama
 from .flow import FlowSettings, flow_register
 from .nicp import NicpSettings, nicp
-from .surface import SurfaceQuery, vertex_normals, view_directions, visible_vertices
+from ..model.geometry import vertex_normals
+from .surface import SurfaceQuery, view_directions, visible_vertices
 
 __all__ = ["FitSettings", "RegistrationSettings", "Registration", "register_scan", "fit_model_to_surface",
            "face_region", "outer_face_region", "surface_distances", "transfer_colors", "uv_texture",

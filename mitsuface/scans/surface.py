@@ -8,15 +8,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..model.geometry import vertex_normals as _normals
+from ..model.geometry import vertex_normals
 from ..model.preview import rasterize
 
-__all__ = ["closest_on_triangles", "SurfaceQuery", "boundary_vertices", "vertex_normals", "Closest"]
-
-
-def vertex_normals(vertices, triangles) -> np.ndarray:
-    """Area-weighted unit vertex normals, (n, 3) float64 (:func:`.geometry.vertex_normals`)."""
-    return _normals(vertices, triangles)
+__all__ = ["closest_on_triangles", "SurfaceQuery", "boundary_vertices", "Closest"]
 
 
 def boundary_vertices(n: int, triangles) -> np.ndarray:

@@ -41,6 +41,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..imaging import box_blur, face_region_mask, soft_border
+from ..model.geometry import vertex_normals
 from ..model.morphable import MorphableModel
 from ..params import LUMINANCE_WEIGHTS, RenderParameters, project_points
 from .fill import downsample_weighted, push_pull, upsample
@@ -212,7 +213,7 @@ def extract_texture(model: MorphableModel, image: np.ndarray, params: RenderPara
         landmarks: (68, 2) the photo's landmarks (for the face-region weight), or None.
         renderer: the renderer of the fit (``pbr`` or ``phong``): its shading is divided out.
     """
-    from ..render.texture_queries import ambient_shading_images, directed_shading, vertex_normals, visibility_and_shadow
+    from ..render.texture_queries import ambient_shading_images, directed_shading, visibility_and_shadow
 
     t0 = time.perf_counter()
     s = settings
@@ -227,7 +228,7 @@ def extract_texture(model: MorphableModel, image: np.ndarray, params: RenderPara
     c = params.coefficients
     V_cam = params.pose.transform(model.vertices(c))
     T = np.asarray(model.triangles, np.int64)
-    N_cam = vertex_normals(V_cam, T)
+    N_cam = vertex_normals(V_cam, T, weighting="angle")
     P = tm.interpolate(V_cam, ids)
     N = tm.interpolate(N_cam, ids)
     N /= np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-12)

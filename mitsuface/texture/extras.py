@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..model.geometry import distance_to_polyline, inside_polygon
+from ..model.geometry import distance_to_polyline, inside_polygon, vertex_normals
 from ..model.morphable import MorphableModel
 from ..params import Camera, RenderParameters, project_landmarks, project_points
 from .extract import LUM, ExtractionSettings, _clipped, _inverse_color_transform, _ramp, _undo_contrast, sample_bilinear
@@ -86,7 +86,7 @@ def extract_extras(model: MorphableModel, image: np.ndarray, params: RenderParam
     """
     from ..render.relight import CAVITY_MATERIAL, EXTRAS_MATERIAL
     from ..render.scene_file import head_extras
-    from ..render.texture_queries import ambient_occlusion, directed_shading, vertex_normals, visibility_and_shadow
+    from ..render.texture_queries import ambient_occlusion, directed_shading, visibility_and_shadow
     t0 = time.perf_counter()
     s = settings or ExtractionSettings()
     img = np.asarray(image, np.float32)
@@ -103,7 +103,7 @@ def extract_extras(model: MorphableModel, image: np.ndarray, params: RenderParam
         return ExtrasAlbedo(z, z, np.zeros(0), z, False, time.perf_counter() - t0)
     V_cam, P = params.pose.transform(V), params.pose.transform(Vx)
     T = np.asarray(model.triangles, np.int64)
-    N = vertex_normals(P, Tx)
+    N = vertex_normals(P, Tx, weighting="angle")
     il = params.illumination
     ldir = il.direction
     seen, lit = visibility_and_shadow(V_cam, T, P, N, ldir, tolerance_mm=0.3, extra=(P, Tx))
