@@ -65,6 +65,8 @@ class Limits:
         fit_images: photos in one ``fit``.
         refine_steps: ``texture --refine`` steps.
         magnitude: coefficient scales, distances, caricature factors and attribute strengths.
+        workers: ``fit-batch --workers``.
+        rounds: ``build-model --register --rounds`` (bootstrapping rounds).
     """
 
     faces: int = 10_000
@@ -77,6 +79,8 @@ class Limits:
     fit_images: int = 32
     refine_steps: int = 1000
     magnitude: float = 20.0
+    workers: int = 256
+    rounds: int = 20
 
 
 LIMITS = Limits()

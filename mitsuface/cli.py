@@ -14,7 +14,6 @@ import json
 import os
 import signal
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -51,13 +50,17 @@ def _save_face(model, c, out: Path, name: str, fmt: str) -> Path:
     return path
 
 
-def _write_faces(model, named_faces, out: Path, fmt: str, sheet: bool) -> None:
-    """Write each (name, coefficients) as a mesh + JSON, and optionally a contact sheet."""
+def _write_faces(model, args, faces, notes=None) -> None:
+    """Write each coefficient set under the command's face names (:func:`mitsuface.validate.face_names`)
+    as a mesh + JSON (printing each path and its note), and with ``--sheet`` a contact sheet."""
+    from .validate import face_names, sheet_name
+
+    out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    for name, c in named_faces:
-        print(_save_face(model, c, out, name, fmt))
-    if sheet:
-        print(_sheet(model, [c for _, c in named_faces], out))
+    for i, (name, c) in enumerate(zip(face_names(args, args.command), faces)):
+        print(f"{_save_face(model, c, out, name, args.format)}{notes[i] if notes else ''}")
+    if args.sheet:
+        print(_sheet(model, faces, out / sheet_name(args, args.command)))
 
 
 def _load_coefficients(model, path):
@@ -66,61 +69,12 @@ def _load_coefficients(model, path):
     return load_params(path, model)
 
 
-def _sheet(model, coeffs, out: Path, name="sheet.png") -> Path:
+def _sheet(model, coeffs, path: Path) -> Path:
     """A PNG contact sheet (numpy preview renderer: needs no Mitsuba)."""
     from .io.image import write_png
     from .model.preview import contact_sheet
 
-    return write_png(out / name, contact_sheet(model, coeffs, size=256))
-
-
-# ----------------------------------------------------------------- commands
-def cmd_info(args) -> int:
-    m = _model(args.model)
-    print(json.dumps(m.describe(), indent=1))
-    return 0
-
-
-def cmd_sample(args) -> int:
-    from .model.synthesis import at_distance, average_face, random_face
-
-    m = _model(args.model)
-    rng = np.random.default_rng(args.seed)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    faces = []
-    for i in range(args.n):
-        c = average_face(m) if args.average else random_face(m, rng, scale=args.scale,
-                                                             expression_scale=args.expression_scale)
-        if args.distance is not None and not args.average:
-            c = at_distance(c, args.distance)
-        faces.append(c)
-        path = _save_face(m, c, out, f"face_{i:03d}", args.format)
-        print(f"{path}  Mahalanobis {m.mahalanobis(c):.2f}  log-prior {m.log_prior(c):.1f}")
-    if args.sheet:
-        print(_sheet(m, faces, out))
-    return 0
-
-
-def cmd_morph(args) -> int:
-    from .model.synthesis import morph
-
-    m = _model(args.model)
-    a = _load_coefficients(m, args.a).coefficients
-    b = _load_coefficients(m, args.b).coefficients
-    faces = [(f"morph_{i:03d}", morph(a, b, float(t))) for i, t in enumerate(np.linspace(0.0, 1.0, args.steps))]
-    _write_faces(m, faces, Path(args.out), args.format, args.sheet)
-    return 0
-
-
-def cmd_caricature(args) -> int:
-    from .model.synthesis import caricature
-
-    m = _model(args.model)
-    c = _load_coefficients(m, args.face).coefficients
-    faces = [(f"caricature_{f:+.2f}", caricature(c, f)) for f in args.factor]
-    _write_faces(m, faces, Path(args.out), args.format, args.sheet)
-    return 0
+    return write_png(path, contact_sheet(model, coeffs, size=256))
 
 
 def _named_values(specs, flag: str) -> dict[str, float]:
@@ -132,6 +86,347 @@ def _named_values(specs, flag: str) -> dict[str, float]:
         except ValueError:
             raise ValueError(f"{flag} {spec!r}: expected NAME=NUMBER") from None
     return out
+
+
+def _reconstruction_spp(args) -> int:
+    """``--spp`` of ``relight`` and ``edit FITDIR``, or their default (``results.relight.RECONSTRUCTION_SPP``)."""
+    from .results.relight import RECONSTRUCTION_SPP
+
+    return RECONSTRUCTION_SPP if args.spp is None else args.spp
+
+
+# ----------------------------------------------------------------- progress on stderr
+_ACTIVE: list = []
+"""Progress displays that may have left a line open (closed before an error is printed)."""
+
+
+class ProgressBar:
+    """``progress(stage, fraction)`` callbacks as a bar on stderr: redrawn in place on a
+    terminal, one plain line per stage elsewhere (logs and CI get no ``\\r`` frames)."""
+
+    def __init__(self, enabled: bool = True, stream=None):
+        self.stream = stream or sys.stderr
+        self.enabled = enabled
+        self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.stage = None
+        self.open = False
+        _ACTIVE.append(self)
+
+    def fraction(self, stage: str, frac: float) -> None:
+        if not self.enabled:
+            return
+        if self.tty:
+            print(f"\r{stage:>10s} {'#' * int(frac * 30):<30s} {frac * 100:5.1f}%", end="", file=self.stream)
+            self.open = True
+        elif stage != self.stage:
+            print(f"{stage} ...", file=self.stream)
+        self.stage = stage
+
+    def close(self) -> None:
+        if self.open:
+            print(file=self.stream)
+            self.open = False
+
+
+class PhaseLog:
+    """A fit's progress on stderr: each stage's iterations (a bar on a terminal, one line per
+    stage elsewhere), then one line per output phase with its time."""
+
+    def __init__(self, enabled: bool = True, stream=None):
+        self.bar = ProgressBar(enabled, stream)
+
+    def fit_event(self, ev) -> None:
+        b = self.bar
+        if not b.enabled:
+            return
+        n = ev.iteration + 1
+        if b.tty:
+            bar = "#" * int(30 * n / max(ev.iterations, 1))
+            print(f"\r{ev.stage:>9s} [{bar:<30s}] {n:4d}/{ev.iterations}  E={ev.energy:10.2f}  {ev.elapsed_s:6.1f}s",
+                  end="", file=b.stream)
+            b.open = n != ev.iterations
+            if n == ev.iterations:
+                print(file=b.stream)
+        elif n == ev.iterations:
+            print(f"{ev.stage:>9s} {ev.iterations} iterations  E={ev.energy:10.2f}  {ev.elapsed_s:6.1f}s",
+                  file=b.stream)
+
+    def phase(self, name: str, seconds: float) -> None:
+        if self.bar.enabled:
+            self.bar.close()
+            print(f"{name:>24s} {seconds:6.1f}s", file=self.bar.stream)
+
+    def close(self) -> None:
+        self.bar.close()
+
+
+def _end_progress_line() -> None:
+    for d in _ACTIVE:
+        d.close()
+
+
+# ----------------------------------------------------------------- parser
+ATTRIBUTE_HELP = ("NAME=STRENGTH in standard deviations (repeatable); the shipped model's attributes: fullness, "
+                  "face_length (shape) and smile, frown, mouth_open (expression); `mitsuface info` lists a model's")
+
+
+def _model_arg(p):
+    p.add_argument("--model", default=None, metavar="MODEL",
+                   help="model file (.npz, BFM .mat/.h5, eos .bin); default: the shipped ICT-FaceKit model")
+
+
+def _face_output_args(p, what: str):
+    p.add_argument("--format", choices=("ply", "obj", "glb"), default="ply", help="mesh format (default ply)")
+    p.add_argument("--sheet", action="store_true", help="also write a PNG contact sheet")
+    p.add_argument("--out", required=True, metavar="DIR", help=f"folder the {what} are added to (made if missing)")
+
+
+def _variant_arg(p):
+    p.add_argument("--variant", default="auto", metavar="VARIANT",
+                   help="Mitsuba variant: auto (cuda_ad_rgb with a GPU, else llvm_ad_rgb), llvm, cuda, or a full name")
+
+
+def _add_face_commands(sub) -> None:
+    p = sub.add_parser("info", help="what a model file holds")
+    p.add_argument("model", nargs="?", default=None, metavar="MODEL", help="model file (default: the shipped model)")
+    p.set_defaults(func=cmd_info)
+
+    p = sub.add_parser("sample", help="random faces from the model's prior")
+    _model_arg(p)
+    p.add_argument("-n", type=int, default=8, metavar="N", help="how many faces (default 8)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--scale", type=float, default=1.0, help="std of the coefficients (1 = the prior)")
+    p.add_argument("--distance", type=float, default=None, help="put each face at this Mahalanobis distance")
+    p.add_argument("--expression-scale", type=float, default=0.0, help="strength of a random expression (default 0)")
+    p.add_argument("--average", action="store_true", help="write the average face")
+    _face_output_args(p, "faces (face_NNN.ply + .json)")
+    p.set_defaults(func=cmd_sample)
+
+    p = sub.add_parser("morph", help="morph between two faces (coefficient JSON files)")
+    _model_arg(p)
+    p.add_argument("a", metavar="A.json", help="the first face's coefficients")
+    p.add_argument("b", metavar="B.json", help="the second face's coefficients")
+    p.add_argument("--steps", type=int, default=5, metavar="N", help="faces from A to B, both included (default 5)")
+    p.add_argument("--name", default=None, help="file stem of the faces (default morph_A_B)")
+    _face_output_args(p, "faces (NAME_NNN.ply + .json)")
+    p.set_defaults(func=cmd_morph)
+
+    p = sub.add_parser("caricature", help="caricatures (factor > 1) and anti-faces (factor -1)")
+    _model_arg(p)
+    p.add_argument("face", metavar="FACE.json", help="the face's coefficients")
+    p.add_argument("--factor", type=float, nargs="+", default=[-1.0, 0.5, 1.5, 2.0], metavar="F",
+                   help="scale(s) of the face's difference from the mean: -1 anti-face, > 1 caricature "
+                        "(default -1 0.5 1.5 2)")
+    p.add_argument("--name", default=None, help="file stem of the outputs (default: FACE's, e.g. "
+                                                "face_000_caricature_+1.50.ply)")
+    _face_output_args(p, "faces")
+    p.set_defaults(func=cmd_caricature)
+
+    p = sub.add_parser("edit", help="apply attributes: --attribute fullness=2 --attribute smile=1 "
+                       "(to a coefficient JSON, or to a fit folder: rendered into the photo)")
+    _model_arg(p)
+    p.add_argument("face_or_fit", metavar="FACE_OR_FITDIR",
+                   help="coefficient JSON, or a folder written by `mitsuface fit` (textured, into the photo)")
+    p.add_argument("--attribute", action="append", default=None, metavar="NAME=S", help=ATTRIBUTE_HELP)
+    p.add_argument("--expression", action="append", default=None, metavar="NAME=W",
+                   help="FITDIR form: BLENDSHAPE=W (e.g. jawOpen=0.5, mouthSmile=0.8) or smile/frown/mouth_open")
+    p.add_argument("--no-keep-others", action="store_true",
+                   help="let an attribute change the others too (default: orthogonalised against them)")
+    p.add_argument("--format", choices=("ply", "obj", "glb"), default="ply", help="mesh format of FACE.json's edit")
+    p.add_argument("--name", default="edited", help="file stem of the outputs (default edited)")
+    p.add_argument("--sheet", action="store_true",
+                   help="FITDIR form: NAME_sheet.png, the original and the edit side by side, labelled")
+    p.add_argument("--spp", type=int, default=None,
+                   help="FITDIR form: samples per pixel (default 128; the coefficient form does not render)")
+    _variant_arg(p)
+    p.add_argument("--out", required=True, metavar="DIR", help="folder the outputs are added to")
+    p.set_defaults(func=cmd_edit)
+
+
+def _add_reconstruction_commands(sub) -> None:
+    p = sub.add_parser("texture", help="extract the illumination-corrected texture of an earlier fit again")
+    _model_arg(p)
+    p.add_argument("fit_dir", metavar="FITDIR", help="a folder written by `mitsuface fit` (its texture is replaced)")
+    p.add_argument("--texture-size", type=int, default=1024, help="texture side (texels, default 1024)")
+    p.add_argument("--symmetric", action="store_true", help="fill unseen texels from their mirror image first")
+    p.add_argument("--ambient-spp", type=int, default=32, help="samples of the ambient shading render (default 32)")
+    p.add_argument("--image", default=None, help="the fitted photo, if not where summary.json says")
+    p.add_argument("--refine", type=int, default=0, metavar="N",
+                   help="N steps of differentiable refinement of the texture against the photos (default 0)")
+    _variant_arg(p)
+    p.set_defaults(func=cmd_texture)
+
+    p = sub.add_parser("relight", help="relight / re-pose a fit's textured reconstruction (path traced)")
+    _model_arg(p)
+    p.add_argument("fit_dir", metavar="FITDIR", help="a folder written by `mitsuface fit`")
+    p.add_argument("--out", required=True, metavar="DIR_OR_IMAGE",
+                   help="a folder for every output (replaced as a set), or an image file (.png, .exr) for the "
+                        "relit photo alone")
+    p.add_argument("--scene", default=None, help="a Mitsuba scene file with the $face hook (scenes/*.xml)")
+    p.add_argument("--env", default=None, help="a lat-long environment map (EXR)")
+    p.add_argument("--light", action="append", default=None, metavar="AZ,EL[,R,G,B]",
+                   help="a directional light, degrees (repeatable; write --light=-40,10 for a negative azimuth); "
+                        "without RGB the fitted light's mean irradiance, white")
+    p.add_argument("--pose", action="append", default=None, metavar="yaw=DEG,pitch=DEG[,roll=DEG]",
+                   help="also render the face in this pose (repeatable)")
+    p.add_argument("--turntable", type=int, default=0, metavar="N",
+                   help="also render N views with the yaw swept over -75..+75 degrees (default 0)")
+    p.add_argument("--spp", type=int, default=None, help="samples per pixel (default 128)")
+    _variant_arg(p)
+    p.set_defaults(func=cmd_relight)
+
+
+def _add_model_commands(sub) -> None:
+    p = sub.add_parser("build-model", help="PCA model from a folder of meshes or cylindrical scans")
+    p.add_argument("folder", metavar="FOLDER", help="exemplars in correspondence (PLY/OBJ/GLB or cylinder .npz), or "
+                                                    "raw scans with --register")
+    p.add_argument("--out", required=True, metavar="MODEL.npz", help="the model file to write")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--components", type=int, default=None, help="components to keep (default: all)")
+    g.add_argument("--variance", type=float, default=None, help="variance fraction to keep, e.g. 0.98")
+    p.add_argument("--name", default="custom", help="the model's name in its metadata")
+    p.add_argument("--units", default="mm", help="the exemplars' length unit (default mm)")
+    p.add_argument("--register", action="store_true",
+                   help="the folder holds raw scans (+ SCAN.ljson/.txt landmarks): register them first")
+    p.add_argument("--rounds", type=int, default=1, help="with --register: bootstrapping rounds (default 1)")
+    p.add_argument("--method", choices=("nicp", "flow", "none"), default="nicp",
+                   help="with --register: the non-rigid refinement (default nicp)")
+    _model_arg(p)
+    p.set_defaults(func=cmd_build_model)
+
+    p = sub.add_parser("register", help="bring a 3D scan into the model's correspondence")
+    _model_arg(p)
+    p.add_argument("scan", help="scan mesh (.obj with .mtl/texture, .ply with colours, .glb)")
+    p.add_argument("--landmarks", required=True, help="68 3D landmarks (.ljson or x y z text), or 'auto'")
+    p.add_argument("--method", choices=("nicp", "flow", "none"), default="nicp",
+                   help="non-rigid refinement: optimal-step NICP (default), optic flow on cylindrical maps, none")
+    p.add_argument("--texture-size", type=int, default=1024, help="UV texture map side in pixels (0: none)")
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    p.add_argument("--out", required=True, metavar="DIR", help="folder the registration's files are added to")
+    p.set_defaults(func=cmd_register)
+
+    p = sub.add_parser("convert-model", help="convert BFM/eos/mitsuface models to the mitsuface format")
+    p.add_argument("input", metavar="INPUT", help="BFM 2009 .mat, BFM 2017/2019 .h5, eos .bin or mitsuface .npz")
+    p.add_argument("output", metavar="OUTPUT.npz", help="the mitsuface model file to write")
+    p.add_argument("--float16", action="store_true", help="store the bases as float16 (half the size)")
+    p.set_defaults(func=cmd_convert_model)
+
+    p = sub.add_parser("render", help="render a face into a Mitsuba scene file")
+    _model_arg(p)
+    p.add_argument("params", help="render-parameter/coefficient JSON, or a mesh (.ply)")
+    p.add_argument("--scene", required=True, help="a Mitsuba scene file with the $face hook (scenes/*.xml)")
+    p.add_argument("--out", required=True, help=".exr/.png, or a folder with --turntable")
+    p.add_argument("--spp", type=int, default=64, help="samples per pixel (default 64)")
+    p.add_argument("--width", type=int, default=None, help="image width (default: the scene's)")
+    p.add_argument("--height", type=int, default=None, help="image height (default: the scene's)")
+    p.add_argument("--turntable", type=int, default=0, metavar="N", help="render N views around the face")
+    _variant_arg(p)
+    p.add_argument("--deterministic", action="store_true",
+                   help="bitwise-reproducible output: Dr.Jit on one thread (slower)")
+    p.set_defaults(func=cmd_render)
+
+
+def _fit_args(p, out_help: str) -> None:
+    _model_arg(p)
+    p.add_argument("--renderer", choices=("pbr", "phong"), default="pbr",
+                   help="pbr: Mitsuba's physically based renderer (default); phong: the paper's baseline")
+    p.add_argument("--schedule", default=None, help="schedule TOML file (default: the built-in stages)")
+    p.add_argument("--resolution", type=int, default=256, help="final fitting resolution (px, default 256)")
+    p.add_argument("--iterations-scale", type=float, default=1.0, help="scale every stage's iterations")
+    p.add_argument("--seed", type=int, default=0, help="seed of the Monte Carlo renders (default 0)")
+    p.add_argument("--spp", type=int, default=32, help="samples per pixel of the output renders (default 32)")
+    _variant_arg(p)
+    p.add_argument("--deterministic", action="store_true",
+                   help="bitwise-identical results for a seed: Dr.Jit on one thread (slower, see README)")
+    p.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    p.add_argument("--out", required=True, metavar="DIR", help=out_help)
+
+
+def _add_fit_commands(sub) -> None:
+    p = sub.add_parser("fit", help="fit the model to one or more photos of one person")
+    p.add_argument("images", nargs="+", metavar="PHOTO", help="photos of one person (PNG, JPEG or EXR)")
+    p.add_argument("--landmarks", nargs="+", default=None, metavar="PTS",
+                   help=".pts per photo (iBUG 68), or 'auto' (detected); default auto")
+    p.add_argument("--detector", choices=("auto", "mediapipe", "dlib"), default="auto",
+                   help="landmark detector for --landmarks auto (auto: MediaPipe, else the dlib extra)")
+    p.add_argument("--allow-grey", action="store_true", help="accept grey photos (colour contrast starts at 0)")
+    _fit_args(p, "the fit folder (replaced as a set)")
+    p.set_defaults(func=cmd_fit)
+
+    p = sub.add_parser("demo", help="fit the default model to the bundled portrait")
+    _fit_args(p, "the fit folder (replaced as a set)")
+    p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("fit-batch", help="fit a dataset: a CSV manifest (image,landmarks,person) or a folder "
+                       "of images; resumable, on local warm workers or a Dask cluster")
+    p.add_argument("manifest", metavar="MANIFEST", help="CSV file (image,landmarks,person) or a folder of images")
+    p.add_argument("--landmarks", choices=("auto",), default=None,
+                   help="detect the landmarks of images without a .pts (default: the .pts beside each image)")
+    p.add_argument("--workers", type=int, default=None, help="local worker processes (default: one per 2 cores)")
+    p.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
+                   help="run the jobs on this Dask distributed scheduler instead of local workers")
+    p.add_argument("--retries", type=int, default=2, help="retries of a job that raised or whose worker died")
+    p.add_argument("--detector", choices=("auto", "mediapipe", "dlib"), default="auto",
+                   help="landmark detector for --landmarks auto")
+    p.add_argument("--allow-grey", action="store_true", help="accept grey photos (colour contrast starts at 0)")
+    _fit_args(p, "the batch folder: one fit folder per job, results.csv/json, report.html")
+    p.set_defaults(func=cmd_fit_batch)
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="mitsuface", description=__doc__.splitlines()[0], allow_abbrev=False)
+    sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    _add_face_commands(sub)
+    _add_reconstruction_commands(sub)
+    _add_model_commands(sub)
+    _add_fit_commands(sub)
+    for p in sub.choices.values():
+        p.allow_abbrev = False
+    _add_common_flags(ap, sub)
+    return ap
+
+
+# ----------------------------------------------------------------- commands: faces
+def cmd_info(args) -> int:
+    m = _model(args.model)
+    print(json.dumps(m.describe(), indent=1))
+    return 0
+
+
+def cmd_sample(args) -> int:
+    from .model.synthesis import at_distance, average_face, random_face
+
+    m = _model(args.model)
+    rng = np.random.default_rng(args.seed)
+    faces = []
+    for _ in range(args.n):
+        c = average_face(m) if args.average else random_face(m, rng, scale=args.scale,
+                                                             expression_scale=args.expression_scale)
+        if args.distance is not None and not args.average:
+            c = at_distance(c, args.distance)
+        faces.append(c)
+    _write_faces(m, args, faces, [f"  Mahalanobis {m.mahalanobis(c):.2f}  log-prior {m.log_prior(c):.1f}"
+                                  for c in faces])
+    return 0
+
+
+def cmd_morph(args) -> int:
+    from .model.synthesis import morph
+
+    m = _model(args.model)
+    a = _load_coefficients(m, args.a).coefficients
+    b = _load_coefficients(m, args.b).coefficients
+    _write_faces(m, args, [morph(a, b, float(t)) for t in np.linspace(0.0, 1.0, args.steps)])
+    return 0
+
+
+def cmd_caricature(args) -> int:
+    from .model.synthesis import caricature
+
+    m = _model(args.model)
+    c = _load_coefficients(m, args.face).coefficients
+    _write_faces(m, args, [caricature(c, f) for f in args.factor])
+    return 0
 
 
 def cmd_edit(args) -> int:
@@ -150,18 +445,13 @@ def cmd_edit(args) -> int:
         for f in files.values():
             print(f)
         return 0
-    from .checks import check_input_file
-
-    check_input_file("face", args.face_or_fit, "a render-parameter JSON file or a fit folder")
     if not args.attribute:
         raise ValueError("edit FACE.json needs at least one --attribute NAME=STRENGTH")
     if args.expression:
         raise ValueError("--expression needs the FITDIR form (edit FITDIR --expression smile=0.8)")
     p = _load_coefficients(m, args.face_or_fit)
     c = p.coefficients
-    for spec in args.attribute:
-        name, _, s = spec.partition("=")
-        strength = float(s) if s else 1.0  # checked by validate()
+    for name, strength in _named_values(args.attribute, "--attribute").items():
         c = apply_attribute(m, c, name, strength, keep_others=not args.no_keep_others)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -170,10 +460,11 @@ def cmd_edit(args) -> int:
     return 0
 
 
+# ----------------------------------------------------------------- commands: reconstructions
 def cmd_texture(args) -> int:
     _variant(args)
-    from .texture.extract import ExtractionSettings
     from .results.write import redo_fit_texture
+    from .texture.extract import ExtractionSettings
 
     m = _model(args.model)
     s = ExtractionSettings(resolution=args.texture_size, symmetric_fill=args.symmetric, ambient_spp=args.ambient_spp)
@@ -182,24 +473,13 @@ def cmd_texture(args) -> int:
     return 0
 
 
-def _reconstruction_spp(args) -> int:
-    """``--spp`` of ``relight`` and ``edit FITDIR``, or their default (``results.relight.RECONSTRUCTION_SPP``)."""
-    from .results.relight import RECONSTRUCTION_SPP
-
-    return RECONSTRUCTION_SPP if args.spp is None else args.spp
-
-
 def cmd_relight(args) -> int:
     _variant(args)
     from .render.relight import Light
-    from .results.relight import parse_pose, relight_fit
     from .results.folder import read_fit_folder
+    from .results.relight import parse_pose, relight_fit
 
     m = _model(args.model)
-    if args.env is not None and not Path(args.env).is_file():
-        from .io.errors import InputFileError
-
-        raise InputFileError(args.env, "an environment map (EXR)", "no such file")
     fd = read_fit_folder(args.fit_dir, m)
     lights = [Light.parse(s) for s in args.light] if args.light else None
     poses = [parse_pose(s) for s in args.pose or []]
@@ -209,17 +489,16 @@ def cmd_relight(args) -> int:
     return 0
 
 
+# ----------------------------------------------------------------- commands: models and scans
 def cmd_register(args) -> int:
-    from .scans.register import RegistrationSettings
     from .scans.outputs import register_file
+    from .scans.register import RegistrationSettings
 
-    def progress(stage, frac):
-        print(f"\r{stage:>10s} {'#' * int(frac * 30):<30s} {frac * 100:5.1f}%", end="", file=sys.stderr)
-
+    bar = ProgressBar(enabled=not args.quiet)
     settings = RegistrationSettings(method=args.method, texture_size=args.texture_size)
     reg, files = register_file(args.scan, args.landmarks, Path(args.out), _model(args.model), settings=settings,
-                               progress=None if args.quiet else progress)
-    print(file=sys.stderr)
+                               progress=bar.fraction if bar.enabled else None)
+    bar.close()
     for name in sorted(files):
         print(files[name])
     print(json.dumps(reg.metrics, indent=1))
@@ -230,28 +509,24 @@ def cmd_build_model(args) -> int:
     from .io.model_file import save_model
     from .model.build import build_model
 
-    def progress(stage, frac):
-        print(f"\r{stage:>8s} {'#' * int(frac * 30):<30s} {frac * 100:5.1f}%", end="", file=sys.stderr)
-
+    bar = ProgressBar()
+    meta = {"name": args.name, "units": args.units}
     if args.register:
         from .scans.bootstrap import build_model_from_scans
 
         m, report = build_model_from_scans(args.folder, _model(args.model), rounds=args.rounds,
                                            n_components=args.components, variance_fraction=args.variance,
-                                           method=args.method, progress=progress,
-                                           metadata={"name": args.name, "units": args.units})
-        print(file=sys.stderr)
+                                           method=args.method, progress=bar.fraction, metadata=meta)
+        bar.close()
         for line in report:
             print(line, file=sys.stderr)
-        print(save_model(m, args.out))
-        print(json.dumps(m.describe(), indent=1))
-        return 0
-    from .io.exemplars import load_exemplars
+    else:
+        from .io.exemplars import load_exemplars
 
-    m = build_model(load_exemplars(args.folder, progress=progress), n_components=args.components,
-                    variance_fraction=args.variance, progress=progress,
-                    metadata={"name": args.name, "units": args.units, "provenance": f"built from {args.folder}"})
-    print(file=sys.stderr)
+        m = build_model(load_exemplars(args.folder, progress=bar.fraction), n_components=args.components,
+                        variance_fraction=args.variance, progress=bar.fraction,
+                        metadata={**meta, "provenance": f"built from {args.folder}"})
+        bar.close()
     print(save_model(m, args.out))
     print(json.dumps(m.describe(), indent=1))
     return 0
@@ -270,12 +545,12 @@ def cmd_render(args) -> int:
     src = Path(args.params)
     face = _load_coefficients(m, src) if src.suffix.lower() == ".json" else src
     _variant(args)
+    from .io.image import write_exr, write_png
     from .render.scene_file import render_in_scene
+    from .results.relight import contact_sheet
 
     images = render_in_scene(m, face, args.scene, spp=args.spp, width=args.width, height=args.height,
                              turntable=args.turntable)
-    from .io.image import write_exr, write_png
-
     out = Path(args.out)
     if len(images) == 1:
         path = write_exr(out, images[0]) if out.suffix.lower() == ".exr" else write_png(out, images[0])
@@ -286,50 +561,14 @@ def cmd_render(args) -> int:
         out.mkdir(parents=True, exist_ok=True)
         for i, img in enumerate(images):
             write_exr(out / f"view_{i:03d}.exr", img)
-        cols = min(len(images), 6)
-        rows = (len(images) + cols - 1) // cols
-        h, w = images[0].shape[:2]
-        sheet = np.zeros((rows * h, cols * w, 3), np.float32)
-        for i, img in enumerate(images):
-            sheet[(i // cols) * h:(i // cols + 1) * h, (i % cols) * w:(i % cols + 1) * w] = img
-        print(write_png(out / "turntable.png", sheet))
+        print(write_png(out / "turntable.png", contact_sheet(images, background=0.0)))
     return 0
 
 
-_OPEN_LINE = [False]
-"""Whether the progress bar left a line on stderr without its newline."""
-
-
-def _end_progress_line() -> None:
-    if _OPEN_LINE[0]:
-        print(file=sys.stderr)
-        _OPEN_LINE[0] = False
-
-
-def _progress_printer():
-    state = {"stage": None, "t": time.perf_counter()}
-
-    def cb(ev):
-        if ev.stage != state["stage"]:
-            if state["stage"] is not None:
-                print(file=sys.stderr)
-            state["stage"] = ev.stage
-        n = ev.iteration + 1
-        bar = "#" * int(30 * n / max(ev.iterations, 1))
-        print(f"\r{ev.stage:>9s} [{bar:<30s}] {n:4d}/{ev.iterations}  E={ev.energy:10.2f}  {ev.elapsed_s:6.1f}s",
-              end="", file=sys.stderr)
-        _OPEN_LINE[0] = True
-        if n == ev.iterations:
-            print(file=sys.stderr)
-            _OPEN_LINE[0] = False
-            state["stage"] = None
-
-    return cb
-
-
+# ----------------------------------------------------------------- commands: fits
 def _run_fit(args, images, landmarks, out) -> int:
-    from .results.run import FitOptions, fit_and_write, fit_schedule, load_photos
     from .checks import check_fit_inputs
+    from .results.run import FitOptions, fit_and_write, fit_schedule, load_photos
 
     # every input is read and checked before the variant is chosen and the fit starts
     options = FitOptions.from_args(args)
@@ -338,8 +577,10 @@ def _run_fit(args, images, landmarks, out) -> int:
     photos = load_photos(images, lms, options)
     m = _model(args.model)
     _variant(args)
-    files, summary = fit_and_write(m, photos, images, out, options, schedule,
-                                   callback=None if args.quiet else _progress_printer())
+    log = PhaseLog(enabled=not args.quiet)
+    files, summary = fit_and_write(m, photos, images, out, options, schedule, callback=log.fit_event,
+                                   on_phase=log.phase)
+    log.close()
     for name in sorted(files):
         print(files[name])
     print(json.dumps(summary, indent=1))
@@ -360,16 +601,10 @@ def cmd_demo(args) -> int:
 
 def cmd_fit_batch(args) -> int:
     """Exit status 0 when every job is done (or was complete already), 1 when some failed."""
-    from .results.run import FitOptions
-    from .batch.manifest import read_manifest
     from .batch.coordinator import fit_batch
-    from .checks import check_int, check_output_folder, require_extra
+    from .batch.manifest import read_manifest
+    from .results.run import FitOptions
 
-    check_output_folder("--out", args.out)
-    if args.scheduler:
-        require_extra("--scheduler", "a Dask cluster", "dask", ("distributed",))
-    check_int("--workers", args.workers, 1, soft_max=256, no_limits=args.no_limits)
-    check_int("--retries", args.retries, 0, 100)
     jobs = read_manifest(args.manifest, landmarks=args.landmarks)
     res = fit_batch(jobs, args.out, options=FitOptions.from_args(args), executor=args.scheduler,
                     workers=args.workers, retries=args.retries, progress=not args.quiet)
@@ -377,185 +612,6 @@ def cmd_fit_batch(args) -> int:
         print(res.files[name])
     print(json.dumps({"counts": res.counts, "wall_s": res.wall_s, "failed": res.failed}))
     return 1 if res.failed else 0
-
-
-# ----------------------------------------------------------------- parser
-def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="mitsuface", description=__doc__.splitlines()[0])
-    sub = ap.add_subparsers(dest="command", required=True)
-
-    def model_arg(p):
-        p.add_argument("--model", default=None, help="model file (.npz, BFM .mat/.h5, eos .bin); default: shipped")
-
-    def fmt_arg(p):
-        p.add_argument("--format", choices=("ply", "obj", "glb"), default="ply", help="mesh format")
-        p.add_argument("--sheet", action="store_true", help="also write a PNG contact sheet")
-
-    p = sub.add_parser("info", help="what a model file holds")
-    p.add_argument("model", nargs="?", default=None)
-    p.set_defaults(func=cmd_info)
-
-    p = sub.add_parser("sample", help="random faces from the model's prior")
-    model_arg(p)
-    fmt_arg(p)
-    p.add_argument("-n", type=int, default=8)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--scale", type=float, default=1.0, help="std of the coefficients (1 = the prior)")
-    p.add_argument("--distance", type=float, default=None, help="put each face at this Mahalanobis distance")
-    p.add_argument("--expression-scale", type=float, default=0.0)
-    p.add_argument("--average", action="store_true", help="write the average face")
-    p.add_argument("--out", required=True)
-    p.set_defaults(func=cmd_sample)
-
-    p = sub.add_parser("morph", help="morph between two faces (coefficient JSON files)")
-    model_arg(p)
-    fmt_arg(p)
-    p.add_argument("a")
-    p.add_argument("b")
-    p.add_argument("--steps", type=int, default=5)
-    p.add_argument("--out", required=True)
-    p.set_defaults(func=cmd_morph)
-
-    p = sub.add_parser("caricature", help="caricatures (factor > 1) and anti-faces (factor -1)")
-    model_arg(p)
-    fmt_arg(p)
-    p.add_argument("face")
-    p.add_argument("--factor", type=float, nargs="+", default=[-1.0, 0.5, 1.5, 2.0])
-    p.add_argument("--out", required=True)
-    p.set_defaults(func=cmd_caricature)
-
-    p = sub.add_parser("edit", help="apply attributes: --attribute fullness=2 --attribute smile=1 "
-                       "(to a coefficient JSON, or to a fit folder: rendered into the photo)")
-    model_arg(p)
-    p.add_argument("face_or_fit", metavar="FACE_OR_FITDIR",
-                   help="coefficient JSON, or a folder written by `mitsuface fit` (textured, into the photo)")
-    p.add_argument("--attribute", action="append", default=None)
-    p.add_argument("--expression", action="append", default=None,
-                   help="FITDIR form: BLENDSHAPE=W (e.g. jawOpen=0.5, mouthSmile=0.8) or smile/frown/mouth_open")
-    p.add_argument("--no-keep-others", action="store_true")
-    p.add_argument("--format", choices=("ply", "obj", "glb"), default="ply")
-    p.add_argument("--name", default="edited")
-    p.add_argument("--sheet", action="store_true", help="FITDIR form: the paper's edit sequence as one picture")
-    p.add_argument("--spp", type=int, default=None,
-                   help="FITDIR form: samples per pixel (default 128; the coefficient form does not render)")
-    p.add_argument("--variant", default="auto")
-    p.add_argument("--out", required=True)
-    p.set_defaults(func=cmd_edit)
-
-    p = sub.add_parser("texture", help="extract the illumination-corrected texture of an earlier fit again")
-    model_arg(p)
-    p.add_argument("fit_dir", metavar="FITDIR")
-    p.add_argument("--texture-size", type=int, default=1024, help="texture side (texels)")
-    p.add_argument("--symmetric", action="store_true", help="fill unseen texels from their mirror image first")
-    p.add_argument("--ambient-spp", type=int, default=32)
-    p.add_argument("--image", default=None, help="the fitted photo, if not where summary.json says")
-    p.add_argument("--refine", type=int, default=0, metavar="N",
-                   help="N steps of differentiable refinement of the texture against the photos (default 0)")
-    p.add_argument("--variant", default="auto")
-    p.set_defaults(func=cmd_texture)
-
-    p = sub.add_parser("relight", help="relight / re-pose a fit's textured reconstruction (path traced)")
-    model_arg(p)
-    p.add_argument("fit_dir", metavar="FITDIR")
-    p.add_argument("--out", required=True)
-    p.add_argument("--scene", default=None, help="a Mitsuba scene file with the $face hook (scenes/*.xml)")
-    p.add_argument("--env", default=None, help="a lat-long environment map (EXR)")
-    p.add_argument("--light", action="append", default=None, help="AZ,EL[,R,G,B] in degrees (repeatable; write --light=-40,10 for a negative azimuth)")
-    p.add_argument("--pose", action="append", default=None, help="yaw=DEG,pitch=DEG[,roll=DEG] (repeatable)")
-    p.add_argument("--turntable", type=int, default=0)
-    p.add_argument("--spp", type=int, default=None, help="samples per pixel (default 128)")
-    p.add_argument("--variant", default="auto")
-    p.set_defaults(func=cmd_relight)
-
-    p = sub.add_parser("build-model", help="PCA model from a folder of meshes or cylindrical scans")
-    p.add_argument("folder")
-    p.add_argument("--out", required=True)
-    g = p.add_mutually_exclusive_group()
-    g.add_argument("--components", type=int, default=None)
-    g.add_argument("--variance", type=float, default=None, help="variance fraction to keep, e.g. 0.98")
-    p.add_argument("--name", default="custom")
-    p.add_argument("--units", default="mm")
-    p.add_argument("--register", action="store_true",
-                   help="the folder holds raw scans (+ SCAN.ljson/.txt landmarks): register them first")
-    p.add_argument("--rounds", type=int, default=1, help="with --register: bootstrapping rounds")
-    p.add_argument("--method", choices=("nicp", "flow", "none"), default="nicp", help="with --register")
-    model_arg(p)
-    p.set_defaults(func=cmd_build_model)
-
-    p = sub.add_parser("register", help="bring a 3D scan into the model's correspondence")
-    model_arg(p)
-    p.add_argument("scan", help="scan mesh (.obj with .mtl/texture, .ply with colours, .glb)")
-    p.add_argument("--landmarks", required=True, help="68 3D landmarks (.ljson or x y z text), or 'auto'")
-    p.add_argument("--method", choices=("nicp", "flow", "none"), default="nicp",
-                   help="non-rigid refinement: optimal-step NICP (default), optic flow on cylindrical maps, none")
-    p.add_argument("--texture-size", type=int, default=1024, help="UV texture map side in pixels (0: none)")
-    p.add_argument("--quiet", action="store_true")
-    p.add_argument("--out", required=True)
-    p.set_defaults(func=cmd_register)
-
-    p = sub.add_parser("convert-model", help="convert BFM/eos/mitsuface models to the mitsuface format")
-    p.add_argument("input")
-    p.add_argument("output")
-    p.add_argument("--float16", action="store_true")
-    p.set_defaults(func=cmd_convert_model)
-
-    p = sub.add_parser("render", help="render a face into a Mitsuba scene file")
-    model_arg(p)
-    p.add_argument("params", help="render-parameter/coefficient JSON, or a mesh (.ply)")
-    p.add_argument("--scene", required=True)
-    p.add_argument("--out", required=True, help=".exr/.png, or a folder with --turntable")
-    p.add_argument("--spp", type=int, default=64)
-    p.add_argument("--width", type=int, default=None)
-    p.add_argument("--height", type=int, default=None)
-    p.add_argument("--turntable", type=int, default=0, help="render N views around the face")
-    p.add_argument("--variant", default="auto")
-    p.add_argument("--deterministic", action="store_true",
-                   help="bitwise-reproducible output: Dr.Jit on one thread (slower)")
-    p.set_defaults(func=cmd_render)
-
-    def fit_args(p):
-        model_arg(p)
-        p.add_argument("--renderer", choices=("pbr", "phong"), default="pbr")
-        p.add_argument("--schedule", default=None, help="schedule TOML file")
-        p.add_argument("--resolution", type=int, default=256, help="final fitting resolution (px)")
-        p.add_argument("--iterations-scale", type=float, default=1.0)
-        p.add_argument("--seed", type=int, default=0)
-        p.add_argument("--spp", type=int, default=32, help="samples per pixel of the output renders")
-        p.add_argument("--variant", default="auto")
-        p.add_argument("--deterministic", action="store_true",
-                       help="bitwise-identical results for a seed: Dr.Jit on one thread (slower, see README)")
-        p.add_argument("--quiet", action="store_true")
-        p.add_argument("--out", required=True)
-
-    p = sub.add_parser("fit", help="fit the model to one or more photos of one person")
-    p.add_argument("images", nargs="+")
-    p.add_argument("--landmarks", nargs="+", default=None, help=".pts per image, or 'auto' (detected)")
-    p.add_argument("--detector", choices=("auto", "mediapipe", "dlib"), default="auto",
-                   help="landmark detector for --landmarks auto (auto: MediaPipe, else the dlib extra)")
-    p.add_argument("--allow-grey", action="store_true", help="accept grey photos (colour contrast starts at 0)")
-    fit_args(p)
-    p.set_defaults(func=cmd_fit)
-
-    p = sub.add_parser("demo", help="fit the default model to the bundled portrait")
-    fit_args(p)
-    p.set_defaults(func=cmd_demo)
-
-    p = sub.add_parser("fit-batch", help="fit a dataset: a CSV manifest (image,landmarks,person) or a folder "
-                       "of images; resumable, on local warm workers or a Dask cluster")
-    p.add_argument("manifest", metavar="MANIFEST", help="CSV file (image,landmarks,person) or a folder of images")
-    p.add_argument("--landmarks", choices=("auto",), default=None,
-                   help="detect the landmarks of images without a .pts (default: the .pts beside each image)")
-    p.add_argument("--workers", type=int, default=None, help="local worker processes (default: one per 2 cores)")
-    p.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
-                   help="run the jobs on this Dask distributed scheduler instead of local workers")
-    p.add_argument("--retries", type=int, default=2, help="retries of a job that raised or whose worker died")
-    p.add_argument("--detector", choices=("auto", "mediapipe", "dlib"), default="auto",
-                   help="landmark detector for --landmarks auto")
-    p.add_argument("--allow-grey", action="store_true", help="accept grey photos (colour contrast starts at 0)")
-    fit_args(p)
-    p.set_defaults(func=cmd_fit_batch)
-    _add_common_flags(ap, sub)
-    return ap
 
 
 def _add_common_flags(ap: argparse.ArgumentParser, sub) -> None:

@@ -10,18 +10,26 @@ import numpy as np
 
 from .model.geometry import convex_hull_2d
 
-__all__ = ["resize_image", "crop_square", "face_crop", "face_region_mask", "box_blur", "soft_border",
+__all__ = ["resize_image", "crop_square", "paste_square", "face_crop", "face_region_mask", "box_blur", "soft_border",
            "composite"]
 
 
-def resize_image(image: np.ndarray, width: int, height: int) -> np.ndarray:
-    """Area-average resize of a linear (H, W[, C]) float image."""
+def resize_image(image: np.ndarray, width: int, height: int, *, method: str = "area") -> np.ndarray:
+    """Resize a linear (H, W[, C]) float image to ``width`` x ``height``, float32.
+
+    ``method``: ``"area"`` averages the source pixels each output pixel covers (for
+    shrinking; enlarging with it repeats pixels), ``"bilinear"`` interpolates (for enlarging
+    a render to the photo's resolution).
+    """
     from PIL import Image
 
+    if method not in ("area", "bilinear"):
+        raise ValueError(f"method must be 'area' or 'bilinear', got {method!r}")
     img = np.asarray(image, np.float32)
     chans = img[..., None] if img.ndim == 2 else img
+    filt = Image.BOX if method == "area" else Image.BILINEAR
     out = np.stack([np.asarray(Image.fromarray(np.ascontiguousarray(chans[..., c]), mode="F")
-                               .resize((width, height), Image.BOX)) for c in range(chans.shape[-1])], -1)
+                               .resize((width, height), filt)) for c in range(chans.shape[-1])], -1)
     return out[..., 0] if img.ndim == 2 else out
 
 
@@ -67,7 +75,8 @@ def face_crop(landmarks: np.ndarray, width: int, height: int, *, scale: float = 
 
 
 def crop_square(image: np.ndarray, x0: int, y0: int, size: int) -> tuple[np.ndarray, np.ndarray]:
-    """The crop (zero outside the photo) and its in-photo mask."""
+    """The ``size`` x ``size`` crop with its top-left corner at ``(x0, y0)`` (zero outside
+    the photo) and its in-photo mask (H, W) float32."""
     h, w = image.shape[:2]
     out = np.zeros((size, size) + image.shape[2:], np.float32)
     inside = np.zeros((size, size), np.float32)
@@ -77,6 +86,19 @@ def crop_square(image: np.ndarray, x0: int, y0: int, size: int) -> tuple[np.ndar
         out[ys - y0:ye - y0, xs - x0:xe - x0] = image[ys:ye, xs:xe]
         inside[ys - y0:ye - y0, xs - x0:xe - x0] = 1.0
     return out, inside
+
+
+def paste_square(image: np.ndarray, patch: np.ndarray, x0: int, y0: int) -> np.ndarray:
+    """A copy of ``image`` with the square ``patch`` put at ``(x0, y0)`` (the inverse of
+    :func:`crop_square`: the part of the patch outside the image is dropped)."""
+    out = np.array(image, np.float32, copy=True)
+    h, w = out.shape[:2]
+    size = patch.shape[0]
+    xs, ys = max(0, x0), max(0, y0)
+    xe, ye = min(w, x0 + size), min(h, y0 + size)
+    if xe > xs and ye > ys:
+        out[ys:ye, xs:xe] = patch[ys - y0:ye - y0, xs - x0:xe - x0]
+    return out
 
 
 def box_blur(img: np.ndarray, radius: int) -> np.ndarray:

@@ -8,7 +8,7 @@ if ! ls /usr/lib/*-linux-gnu/libLLVM-1[7-9].so* /usr/lib/*-linux-gnu/libLLVM-2*.
   if command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then
     apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libllvm19
   else
-    echo "mitsuface needs libLLVM 16 or newer (Debian/Ubuntu: apt-get install libllvm19)" >&2
+    echo "mitsuface needs libLLVM 17 or newer (Debian/Ubuntu: apt-get install libllvm19)" >&2
   fi
 fi
 python3 -m venv .venv

@@ -1,4 +1,8 @@
-"""Shared fixtures: a tiny seeded morphable model and the location of ../shared data."""
+"""Shared fixtures: the Mitsuba variant, a tiny seeded morphable model, the location of ../shared data.
+
+Tests marked ``slow`` (whole fits, command lines that fit, registrations) still run in CI
+and in the README's test command; ``-m "not slow"`` leaves them out for a quick check.
+"""
 from __future__ import annotations
 
 import os as _os
@@ -91,6 +95,16 @@ def make_grid_face(nx: int = 12, ny: int = 14, seed: int = 0, k_shape: int = 6, 
     return MorphableModel(shape=shape, color=color, triangles=tris, expressions=expr,
                           landmark_names=IBUG68_NAMES, landmark_vertices=lm_idx, segments=seg,
                           metadata={"name": "tiny-grid", "units": "mm", "licence": "test fixture"})
+
+
+@pytest.fixture(scope="session")
+def variant() -> str:
+    """The Mitsuba variant every rendering test runs under, chosen once per session:
+    ``llvm_ad_rgb`` (the CPU variant CI has) unless ``MITSUFACE_TEST_VARIANT`` names another
+    (e.g. ``cuda`` on a machine with a GPU).  Importing mitsuface selects none by itself."""
+    from mitsuface.render import choose_variant
+
+    return choose_variant(os.environ.get("MITSUFACE_TEST_VARIANT", "llvm"))
 
 
 @pytest.fixture(scope="session")

@@ -134,6 +134,7 @@ def local_run(data):
     return {"out": out, "rc": proc.returncode, "stdout": stdout, "stderr": stderr, "killed": killed}
 
 
+@pytest.mark.slow
 def test_local_pool_matches_sequential_fits_and_survives_a_killed_worker_and_a_corrupt_photo(data, local_run):
     out, rc, stderr = local_run["out"], local_run["rc"], local_run["stderr"]
     assert rc == 1, stderr  # some job failed
@@ -163,6 +164,7 @@ def test_local_pool_matches_sequential_fits_and_survives_a_killed_worker_and_a_c
     assert json.loads(rows[0]["options"])["seed"] == 0
 
 
+@pytest.mark.slow
 def test_a_rerun_skips_complete_jobs_and_checks_their_key(data, local_run):
     """The rerun goes to a Dask scheduler by its address (``--scheduler tcp://...``): only delta runs."""
     distributed = pytest.importorskip("distributed")
@@ -199,6 +201,7 @@ def test_a_rerun_skips_complete_jobs_and_checks_their_key(data, local_run):
     assert not is_complete(out / "alpha", dict(key, inputs=[{**key["inputs"][0], "image_sha256": "0" * 64}]))
 
 
+@pytest.mark.slow
 def test_dask_cluster_matches_sequential_fits_and_records_a_killed_worker(data, tmp_path):
     distributed = pytest.importorskip("distributed")
     from mitsuface.batch.coordinator import FitOptions, fit_batch
@@ -226,6 +229,7 @@ def test_dask_cluster_matches_sequential_fits_and_records_a_killed_worker(data, 
     _no_temporaries(out)
 
 
+@pytest.mark.slow
 def test_ctrl_c_leaves_complete_results_and_the_rerun_does_only_the_missing_jobs(data, tmp_path):
     out = tmp_path / "interrupted"
     args = ["--out", out, "--workers", 1, "--schedule", data["schedule"], *FIT_FLAGS]

@@ -32,6 +32,7 @@ def test_info_and_sample(tmp_path):
     assert np.abs(meshes[0].vertices - meshes[1].vertices).max() > 1.0  # distinct faces (mm)
 
 
+@pytest.mark.slow
 def test_edit_and_caricature(tmp_path):
     run("sample", "-n", 1, "--seed", 3, "--out", tmp_path)
     face = tmp_path / "face_000.json"
@@ -41,9 +42,12 @@ def test_edit_and_caricature(tmp_path):
 
     a, b = load_mesh(tmp_path / "face_000.ply"), load_mesh(tmp_path / "heavy.ply")
     assert np.abs(a.vertices - b.vertices).max() > 1.0
-    assert (tmp_path / "caricature_-1.00.ply").exists()
+    assert (tmp_path / "face_000_caricature_-1.00.ply").exists()  # named after the input
     r = run("edit", face, "--attribute", "wings=1", "--out", tmp_path, check=False)
     assert r.returncode == 2 and "wings" in r.stderr
+    before = face.read_bytes()  # an output never replaces an input
+    r = run("edit", face, "--attribute", "fullness=1", "--out", tmp_path, "--name", "face_000", check=False)
+    assert r.returncode == 2 and "face_000.json" in r.stderr and face.read_bytes() == before
 
 
 SCHEDULE = QUICK_COARSE_STAGE + """[[stage]]
@@ -56,6 +60,7 @@ segmented = true
 """
 
 
+@pytest.mark.slow
 def test_fit_writes_all_outputs(tmp_path):
     sched = tmp_path / "s.toml"
     sched.write_text(SCHEDULE)
@@ -129,18 +134,20 @@ def test_landmark_file_with_wrong_count(tmp_path):
         load_photo(data_path("astronaut.png"), pts)
 
 
+@pytest.mark.slow
 def test_no_limits_lifts_a_limit_and_debug_goes_anywhere(tmp_path):
     run("sample", "-n", 1, "--seed", 2, "--out", tmp_path)
     face = tmp_path / "face_000.json"
     r = run("caricature", face, "--factor", 25, "--out", tmp_path, check=False)
     assert r.returncode == 2 and "--factor" in r.stderr and "--no-limits" in r.stderr
-    assert not (tmp_path / "caricature_+25.00.ply").exists()
+    assert not (tmp_path / "face_000_caricature_+25.00.ply").exists()
     run("caricature", face, "--factor", 25, "--no-limits", "--out", tmp_path)
-    assert (tmp_path / "caricature_+25.00.ply").exists()
+    assert (tmp_path / "face_000_caricature_+25.00.ply").exists()
     assert json.loads(run("--debug", "info").stdout)["has_ibug68"]
     assert json.loads(run("info", "--debug").stdout)["has_ibug68"]
 
 
+@pytest.mark.slow
 def test_render_deterministic_is_bitwise_repeatable(tmp_path):
     run("sample", "-n", 1, "--seed", 4, "--out", tmp_path)
     scene = Path(__file__).resolve().parents[1] / "scenes" / "studio.xml"

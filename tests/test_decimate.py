@@ -45,10 +45,7 @@ def test_decimated_model_has_the_same_coefficients_and_landmarks(default_model):
     assert np.all(np.min(np.linalg.norm(dv[::10, None] - full[None], axis=2), axis=1) < 1e-3)
 
 
-def test_decimated_mesh_renders_like_the_full_one_at_low_resolution(default_model):
-    from mitsuface.render import choose_variant
-
-    choose_variant("llvm")
+def test_decimated_mesh_renders_like_the_full_one_at_low_resolution(default_model, variant):
     from mitsuface.params import Camera, Illumination, Pose, RenderParameters
     from mitsuface.render.face_renderer import FaceRenderer, RenderSettings
 

@@ -17,11 +17,9 @@ TEETH_YELLOW = (0.50, 0.42, 0.20)
 
 
 @pytest.fixture(scope="module")
-def model():
+def model(variant):
     from mitsuface.data import load_default_model
-    from mitsuface.render.variant import choose_variant
 
-    choose_variant()
     return load_default_model()
 
 

@@ -12,13 +12,6 @@ from mitsuface.model import FaceCoefficients
 from mitsuface.params import Camera, Illumination, Pose, RenderParameters, project_points
 
 
-@pytest.fixture(scope="module")
-def variant():
-    from mitsuface.render import choose_variant
-
-    return choose_variant("llvm")
-
-
 CAM = Camera(48, 48, 110.0)
 TRUE_LIGHT = Illumination((0.35, 0.35, 0.35), (2.0, 2.0, 2.0), 0.5, 0.3)
 
@@ -73,6 +66,7 @@ def test_recovery_reduces_shape_and_image_error(variant, tiny_model):
     assert np.mean(last) < 0.5 * np.mean(first), (first, last)
 
 
+@pytest.mark.slow
 def test_multi_image_shares_identity_better(variant, tiny_model):
     from mitsuface.fit.optimize import fit
 

@@ -22,13 +22,6 @@ from mitsuface.model import FaceCoefficients
 from mitsuface.params import Camera, ColorTransform, Illumination, Pose, RenderParameters, project_points
 
 
-@pytest.fixture(scope="module")
-def variant():
-    from mitsuface.render import choose_variant
-
-    return choose_variant("llvm")
-
-
 # ------------------------------------------------------------ FD of the energy
 RES = 40
 CAM = Camera(RES, RES, 200.0)  # the view lies inside the tiny face: no silhouette (see test_render_gradients)
@@ -209,6 +202,7 @@ def _landmarks(model, p):
     return project_points(p.pose.transform(model.vertices(p.coefficients)[model.ibug68]), p.camera)
 
 
+@pytest.mark.slow
 def test_neutral_face_with_texture_detail_stays_neutral(variant, default_model):
     from mitsuface.fit.photos import Photo, fit_photos
 
@@ -230,6 +224,7 @@ def test_neutral_face_with_texture_detail_stays_neutral(variant, default_model):
         assert e.best_energy <= e.start_energy
 
 
+@pytest.mark.slow
 def test_occluder_leaves_the_shape_close_to_the_unoccluded_fit(variant, default_model):
     from mitsuface.fit.photos import Photo, fit_photos
 

@@ -21,13 +21,6 @@ from mitsuface.params import Camera, Illumination, Pose, RenderParameters, proje
 GEO = ("shape", "expression", "rotation", "translation", "color", "ambient", "directed", "light", "offsets")
 
 
-@pytest.fixture(scope="module")
-def variant():
-    from mitsuface.render import choose_variant
-
-    return choose_variant("llvm")
-
-
 def _setup(model, renderer="pbr", res=40):
     from mitsuface.fit.optimize import FitTarget
     from mitsuface.render.face_renderer import FaceRenderer, RenderSettings
@@ -78,6 +71,7 @@ def test_frozen_iteration_equals_the_eager_one(variant, tiny_model, renderer):
     assert len({round(frozen(x, 0)[0], 6) for x in states[:3]}) == 3
 
 
+@pytest.mark.slow
 def test_a_new_resolution_or_free_set_records_anew(variant, tiny_model):
     from mitsuface.fit.optimize import frozen_recordings, stage_gradient
 

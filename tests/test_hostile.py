@@ -581,6 +581,7 @@ def test_exif_orientation_applied_and_recorded(ws, earlier_fit):
     assert err < 25.0
 
 
+@pytest.mark.slow
 def test_rerun_replaces_the_result_as_a_set(ws, earlier_fit, tmp_path):
     out = tmp_path / "fit"
     shutil.copytree(earlier_fit, out)
@@ -642,6 +643,7 @@ class _Stderr:
 
 @pytest.mark.parametrize("when", ["fitting", "writing"])
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+@pytest.mark.slow
 def test_interrupted_fit_keeps_the_earlier_result(ws, earlier_fit, tmp_path, sig, when):
     out = tmp_path / "fit"
     shutil.copytree(earlier_fit, out)
@@ -672,6 +674,7 @@ def test_interrupted_fit_keeps_the_earlier_result(ws, earlier_fit, tmp_path, sig
 
 
 # ------------------------------------------------------------------ reproducibility
+@pytest.mark.slow
 def test_deterministic_fits_are_bitwise_identical(ws, tmp_path):
     outs = []
     for i in range(2):

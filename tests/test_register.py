@@ -160,6 +160,7 @@ def test_bad_scans_and_landmarks_are_refused(tmp_path, model):
 
 
 # ---------------------------------------------------------------- synthetic recovery
+@pytest.mark.slow
 def test_registration_recovers_correspondence_on_synthetic_scans(model):
     """Scans of random faces with their own topology, noise and frame (metres for one of them):
     the registered vertices lie within 1 mm (median) of the true ones."""
@@ -185,6 +186,7 @@ def test_registration_recovers_correspondence_on_synthetic_scans(model):
         assert r.color_valid[region].mean() > 0.7  # the cylinder scanner cannot see under the nose and chin
 
 
+@pytest.mark.slow
 def test_bootstrapped_model_recovers_the_generating_subspace(model):
     """Scans from K components of the default model, registered to the whole model (its 56
     components free in the model fit) and bootstrapped one round: the rebuilt model's K
@@ -217,6 +219,7 @@ BOOTSTRAP_MAX_ANGLE_DEG = 7.0
 
 
 # ---------------------------------------------------------------- the real scan, through the CLI
+@pytest.mark.slow
 def test_cli_registers_the_real_scan(tmp_path):
     scan = shared_file("scans/james/james.obj")
     lms = shared_file("scans/james/james.ljson")
@@ -251,6 +254,7 @@ def test_cli_registers_the_real_scan(tmp_path):
     assert np.median(np.linalg.norm(reg_mesh.vertices[model.ibug68] - L, axis=1)) < 8.0
 
 
+@pytest.mark.slow
 def test_cli_refuses_bad_landmarks_and_keeps_outputs(tmp_path):
     scan = shared_file("scans/james/james.obj")
     bad = tmp_path / "bad.txt"
@@ -263,6 +267,7 @@ def test_cli_refuses_bad_landmarks_and_keeps_outputs(tmp_path):
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_cli_build_model_register_skips_bad_scans(tmp_path, model):
     """build-model --register on a folder of raw scans: one without landmarks is reported and skipped."""
     rng = np.random.default_rng(7)

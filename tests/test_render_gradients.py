@@ -205,13 +205,6 @@ def setups(variant, tiny_model):
     _SETUPS.clear()
 
 
-@pytest.fixture(scope="session")
-def variant():
-    from mitsuface.render import choose_variant
-
-    return choose_variant()
-
-
 def _case_params():
     return [pytest.param(c.name, k, i, id=f"{c.name}-{k}[{i}]",
                          marks=[pytest.mark.slow] if c.spp > 64 else [])

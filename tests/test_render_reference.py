@@ -193,13 +193,6 @@ def measure_noise(case: RefCase, model) -> tuple[float, float, float]:
 
 
 # ------------------------------------------------------------------- tests
-@pytest.fixture(scope="module")
-def variant():
-    from mitsuface.render import choose_variant
-
-    return choose_variant()
-
-
 def _model_or_skip(case: RefCase, tiny_model):
     if case.model == "tiny":
         return tiny_model

@@ -16,13 +16,6 @@ W, H, SPP = 64, 48, 4
 
 
 @pytest.fixture(scope="module")
-def variant():
-    from mitsuface.render import choose_variant
-
-    return choose_variant()
-
-
-@pytest.fixture(scope="module")
 def away_mesh(tiny_model, tmp_path_factory):
     """The tiny model's mean face moved 100 m to the side (out of every scene's view)."""
     from mitsuface.io.mesh import save_mesh

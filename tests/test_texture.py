@@ -17,13 +17,6 @@ TEX_RES = 256
 
 
 @pytest.fixture(scope="module")
-def variant():
-    from mitsuface.render.variant import choose_variant
-
-    return choose_variant()
-
-
-@pytest.fixture(scope="module")
 def model():
     from mitsuface.data import load_default_model
 

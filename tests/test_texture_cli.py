@@ -15,16 +15,14 @@ run = run_cli
 
 
 @pytest.fixture(scope="module")
-def fit_dir(tmp_path_factory):
+def fit_dir(tmp_path_factory, variant):
     """params.json, summary.json, landmarks.pts and the photo (a 96^2 render) of a face."""
     from mitsuface.data import load_default_model
     from mitsuface.io.image import write_png
     from mitsuface.io.landmarks import write_pts
     from mitsuface.params import project_landmarks
     from mitsuface.render.face_renderer import FaceRenderer, RenderSettings
-    from mitsuface.render.variant import choose_variant
 
-    choose_variant()
     m = load_default_model()
     rng = np.random.default_rng(1)
     c = FaceCoefficients(rng.normal(size=m.shape.n_components).astype(np.float32) * 0.5,
@@ -41,6 +39,7 @@ def fit_dir(tmp_path_factory):
     return d
 
 
+@pytest.mark.slow
 def test_texture_relight_edit(fit_dir, tmp_path):
     run("texture", fit_dir, "--texture-size", 128, "--ambient-spp", 8, "--refine", 2)
     for name in ("albedo.exr", "albedo.png", "confidence.png", "lit.png", "face.obj", "face.mtl", "face.png",
@@ -55,24 +54,34 @@ def test_texture_relight_edit(fit_dir, tmp_path):
     out = tmp_path / "relit"
     run("relight", fit_dir, "--out", out, "--light", "60,20", "--light=-40,10,1,0.5,0.3",
         "--pose", "yaw=30,pitch=5", "--turntable", 2, "--spp", 4)
-    for name in ("params.json", "relit.png", "relit.exr", "composite.png", "pose_000.png", "turntable.png"):
+    for name in ("params.json", "relit.png", "relit.exr", "composite.png", "composite_face.png", "pose_000.png",
+                 "turntable.png"):
         assert (out / name).is_file(), name
     from mitsuface.io.image import read_image
 
-    comp, relit = read_image(out / "composite.png"), read_image(out / "relit.png")
-    assert comp.shape == relit.shape and comp.shape[0] >= 64 and relit.max() > 0.05
+    photo = read_image(fit_dir.parent / "photo.png")
+    comp, face, relit = (read_image(out / n) for n in ("composite.png", "composite_face.png", "relit.png"))
+    assert comp.shape == photo.shape  # the photo relit at its own size, not a crop of it
+    assert face.shape == relit.shape and face.shape[0] < photo.shape[0] and relit.max() > 0.05
+    assert np.abs(comp - photo)[:4].max() < 1e-6  # away from the face the photo is untouched
+    assert np.abs(comp - photo).max() > 0.02  # and the face is relit
+    single = tmp_path / "relit_one.png"  # --out an image: that image, the composite
+    run("relight", fit_dir, "--out", single, "--light", "60,20", "--spp", 4)
+    assert single.is_file() and read_image(single).shape == photo.shape
+    r = run("relight", fit_dir, "--out", tmp_path / "turn.png", "--turntable", 2, check=False)
+    assert r.returncode == 2 and "folder" in r.stderr and not (tmp_path / "turn.png").exists()
     ed = tmp_path / "edit"
     run("edit", fit_dir, "--attribute", "fullness=1.5", "--expression", "jawOpen=0.5", "--out", ed,
         "--spp", 4, "--sheet")
-    for name in ("edited.png", "edited.json", "edited_mesh.obj", "sheet.png"):
+    for name in ("edited.png", "edited_face.png", "edited.json", "edited_mesh.obj", "edited_sheet.png"):
         assert (ed / name).is_file(), name
-    from mitsuface.io.image import read_image
-
-    assert read_image(ed / "edited.png").shape == comp.shape  # the composite, not the mesh's texture
+    assert read_image(ed / "edited.png").shape == photo.shape  # the composite, not the mesh's texture
+    assert read_image(ed / "edited_sheet.png").shape[1] == 2 * 320  # the original and the edit asked for
     e = json.loads((ed / "edited.json").read_text())
     assert max(e["coefficients"]["expression"]) == pytest.approx(0.5)
 
 
+@pytest.mark.slow
 def test_bad_fit_dir_is_a_clear_error(tmp_path, fit_dir):
     r = run("relight", tmp_path, "--out", tmp_path / "o", check=False)
     assert r.returncode == 2 and "params.json" in r.stderr and not (tmp_path / "o").exists()
@@ -105,6 +114,7 @@ def test_bad_fit_dir_is_a_clear_error(tmp_path, fit_dir):
     assert not (tmp_path / "o4").exists()
 
 
+@pytest.mark.slow
 def test_edit_json_form_still_works(tmp_path):
     run("sample", "-n", 1, "--out", tmp_path)
     run("edit", tmp_path / "face_000.json", "--attribute", "fullness=2", "--out", tmp_path, "--name", "heavier")

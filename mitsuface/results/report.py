@@ -15,7 +15,7 @@ from ..io.image import srgb_decode
 from ..model.morphable import MorphableModel
 from ..params import Camera, Pose, RenderParameters
 
-__all__ = ["report_image", "novel_view", "view_camera", "novel_views", "NOVEL_VIEW_AZIMUTHS_RAD",
+__all__ = ["report_image", "label_tile", "novel_view", "view_camera", "novel_views", "NOVEL_VIEW_AZIMUTHS_RAD",
            "REPORT_TILE", "NOVEL_VIEW_SPP_FACTOR", "BACKGROUND"]
 
 BACKGROUND = 0.18
@@ -88,6 +88,17 @@ def _curves(history, width: int, height: int) -> np.ndarray:
                        fill=colours[h.stage_index % len(colours)])
         d.text((10, height - 16), f"log10 E: {lo:.2f} .. {hi:.2f}", fill=(0, 0, 0))
     return srgb_decode(np.asarray(im, np.float32) / 255.0).astype(np.float32)
+
+
+def label_tile(img: np.ndarray, text: str, bar_px: int = 22) -> np.ndarray:
+    """``img`` (linear RGB) with a dark bar above it holding ``text``."""
+    from PIL import Image, ImageDraw
+
+    w = img.shape[1]
+    bar = Image.new("RGB", (w, bar_px), (24, 24, 24))
+    ImageDraw.Draw(bar).text((6, 5), text[: max(1, w // 6)], fill=(235, 235, 235))
+    return np.concatenate([srgb_decode(np.asarray(bar, np.float32) / 255.0).astype(np.float32),
+                           np.asarray(img, np.float32)], axis=0)
 
 
 def report_image(photo: np.ndarray, fit_rgb: np.ndarray, alpha: np.ndarray, views: list[np.ndarray],

@@ -77,12 +77,15 @@ def load_photos(images: Sequence, landmarks: Sequence[str], options: FitOptions)
 
 
 def fit_and_write(model, photos, images: Sequence, out, options: FitOptions, schedule, *,
-                  callback: Callable | None = None,
+                  callback: Callable | None = None, on_phase: Callable[[str, float], None] | None = None,
                   extra_files: Mapping[str, Callable[[Path, dict], object]] | None = None) -> tuple[dict, dict]:
     """Fit ``photos`` (one person) and write the result folder ``out`` as a set.
 
     Args:
         images: the photos' files (their EXIF orientation is recorded in the summary).
+        callback: receives every iteration's :class:`~mitsuface.fit.loop.FitEvent`.
+        on_phase: ``on_phase(name, seconds)`` after the fit and after each phase of writing
+            its outputs (the times also go into ``summary.json``'s ``phase_seconds``).
         extra_files: name -> writer(path, summary) of more files written inside the same
             atomic step (a batch job's ``job.json``).
     Returns:
@@ -91,16 +94,25 @@ def fit_and_write(model, photos, images: Sequence, out, options: FitOptions, sch
     from ..fit.photos import fit_photos  # (Dr.Jit: not imported by a batch's coordinator)
     from .write import write_fit_folder
 
+    phases: dict[str, float] = {}
+
+    def phase(name: str, seconds: float) -> None:
+        phases[name] = round(phases.get(name, 0.0) + seconds, 2)
+        if on_phase is not None:
+            on_phase(name, seconds)
+
     t0 = time.perf_counter()
     pf = fit_photos(model, photos, renderer=options.renderer, schedule=schedule, seed=options.seed,
                     callback=callback)
-    summary = fit_summary(model, pf, time.perf_counter() - t0)
-    summary["deterministic"] = bool(options.deterministic)
-    summary["seed"] = int(options.seed)
+    seconds = time.perf_counter() - t0
+    phase("fit", seconds)
+    summary = fit_summary(model, pf, seconds)
+    summary.update(deterministic=bool(options.deterministic), seed=int(options.seed), phase_seconds=phases)
     for entry, img in zip(summary["images"], images):
         entry["exif_orientation"] = exif_orientation(img)  # applied on reading (1 = none)
     writers = {SUMMARY_FILE: lambda path: path.write_text(json.dumps(summary, indent=1))}
     for name, w in (extra_files or {}).items():
         writers[name] = lambda path, w=w: w(path, summary)
-    files = write_fit_folder(model, pf, out, renderer=options.renderer, spp=options.spp, extra_files=writers)
+    files = write_fit_folder(model, pf, out, renderer=options.renderer, spp=options.spp, extra_files=writers,
+                             on_phase=phase)
     return files, summary

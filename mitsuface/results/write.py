@@ -11,6 +11,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import shutil
+import time
+from contextlib import contextmanager
 from functools import partial
 from pathlib import Path
 from typing import Callable, Mapping
@@ -37,36 +39,51 @@ OUTPUT_RESOLUTION = 512
 """Longer side of the output renders (px)."""
 
 
+@contextmanager
+def _timed(on_phase, name: str):
+    """Report ``name`` and its wall time to ``on_phase`` once the block has run."""
+    t0 = time.perf_counter()
+    yield
+    if on_phase is not None:
+        on_phase(name, time.perf_counter() - t0)
+
+
 def write_fit_folder(model: MorphableModel, pf, out, *, renderer: str = "pbr", final_integrator: str = "path",
-                     spp: int = 32, extra_files: Mapping[str, Callable[[Path], object]] | None = None
-                     ) -> dict[str, Path]:
+                     spp: int = 32, extra_files: Mapping[str, Callable[[Path], object]] | None = None,
+                     on_phase: Callable[[str, float], None] | None = None) -> dict[str, Path]:
     """Render and write all outputs of a :class:`mitsuface.fit.photos.PhotoFit` as the
     folder ``out`` (see the module docstring).
 
     Args:
         extra_files: name -> writer(path) of more files written inside the same atomic
-            step (the CLI's ``summary.json``).
+            step (the CLI's ``summary.json``), after every other file.
+        on_phase: ``on_phase(name, seconds)`` after each phase (texture, renders, novel
+            views, report and files).
     Returns:
         name -> final path of every file written.
     """
     out = Path(out)
     with atomic_folder(out) as tmp:
         p0 = pf.result.params[0]
-        V, C = model.vertices(p0.coefficients), model.colors(p0.coefficients)
-        save_mesh(tmp / "face.ply", V, model.triangles, colors=C)
-        save_mesh(tmp / "face.obj", V, model.triangles, colors=C, texcoords=model.texcoords,
-                  face_texcoords=model.face_texcoords)  # replaced by the textured one below, if any
         textured = None
+        with _timed(on_phase, "meshes"):
+            V, C = model.vertices(p0.coefficients), model.colors(p0.coefficients)
+            save_mesh(tmp / "face.ply", V, model.triangles, colors=C)
+            save_mesh(tmp / "face.obj", V, model.triangles, colors=C, texcoords=model.texcoords,
+                      face_texcoords=model.face_texcoords)  # replaced by the textured one below, if any
         if model.texcoords is not None:  # albedo/confidence/lit textures, textured OBJ and GLB, scene.xml
-            ex, extras = fit_texture(model, pf, renderer=renderer)
-            write_texture_files(model, ex, p0, tmp, renderer=renderer, extras=extras)
+            with _timed(on_phase, "texture extraction"):
+                ex, extras = fit_texture(model, pf, renderer=renderer)
+            with _timed(on_phase, "texture files and exports"):
+                write_texture_files(model, ex, p0, tmp, renderer=renderer, extras=extras)
             textured = (ex.albedo, extras.colors if extras.colors.shape[0] else None)
         integrator = final_integrator if renderer == "pbr" else "direct"
         for i, (photo, p) in enumerate(zip(pf.photos, pf.result.params)):
             files = _photo_files(model, photo, p, i, pf.result.history, renderer=renderer, integrator=integrator,
-                                 spp=spp, textured=textured)
-            for name, writer in files.items():
-                writer(tmp / image_file(name, i))
+                                 spp=spp, textured=textured, on_phase=on_phase)
+            with _timed(on_phase, "report and images"):
+                for name, writer in files.items():
+                    writer(tmp / image_file(name, i))
         for name, writer in (extra_files or {}).items():
             writer(tmp / name)
         names = sorted(e.name for e in tmp.iterdir())
@@ -74,7 +91,7 @@ def write_fit_folder(model: MorphableModel, pf, out, *, renderer: str = "pbr", f
 
 
 def _photo_files(model: MorphableModel, photo, p: RenderParameters, i: int, history, *, renderer: str,
-                 integrator: str, spp: int, textured) -> dict[str, Callable[[Path], object]]:
+                 integrator: str, spp: int, textured, on_phase=None) -> dict[str, Callable[[Path], object]]:
     """Photo ``i``'s files (name for the first photo -> writer): its parameters and
     landmarks, the fit's render over the photo, its residual, the novel views and the report.
 
@@ -86,16 +103,18 @@ def _photo_files(model: MorphableModel, photo, p: RenderParameters, i: int, hist
     h, w = photo.image.shape[:2]
     cam = p.camera.at_longer_side(min(OUTPUT_RESOLUTION, max(w, h)))
     pr = p.replace(camera=cam)
-    r = FaceRenderer(model, cam, RenderSettings(renderer=renderer, integrator=integrator, spp=spp,
-                                                pixel_filter="gaussian", segmented=p.coefficients.segmented))
-    rgb, alpha = r.render_numpy(pr, spp=spp)
-    aov = r.aovs_numpy(pr)
+    with _timed(on_phase, "fit renders"):
+        r = FaceRenderer(model, cam, RenderSettings(renderer=renderer, integrator=integrator, spp=spp,
+                                                    pixel_filter="gaussian", segmented=p.coefficients.segmented))
+        rgb, alpha = r.render_numpy(pr, spp=spp)
+        aov = r.aovs_numpy(pr)
     photo_small = resize_image(photo.image, cam.width_px, cam.height_px)
     box = face_crop(photo.landmarks * cam.width_px / w, cam.width_px, cam.height_px)
     over = alpha[..., None] * rgb + (1 - alpha[..., None]) * photo_small
     resid = np.abs(rgb - photo_small) * alpha[..., None]
     vcam = view_camera(model, p)
     view_spp = spp * NOVEL_VIEW_SPP_FACTOR
+    t_views = time.perf_counter()
     recon = None
     if textured is not None:  # the reconstruction: extracted texture, eyes, mouth and teeth, path traced
         from ..render.relight import render_textured
@@ -115,6 +134,8 @@ def _photo_files(model: MorphableModel, photo, p: RenderParameters, i: int, hist
             renderer=renderer, integrator=integrator, spp=view_spp, pixel_filter="gaussian",
             segmented=p.coefficients.segmented)).render_numpy, spp=view_spp)
     views = novel_views(view, p, vcam)
+    if on_phase is not None:
+        on_phase("novel views", time.perf_counter() - t_views)
     return {
         "params.json": lambda path: p.save(path),
         "landmarks.pts": lambda path: write_pts(path, project_landmarks(model, p)),

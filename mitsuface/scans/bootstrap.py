@@ -21,15 +21,25 @@ from ..model.build import Exemplars, build_model
 from ..model.morphable import MorphableModel
 from .register import Registration, RegistrationSettings, register_scan
 
-__all__ = ["bootstrap_model", "build_model_from_scans"]
+__all__ = ["bootstrap_model", "build_model_from_scans", "scan_files", "landmark_file", "MIN_SCANS"]
 
 
-def _landmark_file(scan: Path) -> Path | None:
+MIN_SCANS = 3
+"""Registered scans a bootstrapped model needs at the least."""
+
+
+def landmark_file(scan: Path) -> Path | None:
+    """The 3D landmark file beside a scan (``SCAN.ljson``, ``SCAN.txt`` ...), or None."""
     for suffix in (".ljson", ".lm3.txt", ".txt", ".landmarks.txt"):
         for cand in (scan.with_suffix(suffix), scan.parent / (scan.stem + suffix)):
             if cand.is_file():
                 return cand
     return None
+
+
+def scan_files(folder) -> list[Path]:
+    """The scans (``.obj/.ply/.glb``) of a folder, sorted by name."""
+    return sorted(p for p in Path(folder).iterdir() if p.suffix.lower() in SCAN_SUFFIXES and not p.name.startswith("."))
 
 
 def build_model_from_scans(folder, reference: MorphableModel, *, rounds: int = 1, n_components: int | None = None,
@@ -51,13 +61,13 @@ def build_model_from_scans(folder, reference: MorphableModel, *, rounds: int = 1
     folder = Path(folder)
     if not folder.is_dir():
         raise InputFileError(folder, "a folder of scans with their landmark files", "no such folder")
-    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in SCAN_SUFFIXES and not p.name.startswith("."))
+    files = scan_files(folder)
     if not files:
         raise InputFileError(folder, f"scans ({', '.join(SCAN_SUFFIXES)}) with landmark files", "none")
     report_lines = []
     scans, lms, names = [], [], []
     for i, f in enumerate(files):
-        lf = _landmark_file(f)
+        lf = landmark_file(f)
         try:
             if lf is None:
                 raise InputFileError(f, f"a landmark file {f.stem}.ljson or {f.stem}.txt beside it", "none")
@@ -134,8 +144,8 @@ def bootstrap_model(reference: MorphableModel, scans: Sequence, landmarks: Seque
             if progress:
                 progress(f"round {r}: registering", (i + 1) / len(scans))
         good = [x for x in results if isinstance(x, Registration)]
-        if len(good) < 3:
-            raise ValueError(f"only {len(good)} of {len(scans)} scans registered; a model needs at least 3")
+        if len(good) < MIN_SCANS:
+            raise ValueError(f"only {len(good)} of {len(scans)} scans registered; a model needs at least {MIN_SCANS}")
         V = np.stack([x.vertices for x in good])
         has_colour = all(np.any(x.color_valid) for x in good)
         C = _colour_exemplars(good, reference) if has_colour else None
