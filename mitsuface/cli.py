@@ -147,14 +147,18 @@ class PhaseLog:
             b.open = n != ev.iterations
             if n == ev.iterations:
                 print(file=b.stream)
-        elif n == ev.iterations:
-            print(f"{ev.stage:>9s} {ev.iterations} iterations  E={ev.energy:10.2f}  {ev.elapsed_s:6.1f}s",
-                  file=b.stream)
+        else:  # a log: one line as a stage starts, one as it ends
+            if ev.stage != b.stage:
+                b.stage = ev.stage
+                print(f"{ev.stage:>9s}: started, {ev.iterations} iterations", file=b.stream, flush=True)
+            if n == ev.iterations:
+                print(f"{ev.stage:>9s}: {ev.iterations} iterations  E={ev.energy:10.2f}  {ev.elapsed_s:6.1f}s",
+                      file=b.stream, flush=True)
 
     def phase(self, name: str, seconds: float) -> None:
         if self.bar.enabled:
             self.bar.close()
-            print(f"{name:>24s} {seconds:6.1f}s", file=self.bar.stream)
+            print(f"{name:>24s} {seconds:6.1f}s", file=self.bar.stream, flush=True)
 
     def close(self) -> None:
         self.bar.close()

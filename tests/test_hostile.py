@@ -652,7 +652,7 @@ def test_interrupted_fit_keeps_the_earlier_result(ws, earlier_fit, tmp_path, sig
         (tmp_path / "long.toml").write_text(LONG_SCHEDULE)
         proc = _start_fit(ws, out, tmp_path / "long.toml")
         err = _Stderr(proc)
-        err.wait_for("coarse [")  # the progress bar of the first stage: it is fitting
+        err.wait_for("coarse: started")  # the first stage's progress line (stderr is no terminal): it is fitting
         time.sleep(1.0)
     else:
         proc = _start_fit(ws, out, ws / "tiny.toml", env={"MITSUFACE_TEST_PAUSE_BEFORE_SWAP": "120"})
