@@ -34,6 +34,7 @@ import numpy as np
 
 from ..io.errors import InputFileError
 from ..model.expressions import ExpressionPrior
+from ..render.variables import VARIABLE_KEYS, VARIABLES
 from .landmark_fit import (BROW_SIGMA_FACTOR, JAW_SIGMA_FACTOR, LANDMARK_SIGMA_MM, NASION_SIGMA_FACTOR,
                            group_weights)
 
@@ -48,15 +49,12 @@ the mean of the three).  The benchmark's lights differ from their ambient by up 
 __all__ = ["EnergyWeights", "Stage", "Schedule", "default_schedule", "quick_schedule",
            "load_schedule", "FREE_KEYS", "DEFAULT_LEARNING_RATES"]
 
-FREE_KEYS = ("shape", "color", "expression", "rotation", "translation", "focal", "ambient",
-             "directed", "light", "gains", "offsets", "contrast")
+FREE_KEYS = VARIABLE_KEYS
+"""The variables a stage may free (:data:`~mitsuface.render.variables.VARIABLES`, in its order)."""
 
-DEFAULT_LEARNING_RATES: Mapping[str, float] = MappingProxyType({
-    "shape": 0.05, "color": 0.05, "expression": 0.03, "rotation": 0.01, "translation": 3.0,
-    "focal": 5.0, "ambient": 0.02, "directed": 0.05, "light": 0.03, "gains": 0.01,
-    "offsets": 0.005, "contrast": 0.01,
-})
-"""Adam step sizes per variable (units of each variable, e.g. rad, mm, px)."""
+DEFAULT_LEARNING_RATES: Mapping[str, float] = MappingProxyType({v.name: v.learning_rate for v in VARIABLES})
+"""Adam step sizes per variable (units of each variable, e.g. rad, mm, px), from
+:data:`~mitsuface.render.variables.VARIABLES`."""
 
 
 @dataclass(frozen=True)

@@ -31,15 +31,16 @@ from ..model.morphable import MorphableModel
 from ..params import LUMINANCE_WEIGHTS, Camera, RenderParameters
 from .albedo_source import AlbedoSource, VertexAlbedo, gather3
 from .drmodel import DrMorphableModel, rotation_dr
-from .variables import from_variables, to_variables
+from .variables import SCENE_KEYS, VARIABLES, from_variables, to_variables
 
 __all__ = ["RenderSettings", "FaceRenderer", "RenderedImage", "RENDERERS", "PBR_INTEGRATORS", "GEOMETRY_KEYS"]
 
 RENDERERS = ("pbr", "phong")
-GEOMETRY_KEYS = frozenset({"shape", "expression", "rotation", "translation"})
+GEOMETRY_KEYS = frozenset(v.name for v in VARIABLES if v.geometry)
 """The variables that move the mesh (writing them rebuilds the BVH)."""
-VARIABLE_WRITES = GEOMETRY_KEYS | {"color", "texture", "focal", "light", "directed", "ambient"}
-"""Every variable :meth:`FaceRenderer.update` writes into the scene."""
+VARIABLE_WRITES = SCENE_KEYS | {"texture"}
+"""Every variable :meth:`FaceRenderer.update` writes into the scene: the fit's (``written`` in
+:data:`~mitsuface.render.variables.VARIABLES`) and ``texture``, a texture source's texels."""
 PBR_INTEGRATORS = ("direct", "prb", "path", "direct_projective")
 MM = 1.0e-3  # metres per millimetre
 _SERIALS = itertools.count()
