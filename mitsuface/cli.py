@@ -639,8 +639,8 @@ def main(argv=None) -> int:
             raise
         from .render.variant import RenderBackendError
 
-        optimize = sys.modules.get(f"{__package__}.fit.optimize")  # not imported: not a fit error (and no Dr.Jit)
-        FitDivergedError = getattr(optimize, "FitDivergedError", ()) if optimize else ()
+        loop = sys.modules.get(f"{__package__}.fit.loop")  # not imported: not a fit error (and no Dr.Jit)
+        FitDivergedError = getattr(loop, "FitDivergedError", ()) if loop else ()
 
         _end_progress_line()
         if debug:

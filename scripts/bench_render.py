@@ -192,8 +192,8 @@ def measure_loop(model, renderer: str, p, tgt_rgb, cfg: dict) -> dict:
     ``warmup + 3`` (tracing, recording) is reported, and the kernels compiled after them."""
     import drjit as dr
 
-    from mitsuface.fit import optimize
-    from mitsuface.fit.optimize import FitTarget, fit
+    from mitsuface.fit import loop as optimize
+    from mitsuface.fit.loop import FitTarget, fit
     from mitsuface.fit.schedule import Schedule, Stage
 
     geo = ("shape", "expression", "rotation", "translation", "color", "ambient", "directed", "light", "offsets")

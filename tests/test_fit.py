@@ -31,7 +31,7 @@ def _truth(model, seed, az=0.25):
 
 
 def _target(model, p, renderer="phong"):
-    from mitsuface.fit.optimize import FitTarget
+    from mitsuface.fit.loop import FitTarget
     from mitsuface.render.face_renderer import FaceRenderer, RenderSettings
 
     r = FaceRenderer(model, p.camera, RenderSettings(renderer=renderer, spp=16))
@@ -54,7 +54,7 @@ SCHEDULE = Schedule((Stage("pose", 25, 48, 2, free=("rotation", "translation"), 
 
 
 def test_recovery_reduces_shape_and_image_error(variant, tiny_model):
-    from mitsuface.fit.optimize import fit
+    from mitsuface.fit.loop import fit
 
     m = tiny_model
     truth = _truth(m, 1)
@@ -74,7 +74,7 @@ def test_recovery_reduces_shape_and_image_error(variant, tiny_model):
 
 
 def test_multi_image_shares_identity_better(variant, tiny_model):
-    from mitsuface.fit.optimize import fit
+    from mitsuface.fit.loop import fit
 
     m = tiny_model
     truths = [_truth(m, 2, az) for az in (-0.5, 0.5)]
@@ -92,7 +92,7 @@ def test_multi_image_shares_identity_better(variant, tiny_model):
 
 
 def test_segmented_stage_gives_per_segment_coefficients(variant, tiny_model):
-    from mitsuface.fit.optimize import fit
+    from mitsuface.fit.loop import fit
 
     m = tiny_model
     truth = _truth(m, 3)
@@ -104,7 +104,7 @@ def test_segmented_stage_gives_per_segment_coefficients(variant, tiny_model):
 
 
 def test_nan_input_raises_divergence(variant, tiny_model):
-    from mitsuface.fit.optimize import FitDivergedError, FitTarget, fit
+    from mitsuface.fit.loop import FitDivergedError, FitTarget, fit
 
     m = tiny_model
     truth = _truth(m, 4)

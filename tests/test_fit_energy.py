@@ -56,7 +56,8 @@ def _paired_model(model):
 
 
 def _energy_setup(model, stage):
-    from mitsuface.fit.optimize import FitTarget, stage_energy
+    from mitsuface.fit.inspect import stage_energy
+    from mitsuface.fit.loop import FitTarget
     from mitsuface.render.face_renderer import FaceRenderer, RenderSettings
 
     p = _params(model)
@@ -265,7 +266,7 @@ def test_light_chroma_prior_draws_the_ambient_colour_to_the_lights(variant):
     import mitsuba as mi
 
     from mitsuface.fit.energy import light_chroma_prior
-    from mitsuface.fit.optimize import _EnergyConfig
+    from mitsuface.fit.energy import _EnergyConfig
 
     def e(a, d):
         return float(light_chroma_prior(mi.Float(a), mi.Float(d), 0.1).numpy()[0])

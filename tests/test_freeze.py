@@ -29,7 +29,7 @@ def variant():
 
 
 def _setup(model, renderer="pbr", res=40):
-    from mitsuface.fit.optimize import FitTarget
+    from mitsuface.fit.loop import FitTarget
     from mitsuface.render.face_renderer import FaceRenderer, RenderSettings
 
     cam = Camera(res, res, 200.0 * res / 40)
@@ -62,7 +62,8 @@ def _compare(a, b, rel=1e-4):
 
 @pytest.mark.parametrize("renderer", ["pbr", "phong"])
 def test_frozen_iteration_equals_the_eager_one(variant, tiny_model, renderer):
-    from mitsuface.fit.optimize import frozen_recordings, stage_gradient
+    from mitsuface.fit.inspect import stage_gradient
+    from mitsuface.fit.loop import frozen_recordings
 
     tgt, p = _setup(tiny_model, renderer)
     st = Stage("s", iterations=5, resolution=40, spp=2, free=GEO)
@@ -79,7 +80,8 @@ def test_frozen_iteration_equals_the_eager_one(variant, tiny_model, renderer):
 
 
 def test_a_new_resolution_or_free_set_records_anew(variant, tiny_model):
-    from mitsuface.fit.optimize import frozen_recordings, stage_gradient
+    from mitsuface.fit.inspect import stage_gradient
+    from mitsuface.fit.loop import frozen_recordings
 
     tgt, p = _setup(tiny_model, "pbr")
     cache = {}
@@ -120,7 +122,7 @@ def test_a_new_resolution_or_free_set_records_anew(variant, tiny_model):
 
 
 def test_two_fits_in_one_process_agree(variant, tiny_model):
-    from mitsuface.fit.optimize import fit
+    from mitsuface.fit.loop import fit
 
     tgt, p = _setup(tiny_model, "pbr")
     sched = Schedule((Stage("light", iterations=6, resolution=32, spp=1, free=("color", "ambient", "directed")),

@@ -28,7 +28,7 @@ from ..io.landmarks import read_pts
 from ..model.morphable import FaceCoefficients, MorphableModel
 from ..params import ColorTransform, Illumination, RenderParameters
 from .landmark_fit import LandmarkFit, default_camera_for_image, fit_landmarks
-from .optimize import FitEvent, FitResult, FitTarget, StageEnd, fit
+from .loop import FitEvent, FitResult, FitTarget, StageEnd, fit
 from .schedule import Schedule, default_schedule
 
 __all__ = ["Photo", "load_photo", "initial_parameters", "PhotoFit", "fit_photos"]
