@@ -143,134 +143,173 @@ def fit_batch(jobs: Iterable[Job], out, *, options: FitOptions | None = None, ex
     if retries < 0:
         raise ValueError(f"retries: expected 0 or more, found {retries}")
     schedule = fit_schedule(options)
-    model_id = _model_id(options.model)
-    okey = options.key(schedule)
+    batch = _Batch(jobs, out, options, _model_id(options.model), options.key(schedule), retries,
+                   Progress(len(jobs), stream=stream, enabled=progress))
     out.mkdir(parents=True, exist_ok=True)
     lock = _lock(out)
-    running_dir = out / STATE_DIR / "running"
-    rows = {j.name: _row(j, okey) for j in jobs}
-    pending: deque = deque()
-    for job in jobs:
-        row = rows[job.name]
-        _remove_temporaries(out, job.name)  # under the lock: no other batch writes here
-        try:
-            key = job_key(job, model_id, okey)
-        except OSError as e:
-            row.update(status="failed", error=f"{e.filename}: could not read ({e.strerror})")
-            continue
-        folder = out / job.name
-        if is_complete(folder, key):
-            doc = read_job_file(folder)
-            row.update(status="skipped", attempts=doc.get("attempt", 1),
-                       worker=_worker_name(doc.get("worker") or {}))
-            _fill(row, doc.get("result", {}))
-            continue
-        if folder.exists() and not is_replaceable_result(folder):
-            row.update(status="failed", error=f"{folder}: expected nothing there or a result of an earlier run, "
-                                              "found a folder of other files (left as it is)")
-            continue
-        pending.append((job, key))
-    shutil.rmtree(running_dir, ignore_errors=True)
-    counts = lambda: {s: sum(r["status"] == s for r in rows.values())  # noqa: E731
-                      for s in ("done", "skipped", "failed", "not run")}
-    prog = Progress(len(jobs), stream=stream, enabled=progress)
-    meta = {"folder": str(out), "model_id": model_id, "mitsuface": __version__, "options": okey,
-            "variant": None, "executor": None, "workers": 0, "retries": retries}
-    ex = None
-    in_flight: list = []  # (handle, job, key)
-    interrupted = False
-    n_done_now = 0
     try:
-        if pending:
-            ex = make_executor(executor, workers)
-            meta["executor"] = ex.kind
-            setup = WorkerSetup(options.model, options.variant, options.deterministic)
-            common = check_identities(ex.start(setup), {
-                "mitsuface": __version__, "code": code_digest(), "model_id": model_id,
-                "variant": None if options.variant == "auto" else options.variant})
-            meta.update(variant=common["variant"], workers=len(ex.identities()),
-                        worker_identity=common, worker_setup_s=[i.get("setup_s") for i in ex.identities()])
-        submissions = {n: 0 for n in names}
-        while pending or in_flight:
-            while pending and ex.free(len(in_flight)) > 0:
-                job, key = pending.popleft()
-                (running_dir / f"{job.name}.json").unlink(missing_ok=True)
-                submissions[job.name] += 1
-                rows[job.name]["attempts"] += 1
-                spec = {"job": job, "key": key, "options": options,
-                        "out": str(out / job.name), "batch_dir": str(out), "attempt": rows[job.name]["attempts"]}
-                in_flight.append((ex.submit(spec), job, key))
-            finished = [x for x in in_flight if x[0].done()]
-            c = counts()
+        batch.plan()
+        try:
+            batch.run(executor, workers)
+        except BaseException as e:  # Ctrl-C, or an error of the coordinator: stop the workers now
+            batch.stop(e)
+            raise
+        finally:
+            batch.close()
+            files = batch.write_results(time.perf_counter() - t_start)
+    finally:
+        lock.close()
+    return BatchResult(out, batch.ordered(), batch.counts(), files, batch.meta["wall_s"], batch.interrupted)
+
+
+class _Batch:
+    """The coordinator's state: one row per job, the jobs to run, the ones in flight."""
+
+    def __init__(self, jobs: list[Job], out: Path, options: FitOptions, model_id: str, okey: dict, retries: int,
+                 progress: Progress):
+        self.jobs, self.out, self.options, self.model_id, self.okey = jobs, out, options, model_id, okey
+        self.retries, self.prog = retries, progress
+        self.rows = {j.name: _row(j, okey) for j in jobs}
+        self.pending: deque = deque()
+        self.in_flight: list = []  # (handle, job, key)
+        self.submissions = {j.name: 0 for j in jobs}
+        self.ex = None
+        self.common: dict = {}
+        self.interrupted = False
+        self.n_done_now = 0
+        self.running_dir = out / STATE_DIR / "running"
+        self.meta = {"folder": str(out), "model_id": model_id, "mitsuface": __version__, "options": okey,
+                     "variant": None, "executor": None, "workers": 0, "retries": retries}
+
+    def counts(self) -> dict[str, int]:
+        return {s: sum(r["status"] == s for r in self.rows.values()) for s in ("done", "skipped", "failed", "not run")}
+
+    def ordered(self) -> list[dict]:
+        return [self.rows[j.name] for j in self.jobs]
+
+    def plan(self) -> None:
+        """Skip the jobs whose folders are complete with the same key; queue the others."""
+        for job in self.jobs:
+            row = self.rows[job.name]
+            _remove_temporaries(self.out, job.name)  # under the lock: no other batch writes here
+            try:
+                key = job_key(job, self.model_id, self.okey)
+            except OSError as e:
+                row.update(status="failed", error=f"{e.filename}: could not read ({e.strerror})")
+                continue
+            folder = self.out / job.name
+            if is_complete(folder, key):
+                doc = read_job_file(folder)
+                row.update(status="skipped", attempts=doc.get("attempt", 1),
+                           worker=_worker_name(doc.get("worker") or {}))
+                _fill(row, doc.get("result", {}))
+            elif folder.exists() and not is_replaceable_result(folder):
+                row.update(status="failed", error=f"{folder}: expected nothing there or a result of an earlier run, "
+                                                  "found a folder of other files (left as it is)")
+            else:
+                self.pending.append((job, key))
+        shutil.rmtree(self.running_dir, ignore_errors=True)
+
+    def run(self, executor, workers) -> None:
+        """Start the workers (if there is work) and keep them busy until every job has ended."""
+        if self.pending:
+            self._start(executor, workers)
+        while self.pending or self.in_flight:
+            while self.pending and self.ex.free(len(self.in_flight)) > 0:
+                self._submit(*self.pending.popleft())
+            finished = [x for x in self.in_flight if x[0].done()]
             if not finished:
-                prog.update(c["done"], c["failed"], len(in_flight), c["skipped"])
+                c = self.counts()
+                self.prog.update(c["done"], c["failed"], len(self.in_flight), c["skipped"])
                 time.sleep(POLL_S)
                 continue
             for item in finished:
-                in_flight.remove(item)
-                h, job, key = item
-                row = rows[job.name]
-                kind, val = ex.outcome(h)
-                if kind == "ok":
-                    _check_worker(val["worker"], common)
-                    for d in val.get("died_before", []):
-                        row["attempts"] += 1
-                        row["errors"].append(f"worker {d.get('host')}:{d.get('pid')} died while fitting "
-                                             "(the cluster ran the job again)")
-                    row["worker"] = _worker_name(val["worker"])
-                    row["wall_s"] = val.get("wall_s")
-                    if val["status"] == "done":
-                        row.update(status="done", error=None)
-                        _fill(row, result_fields(val["summary"]))
-                        n_done_now += 1
-                    else:
-                        row.update(status="failed", error=val["error"])
-                        row["errors"].append(val["error"])
-                        prog.note(f"{job.name}: failed: {val['error']}")
-                    continue
-                row["errors"].append(val)
-                if kind == "died":
-                    ex.after_death(h)
-                    if ex.kind == "local":
-                        _remove_temporaries(out, job.name)
-                if submissions[job.name] <= retries:
-                    prog.note(f"{job.name}: attempt {submissions[job.name]} failed ({val}); retrying")
-                    pending.append((job, key))
-                else:
-                    row.update(status="failed", error=val)
-                    prog.note(f"{job.name}: failed after {submissions[job.name]} attempts: {val}")
-        c = counts()
-        prog.update(c["done"], c["failed"], 0, c["skipped"], force=True)
-    except BaseException as e:  # Ctrl-C, or an error of the coordinator: stop the workers now
-        interrupted = isinstance(e, KeyboardInterrupt)
-        if ex is not None:
-            ex.stop()
-            ex = None
-        for _, job, key in in_flight:
-            if is_complete(out / job.name, key):  # swapped in just before the stop
-                doc = read_job_file(out / job.name) or {}
-                rows[job.name].update(status="done", worker=_worker_name(doc.get("worker") or {}))
-                _fill(rows[job.name], doc.get("result", {}))
+                self.in_flight.remove(item)
+                self._collect(*item)
+        c = self.counts()
+        self.prog.update(c["done"], c["failed"], 0, c["skipped"], force=True)
+
+    def _start(self, executor, workers) -> None:
+        o = self.options
+        self.ex = make_executor(executor, workers)
+        self.meta["executor"] = self.ex.kind
+        self.common = check_identities(self.ex.start(WorkerSetup(o.model, o.variant, o.deterministic)), {
+            "mitsuface": __version__, "code": code_digest(), "model_id": self.model_id,
+            "variant": None if o.variant == "auto" else o.variant})
+        self.meta.update(variant=self.common["variant"], workers=len(self.ex.identities()),
+                         worker_identity=self.common, worker_setup_s=[i.get("setup_s") for i in self.ex.identities()])
+
+    def _submit(self, job: Job, key: dict) -> None:
+        (self.running_dir / f"{job.name}.json").unlink(missing_ok=True)
+        self.submissions[job.name] += 1
+        row = self.rows[job.name]
+        row["attempts"] += 1
+        spec = {"job": job, "key": key, "options": self.options, "out": str(self.out / job.name),
+                "batch_dir": str(self.out), "attempt": row["attempts"]}
+        self.in_flight.append((self.ex.submit(spec), job, key))
+
+    def _collect(self, h, job: Job, key: dict) -> None:
+        """Record a finished job: done, failed for bad inputs, or retried after an error or a death."""
+        row = self.rows[job.name]
+        kind, val = self.ex.outcome(h)
+        if kind == "ok":
+            _check_worker(val["worker"], self.common)
+            for d in val.get("died_before", []):
+                row["attempts"] += 1
+                row["errors"].append(f"worker {d.get('host')}:{d.get('pid')} died while fitting "
+                                     "(the cluster ran the job again)")
+            row["worker"] = _worker_name(val["worker"])
+            row["wall_s"] = val.get("wall_s")
+            if val["status"] == "done":
+                row.update(status="done", error=None)
+                _fill(row, result_fields(val["summary"]))
+                self.n_done_now += 1
             else:
-                rows[job.name]["errors"].append("interrupted" if interrupted else f"stopped: {e}")
-            _remove_temporaries(out, job.name)
-        raise
-    finally:
-        prog.close()
-        if ex is not None:
-            ex.close()
-        try:
-            if interrupted:
-                shutil.rmtree(running_dir, ignore_errors=True)
-            wall = time.perf_counter() - t_start
-            c = counts()
-            meta.update(counts=c, wall_s=round(wall, 2), interrupted=interrupted,
-                        fits_per_hour=round(3600.0 * n_done_now / wall, 2) if wall > 0 else None)
-            ordered = [rows[n] for n in names]
-            files = write_results(out, ordered, meta)
-        finally:
-            lock.close()
-    return BatchResult(out, ordered, c, files, round(wall, 2), interrupted)
+                row.update(status="failed", error=val["error"])
+                row["errors"].append(val["error"])
+                self.prog.note(f"{job.name}: failed: {val['error']}")
+            return
+        row["errors"].append(val)
+        if kind == "died":
+            self.ex.after_death(h)
+            if self.ex.kind == "local":
+                _remove_temporaries(self.out, job.name)
+        n = self.submissions[job.name]
+        if n <= self.retries:
+            self.prog.note(f"{job.name}: attempt {n} failed ({val}); retrying")
+            self.pending.append((job, key))
+        else:
+            row.update(status="failed", error=val)
+            self.prog.note(f"{job.name}: failed after {n} attempts: {val}")
+
+    def stop(self, e: BaseException) -> None:
+        """Stop the workers now; a job swapped in just before counts as done."""
+        self.interrupted = isinstance(e, KeyboardInterrupt)
+        if self.ex is not None:
+            self.ex.stop()
+            self.ex = None
+        for _, job, key in self.in_flight:
+            row = self.rows[job.name]
+            if is_complete(self.out / job.name, key):
+                doc = read_job_file(self.out / job.name) or {}
+                row.update(status="done", worker=_worker_name(doc.get("worker") or {}))
+                _fill(row, doc.get("result", {}))
+            else:
+                row["errors"].append("interrupted" if self.interrupted else f"stopped: {e}")
+            _remove_temporaries(self.out, job.name)
+
+    def close(self) -> None:
+        self.prog.close()
+        if self.ex is not None:
+            self.ex.close()
+            self.ex = None
+
+    def write_results(self, wall: float) -> dict[str, Path]:
+        if self.interrupted:
+            shutil.rmtree(self.running_dir, ignore_errors=True)
+        self.meta.update(counts=self.counts(), wall_s=round(wall, 2), interrupted=self.interrupted,
+                         fits_per_hour=round(3600.0 * self.n_done_now / wall, 2) if wall > 0 else None)
+        return write_results(self.out, self.ordered(), self.meta)
 
 
 def _worker_name(w: dict) -> str | None:

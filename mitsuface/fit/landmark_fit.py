@@ -90,9 +90,10 @@ DEFAULT_FOCAL_FACTOR = 1.4
 """Default focal length in units of the image's longer side: a 50 mm lens on 36 mm film
 (the longer side of a full-frame sensor) gives f = 50/36 = 1.39 x the longer side; the
 horizontal field of view is then ~40 degrees, typical of portraits."""
-DEFAULT_N_SHAPE = 40
+DEFAULT_N_SHAPE = 30
 """Shape coefficients fitted by default (fewer if the model has fewer): 68 landmarks
-constrain only the coarse shape."""
+constrain only the coarse shape.  The landmark-only start of ``mitsuface fit``
+(:func:`mitsuface.fit.photos.initial_parameters`) uses this too."""
 DEFAULT_ITERATIONS = 8
 LANDMARK_SIGMA_MM = 4.0
 """Assumed landmark noise, millimetres on the face (~5 px for a 60 mm inter-ocular
@@ -650,94 +651,142 @@ def fit_landmarks(model: MorphableModel, image_points, camera: Camera, *,
         raise ValueError(f"iterations must be >= 1, got {iterations}")
     if not (shape_prior_weight >= 0 and expression_prior_weight >= 0 and landmark_sigma_mm > 0):
         raise ValueError("prior weights must be >= 0 and landmark_sigma_mm > 0")
-    ns = model.shape.n_components if n_shape is None else max(0, min(int(n_shape), model.shape.n_components))
-    ne = model.n_expressions if n_expression is None else max(0, min(int(n_expression), model.n_expressions))
     w_user = np.ones(N_LANDMARKS) if landmark_weights is None else np.asarray(landmark_weights, np.float64)
     if w_user.shape != (N_LANDMARKS,) or np.any(~np.isfinite(w_user)) or np.any(w_user < 0):
         raise ValueError("landmark_weights must be 68 finite numbers >= 0")
     w_user = w_user * definition_weights(jaw_sigma_factor, brow_sigma_factor, nasion_sigma_factor)
-
-    n = model.n_vertices
-    Bs = model.shape.scaled_basis[:, :ns].astype(np.float64).reshape(n, 3, ns)
-    Be = (model.expressions.scaled_basis[:, :ne].astype(np.float64).reshape(n, 3, ne)
-          if ne else np.zeros((n, 3, 0)))
-    mean = model.shape.mean.astype(np.float64).reshape(n, 3)
-    blend = isinstance(model.expressions, Blendshapes)
-    ep = expression_prior or ExpressionPrior()
-    Q = np.zeros((ns + ne, ns + ne))
-    q = np.zeros(ns + ne)
-    Q[:ns, :ns] = np.eye(ns) * float(shape_prior_weight)
-    if blend:
-        Qe, qe = ep.quadratic(model.expressions.names[:ne])
-        Q[ns:, ns:], q[ns:] = Qe * float(expression_prior_weight), qe * float(expression_prior_weight)
-    else:
-        Q[ns:, ns:] = np.eye(ne) * float(expression_prior_weight)
-    prior = (Q, q)
-    lo = np.concatenate([np.full(ns, -np.inf), np.full(ne, ep.bounds[0] if blend else -np.inf)])
-    hi = np.concatenate([np.full(ns, np.inf), np.full(ne, ep.bounds[1] if blend else np.inf)])
-    coef = np.zeros(ns + ne)
-
-    ids0 = model.ibug68.astype(np.int64)
-    ids = ids0.copy()
+    face = _LinearFace.of(model, n_shape, n_expression)
+    prior, lo, hi = _coefficient_prior(model, face.ns, face.ne, shape_prior_weight, expression_prior_weight,
+                                       expression_prior or ExpressionPrior())
     band = _contour_band(model) if contour else None
-    jaw = np.array(JAW_LANDMARKS)
-
-    def points(ids, coef):
-        return mean[ids] + Bs[ids] @ coef[:ns] + Be[ids] @ coef[ns:]
-
-    def full_mesh(coef):
-        return mean + Bs @ coef[:ns] + Be @ coef[ns:]
-
-    def weights(R, fixed_jaw):
-        w = w_user.copy()
-        if fixed_jaw:
-            az = _angles_from_rotation(R)[0]
-            w[jaw[jaw != CHIN_LANDMARK]] *= math.cos(az) ** 2
-        return w
-
-    # initial pose from the inner landmarks (the jaw ones are not fixed points)
-    cam = camera
-    X = points(ids, coef)
-    w_init = w_user.copy()
-    w_init[jaw] = 0.0
-    if np.count_nonzero(w_init) < 4:
-        w_init = w_user.copy()
-    R, t = _affine_pose(X, x, cam, w_init)
-    R, t, _ = _refine_pose(X, x, cam, w_init, R, t)
-
-    for it in range(iterations):
-        # the first round keeps the fixed jaw vertices (down-weighted with yaw), so that the
-        # contour search starts from a face of about the right width and pose
-        search = contour and it > 0
-        if search:
-            ids = _contour_correspondences(model, band, full_mesh(coef), R, t, cam, cam.focal_px, x, ids0)
-        X = points(ids, coef)
-        w = weights(R, not search)
-        R, t, f = _refine_pose(X, x, cam, w, R, t, fit_focal=fit_focal)
-        if f != cam.focal_px:
-            cam = Camera(cam.width_px, cam.height_px, f, cam.principal_point_px)
-        if ns + ne == 0:
-            continue
-        R, t, f, coef = _joint_refine(x, w, mean[ids], np.concatenate([Bs[ids], Be[ids]], axis=2),
-                                      coef, R, t, cam, prior, lo, hi, landmark_sigma_mm,
-                                      fit_focal=fit_focal)
-        if f != cam.focal_px:
-            cam = Camera(cam.width_px, cam.height_px, f, cam.principal_point_px)
-
-    # final correspondences, pose and residuals
-    if contour:
-        ids = _contour_correspondences(model, band, full_mesh(coef), R, t, cam, cam.focal_px, x, ids0)
-    X = points(ids, coef)
-    R, t, f = _refine_pose(X, x, cam, weights(R, not contour), R, t, fit_focal=fit_focal)
-    if f != cam.focal_px:
-        cam = Camera(cam.width_px, cam.height_px, f, cam.principal_point_px)
+    fitter = _Alternation(model, face, x, w_user, band, prior, lo, hi, landmark_sigma_mm, fit_focal)
+    R, t, cam, coef, ids = fitter.run(camera, iterations)
     pose = _pose(R, t)
-    proj = project_points(pose.transform(X), cam)
-    res = np.linalg.norm(proj - x, axis=1)
+    res = np.linalg.norm(project_points(pose.transform(face.points(ids, coef)), cam) - x, axis=1)
     shape_c = np.zeros(model.shape.n_components, np.float32)
-    shape_c[:ns] = coef[:ns]
+    shape_c[:face.ns] = coef[:face.ns]
     expr_c = np.zeros(model.n_expressions, np.float32)
-    expr_c[:ne] = coef[ns:]
+    expr_c[:face.ne] = coef[face.ns:]
     coeffs = FaceCoefficients(shape_c, np.zeros(model.color.n_components, np.float32), expr_c)
     return LandmarkFit(pose=pose, coefficients=coeffs, camera=cam, residual_px=res,
                        rms_px=float(np.sqrt(np.mean(res**2))), landmark_vertices=ids.astype(np.int32))
+
+
+@dataclass(frozen=True, eq=False)
+class _LinearFace:
+    """The model's vertices as a linear function of the fitted coefficients (shape then
+    expression): ``mean + Bs c_s + Be c_e``, (n, 3) float64 mm."""
+
+    mean: np.ndarray
+    Bs: np.ndarray  # (n, 3, ns)
+    Be: np.ndarray  # (n, 3, ne)
+
+    @property
+    def ns(self) -> int:
+        return self.Bs.shape[2]
+
+    @property
+    def ne(self) -> int:
+        return self.Be.shape[2]
+
+    @staticmethod
+    def of(model: MorphableModel, n_shape: int | None, n_expression: int | None) -> "_LinearFace":
+        ns = model.shape.n_components if n_shape is None else max(0, min(int(n_shape), model.shape.n_components))
+        ne = model.n_expressions if n_expression is None else max(0, min(int(n_expression), model.n_expressions))
+        n = model.n_vertices
+        Bs = model.shape.scaled_basis[:, :ns].astype(np.float64).reshape(n, 3, ns)
+        Be = (model.expressions.scaled_basis[:, :ne].astype(np.float64).reshape(n, 3, ne)
+              if ne else np.zeros((n, 3, 0)))
+        return _LinearFace(model.shape.mean.astype(np.float64).reshape(n, 3), Bs, Be)
+
+    def points(self, ids, coef) -> np.ndarray:
+        return self.mean[ids] + self.Bs[ids] @ coef[:self.ns] + self.Be[ids] @ coef[self.ns:]
+
+    def mesh(self, coef) -> np.ndarray:
+        return self.mean + self.Bs @ coef[:self.ns] + self.Be @ coef[self.ns:]
+
+    def basis_rows(self, ids) -> np.ndarray:
+        return np.concatenate([self.Bs[ids], self.Be[ids]], axis=2)
+
+
+def _coefficient_prior(model: MorphableModel, ns: int, ne: int, shape_weight: float, expression_weight: float,
+                       ep: ExpressionPrior):
+    """((Q, q), lo, hi): the Gaussian shape prior and the expression prior as the quadratic
+    ``c'Qc + q'c``, and the coefficients' bounds (blendshape weights within the prior's)."""
+    blend = isinstance(model.expressions, Blendshapes)
+    Q = np.zeros((ns + ne, ns + ne))
+    q = np.zeros(ns + ne)
+    Q[:ns, :ns] = np.eye(ns) * float(shape_weight)
+    if blend:
+        Qe, qe = ep.quadratic(model.expressions.names[:ne])
+        Q[ns:, ns:], q[ns:] = Qe * float(expression_weight), qe * float(expression_weight)
+    else:
+        Q[ns:, ns:] = np.eye(ne) * float(expression_weight)
+    lo = np.concatenate([np.full(ns, -np.inf), np.full(ne, ep.bounds[0] if blend else -np.inf)])
+    hi = np.concatenate([np.full(ns, np.inf), np.full(ne, ep.bounds[1] if blend else np.inf)])
+    return (Q, q), lo, hi
+
+
+@dataclass(eq=False)
+class _Alternation:
+    """The pose / contour / shape alternation of :func:`fit_landmarks`."""
+
+    model: MorphableModel
+    face: _LinearFace
+    x: np.ndarray
+    w_user: np.ndarray
+    band: object
+    prior: tuple
+    lo: np.ndarray
+    hi: np.ndarray
+    sigma_mm: float
+    fit_focal: bool
+
+    def _weights(self, R, fixed_jaw: bool) -> np.ndarray:
+        w = self.w_user.copy()
+        if fixed_jaw:
+            jaw = np.array(JAW_LANDMARKS)
+            w[jaw[jaw != CHIN_LANDMARK]] *= math.cos(_angles_from_rotation(R)[0]) ** 2
+        return w
+
+    def _contour(self, coef, R, t, cam, ids0):
+        return _contour_correspondences(self.model, self.band, self.face.mesh(coef), R, t, cam, cam.focal_px,
+                                        self.x, ids0)
+
+    def _pose_step(self, ids, coef, w, R, t, cam):
+        R, t, f = _refine_pose(self.face.points(ids, coef), self.x, cam, w, R, t, fit_focal=self.fit_focal)
+        return R, t, cam if f == cam.focal_px else Camera(cam.width_px, cam.height_px, f, cam.principal_point_px)
+
+    def run(self, cam: Camera, iterations: int):
+        """(R, t, camera, coefficients, landmark vertex ids) after ``iterations`` rounds."""
+        face, contour = self.face, self.band is not None
+        coef = np.zeros(face.ns + face.ne)
+        ids0 = self.model.ibug68.astype(np.int64)
+        ids = ids0.copy()
+        # initial pose from the inner landmarks (the jaw ones are not fixed points)
+        X = face.points(ids, coef)
+        w_init = self.w_user.copy()
+        w_init[np.array(JAW_LANDMARKS)] = 0.0
+        if np.count_nonzero(w_init) < 4:
+            w_init = self.w_user.copy()
+        R, t = _affine_pose(X, self.x, cam, w_init)
+        R, t, _ = _refine_pose(X, self.x, cam, w_init, R, t)
+        for it in range(iterations):
+            # the first round keeps the fixed jaw vertices (down-weighted with yaw), so that the
+            # contour search starts from a face of about the right width and pose
+            search = contour and it > 0
+            if search:
+                ids = self._contour(coef, R, t, cam, ids0)
+            w = self._weights(R, not search)
+            R, t, cam = self._pose_step(ids, coef, w, R, t, cam)
+            if face.ns + face.ne == 0:
+                continue
+            R, t, f, coef = _joint_refine(self.x, w, face.mean[ids], face.basis_rows(ids), coef, R, t, cam,
+                                          self.prior, self.lo, self.hi, self.sigma_mm, fit_focal=self.fit_focal)
+            if f != cam.focal_px:
+                cam = Camera(cam.width_px, cam.height_px, f, cam.principal_point_px)
+        # final correspondences and pose
+        if contour:
+            ids = self._contour(coef, R, t, cam, ids0)
+        R, t, cam = self._pose_step(ids, coef, self._weights(R, not contour), R, t, cam)
+        return R, t, cam, coef, ids

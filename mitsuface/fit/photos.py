@@ -27,7 +27,7 @@ from ..io.image import read_image
 from ..io.landmarks import read_pts
 from ..model.morphable import FaceCoefficients, MorphableModel
 from ..params import ColorTransform, Illumination, RenderParameters
-from .landmark_fit import LandmarkFit, default_camera_for_image, fit_landmarks
+from .landmark_fit import DEFAULT_N_SHAPE, LandmarkFit, default_camera_for_image, fit_landmarks
 from .optimize import FitEvent, FitResult, FitTarget, StageEnd, fit
 from .schedule import Schedule, default_schedule
 
@@ -69,7 +69,7 @@ def load_photo(path, landmarks: str | Path | None = None, *, allow_grey: bool = 
     return Photo(img, np.asarray(lm, np.float64), path.stem, grey, str(path))
 
 
-def initial_parameters(model: MorphableModel, photo: Photo, *, n_shape: int = 30,
+def initial_parameters(model: MorphableModel, photo: Photo, *, n_shape: int = DEFAULT_N_SHAPE,
                        renderer: str = "pbr") -> tuple[RenderParameters, LandmarkFit]:
     """Landmark-only fit, then the illumination scaled to the photo's face brightness."""
     h, w = photo.image.shape[:2]

@@ -280,6 +280,37 @@ def _h5_landmarks(f, mean: np.ndarray) -> tuple[tuple[str, ...], np.ndarray]:
     return tuple(names), ids
 
 
+def _h5_triangles(path: Path, f, n: int) -> np.ndarray:
+    """(F, 3) int64 0-based triangles of ``shape/representer/cells``, checked against ``n`` points."""
+    try:
+        cells = np.asarray(f["shape"]["representer"]["cells"][()])
+    except KeyError:
+        raise InputFileError(path, "shape/representer/cells (3, F) triangles", "none") from None
+    if cells.ndim != 2 or 3 not in cells.shape:
+        raise InputFileError(path, "shape/representer/cells of shape (3, F)", f"{cells.shape}")
+    tri = (cells.T if cells.shape[0] == 3 else cells).astype(np.int64)
+    if tri.min() < 0 or tri.max() >= n:
+        raise InputFileError(path, f"0-based triangle indices in [0, {n})", f"{tri.min()}..{tri.max()}")
+    if "representer" in f["shape"] and "points" in f["shape"]["representer"]:
+        pts = f["shape"]["representer"]["points"]
+        if n not in pts.shape:
+            raise InputFileError(path, f"shape/representer/points of {n} points", f"shape {pts.shape}")
+    return tri
+
+
+def _h5_colour(path: Path, f, dim: int) -> tuple[PcaModel, str]:
+    """The linearised colour model (a constant albedo without one in the file) and its note."""
+    if "color" in f and "model" in f["color"]:
+        c_mean, c_basis, c_std = _h5_pca(path, f, "color")
+        if c_mean.shape[0] != dim:
+            raise InputFileError(path, f"color/model/mean of {dim} values", f"{c_mean.shape[0]}")
+        return (linearise_srgb_pca(c_mean, c_basis, c_std, scale=1.0),
+                "BFM colour (0..1) treated as sRGB: mean decoded to linear, PCA linearised at "
+                "the mean and re-orthonormalised (coefficients rotated)")
+    return (PcaModel(np.full(dim, 0.3, np.float32), np.zeros((dim, 0), np.float32), np.zeros(0, np.float32)),
+            "none in the file: constant linear albedo 0.3, zero components")
+
+
 def load_bfm_h5(path) -> MorphableModel:
     """Read a BFM 2017 or 2019 statismo ``.h5`` file.
 
@@ -307,30 +338,8 @@ def load_bfm_h5(path) -> MorphableModel:
         dim = s_mean.shape[0]
         if dim == 0 or dim % 3:
             raise InputFileError(path, "shape/model/mean of 3n values", f"{dim}")
-        n = dim // 3
-        try:
-            cells = np.asarray(f["shape"]["representer"]["cells"][()])
-        except KeyError:
-            raise InputFileError(path, "shape/representer/cells (3, F) triangles", "none") from None
-        if cells.ndim != 2 or 3 not in cells.shape:
-            raise InputFileError(path, "shape/representer/cells of shape (3, F)", f"{cells.shape}")
-        tri = (cells.T if cells.shape[0] == 3 else cells).astype(np.int64)
-        if tri.min() < 0 or tri.max() >= n:
-            raise InputFileError(path, f"0-based triangle indices in [0, {n})", f"{tri.min()}..{tri.max()}")
-        if "representer" in f["shape"] and "points" in f["shape"]["representer"]:
-            pts = f["shape"]["representer"]["points"]
-            if n not in pts.shape:
-                raise InputFileError(path, f"shape/representer/points of {n} points", f"shape {pts.shape}")
-        if "color" in f and "model" in f["color"]:
-            c_mean, c_basis, c_std = _h5_pca(path, f, "color")
-            if c_mean.shape[0] != dim:
-                raise InputFileError(path, f"color/model/mean of {dim} values", f"{c_mean.shape[0]}")
-            color = linearise_srgb_pca(c_mean, c_basis, c_std, scale=1.0)
-            color_note = ("BFM colour (0..1) treated as sRGB: mean decoded to linear, PCA linearised at "
-                          "the mean and re-orthonormalised (coefficients rotated)")
-        else:
-            color = PcaModel(np.full(dim, 0.3, np.float32), np.zeros((dim, 0), np.float32), np.zeros(0, np.float32))
-            color_note = "none in the file: constant linear albedo 0.3, zero components"
+        tri = _h5_triangles(path, f, dim // 3)
+        color, color_note = _h5_colour(path, f, dim)
         expressions = None
         expr_mean_mm = 0.0
         if "expression" in f and "model" in f["expression"]:

@@ -139,21 +139,64 @@ def load_eos(path, blendshapes=None, landmark_mapping=None) -> MorphableModel:
         InputFileError: missing, truncated or inconsistent files.
     """
     path = Path(path)
+    version, (s_mean, s_basis, s_ev, s_tris), (c_mean, c_basis, c_ev), tc = _read_model_file(path)
+    shape, tris, flipped = _shape_model(path, s_mean, s_basis, s_ev, s_tris)
+    n = s_mean.shape[0] // 3
+    metadata = {
+        "name": f"sfm-{n}" if "sfm" in path.name.lower() else path.stem,
+        "units": "mm",
+        "provenance": f"eos cereal binary {path.name} (class version {version})",
+        "licence": ("Surrey Face Model: free for non-commercial use only (commercial use and other "
+                    "resolutions: http://www.cvssp.org/facemodel); eos files Apache-2.0"),
+    }
+    if flipped:
+        metadata["notes"] = "triangle winding reversed on load to face outwards"
+    color, metadata["color_model"] = _colour_model(path, c_mean, c_basis, c_ev, n)
+    texcoords = None
+    if tc.shape[0]:
+        if tc.shape[0] != n:
+            raise InputFileError(path, f"{n} texture coordinates (one per vertex)", f"{tc.shape[0]}")
+        texcoords = np.stack([tc[:, 0], 1.0 - tc[:, 1]], axis=1).astype(np.float32)  # v down -> v up
+    expressions = read_eos_blendshapes(blendshapes, n) if blendshapes is not None else None
+    if expressions is not None:
+        metadata["expressions"] = f"eos blendshapes from {Path(blendshapes).name}"
+    names: tuple[str, ...] = ()
+    lms = np.zeros(0, np.int32)
+    if landmark_mapping is not None:
+        mapping, extra = read_eos_landmark_mapping(landmark_mapping, n)
+        names = tuple(mapping)
+        lms = np.array([mapping[k] for k in names], np.int32)
+        metadata.update(extra)
+        metadata["landmarks"] = f"{len(names)} of the iBUG 68 from {Path(landmark_mapping).name}"
+    return MorphableModel(shape=shape, color=color, triangles=tris, expressions=expressions,
+                          texcoords=texcoords, landmark_names=names, landmark_vertices=lms,
+                          metadata=metadata)
+
+
+def _read_model_file(path: Path):
+    """(class version, (shape mean, basis, eigenvalues, triangles), (colour mean, basis,
+    eigenvalues), texture coordinates (k, 2)) of an eos MorphableModel file."""
     if not path.is_file():
         raise InputFileError(path, "an eos model file (cereal binary .bin)", "no such file")
     r = _Reader(path, path.read_bytes(), "an eos MorphableModel")
     version = r.u32("the class version")
     if version > 1:
-        raise InputFileError(path, "an eos MorphableModel of class version 0 or 1",
-                             f"version {version} (expression-model versions are not supported)"
-                             if version < 100 else f"{version} in the version field: not an eos model file")
+        hint = (f"version {version}: not a MorphableModel; an eos blendshapes file (expression_blendshapes_*.bin) "
+                f"starts with its count of blendshapes ({version} here?): give it as --blendshapes beside the "
+                "shape model" if version < 100 else f"{version} in the version field: not an eos model file")
+        raise InputFileError(path, "an eos MorphableModel of class version 0 or 1 (e.g. sfm_shape_3448.bin)", hint)
     s_mean, s_basis, s_ev, s_tris = _read_pca(r, "shape")
-    c_mean, c_basis, c_ev, c_tris = _read_pca(r, "colour")
+    c_mean, c_basis, c_ev, _ = _read_pca(r, "colour")
     n_tc = r.u64("the texture coordinate count")
     tc = r.array("<f8", 2 * n_tc, "the texture coordinates").reshape(-1, 2)
     if r.pos != len(r.data):
         raise InputFileError(path, f"an eos model file of {r.pos} bytes (class version {version})",
                              f"{len(r.data)} bytes: trailing data (a later format version?)")
+    return version, (s_mean, s_basis, s_ev, s_tris), (c_mean, c_basis, c_ev), tc
+
+
+def _shape_model(path: Path, s_mean, s_basis, s_ev, s_tris):
+    """(the shape PcaModel with std = sqrt(eigenvalues), outward triangles, whether flipped), checked."""
     dim = s_mean.shape[0]
     if dim == 0 or dim % 3:
         raise InputFileError(path, "a shape mean of 3 x n values", f"{dim} values")
@@ -170,47 +213,21 @@ def load_eos(path, blendshapes=None, landmark_mapping=None) -> MorphableModel:
         if gram_err > 1e-3:
             raise InputFileError(path, "an orthonormal shape basis", f"|B^T B - I| up to {gram_err:.3g}")
     order = np.argsort(-s_ev, kind="stable")
-    shape = PcaModel(s_mean, s_basis[:, order], np.sqrt(s_ev[order]))
     tris, flipped = orient_outward(s_mean.reshape(-1, 3), s_tris)
-    metadata = {
-        "name": f"sfm-{n}" if "sfm" in path.name.lower() else path.stem,
-        "units": "mm",
-        "provenance": f"eos cereal binary {path.name} (class version {version})",
-        "licence": ("Surrey Face Model: free for non-commercial use only (commercial use and other "
-                    "resolutions: http://www.cvssp.org/facemodel); eos files Apache-2.0"),
-    }
-    if flipped:
-        metadata["notes"] = "triangle winding reversed on load to face outwards"
+    return PcaModel(s_mean, s_basis[:, order], np.sqrt(s_ev[order])), tris, flipped
+
+
+def _colour_model(path: Path, c_mean, c_basis, c_ev, n: int) -> tuple[PcaModel, str]:
+    """The colour PcaModel (a constant skin albedo without one in the file) and its note."""
     if c_mean.size:
-        if c_mean.shape[0] != dim:
-            raise InputFileError(path, f"a colour mean of {dim} values", f"{c_mean.shape[0]}")
+        if c_mean.shape[0] != 3 * n:
+            raise InputFileError(path, f"a colour mean of {3 * n} values", f"{c_mean.shape[0]}")
         c_order = np.argsort(-c_ev, kind="stable")
-        color = PcaModel(c_mean, c_basis[:, c_order], np.sqrt(np.clip(c_ev[c_order], 0, None)))
-        metadata["color_model"] = "eos colour PCA, values as stored in the file (assumed linear RGB in [0, 1])"
-    else:
-        color = PcaModel(np.tile(np.asarray(DEFAULT_SKIN_ALBEDO, np.float32), n), np.zeros((dim, 0), np.float32),
-                         np.zeros(0, np.float32))
-        metadata["color_model"] = (f"none in the file: constant linear albedo {list(DEFAULT_SKIN_ALBEDO)}, "
-                                   "zero components")
-    texcoords = None
-    if n_tc:
-        if n_tc != n:
-            raise InputFileError(path, f"{n} texture coordinates (one per vertex)", f"{n_tc}")
-        texcoords = np.stack([tc[:, 0], 1.0 - tc[:, 1]], axis=1).astype(np.float32)  # v down -> v up
-    expressions = read_eos_blendshapes(blendshapes, n) if blendshapes is not None else None
-    if expressions is not None:
-        metadata["expressions"] = f"eos blendshapes from {Path(blendshapes).name}"
-    names: tuple[str, ...] = ()
-    lms = np.zeros(0, np.int32)
-    if landmark_mapping is not None:
-        mapping, extra = read_eos_landmark_mapping(landmark_mapping, n)
-        names = tuple(mapping)
-        lms = np.array([mapping[k] for k in names], np.int32)
-        metadata.update(extra)
-        metadata["landmarks"] = f"{len(names)} of the iBUG 68 from {Path(landmark_mapping).name}"
-    return MorphableModel(shape=shape, color=color, triangles=tris, expressions=expressions,
-                          texcoords=texcoords, landmark_names=names, landmark_vertices=lms,
-                          metadata=metadata)
+        return (PcaModel(c_mean, c_basis[:, c_order], np.sqrt(np.clip(c_ev[c_order], 0, None))),
+                "eos colour PCA, values as stored in the file (assumed linear RGB in [0, 1])")
+    return (PcaModel(np.tile(np.asarray(DEFAULT_SKIN_ALBEDO, np.float32), n), np.zeros((3 * n, 0), np.float32),
+                     np.zeros(0, np.float32)),
+            f"none in the file: constant linear albedo {list(DEFAULT_SKIN_ALBEDO)}, zero components")
 
 
 def read_eos_blendshapes(path, n_vertices: int | None = None) -> Blendshapes:

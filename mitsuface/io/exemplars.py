@@ -95,76 +95,87 @@ def load_exemplars(source: str | Path | Iterable[str | Path], *, missing: str = 
     if scans and len(scans) != len(files):
         raise InputFileError(scans[0], "exemplars of one kind (all meshes or all cylindrical scans)",
                              f"{len(scans)} scans among {len(files)} files")
-    m = len(files)
-    shapes = colors = None
-    ref_tris = None
-    ref_name = files[0]
-    has_colour = None
-    if scans:
-        grids = []
-        keep = None
-        for f in files:
-            g = read_cylinder_scan(f)
-            grids.append(g)
-            R = np.asarray(g["radius"], np.float64)
-            C = np.asarray(g["rgb"], np.float64)
-            ok = np.isfinite(R) & (R > 0)
-            if C.shape == R.shape + (3,):
-                ok &= np.all(np.isfinite(C), axis=2)
-            if keep is None:
-                g0 = g
-                keep = ok
-            else:
-                if R.shape != g0["radius"].shape or not (np.allclose(g["h"], g0["h"]) and
-                                                         np.allclose(g["phi"], g0["phi"])):
-                    raise InputFileError(f, f"a scan on the grid of {ref_name.name} "
-                                         f"({g0['radius'].shape[0]} x {g0['radius'].shape[1]} h, phi samples)",
-                                         f"a {R.shape[0]} x {R.shape[1]} grid or other h/phi values")
-                keep = keep & ok
-            if missing == "error" and not np.all(ok):
-                raise InputFileError(f, "a scan without missing samples",
-                                     f"{int(np.sum(~ok))} missing (use missing='drop')")
-        for i, (f, g) in enumerate(zip(files, grids)):
-            try:
-                cm = _cylinder(g["radius"], g["rgb"], g["h"], g["phi"], keep=keep)
-            except ValueError as e:
-                raise InputFileError(f, "a consistent cylindrical scan", str(e)) from None
-            if shapes is None:
-                shapes = np.empty((m, cm.vertices.size), np.float32)
-                colors = np.empty((m, cm.vertices.size), np.float32)
-                ref_tris = cm.triangles
-            shapes[i] = cm.vertices.reshape(-1)
-            colors[i] = cm.colors.reshape(-1)
-            report("reading", (i + 1) / m)
-        return Exemplars(shapes, colors, ref_tris, tuple(f.stem for f in files))
-    for i, f in enumerate(files):
-        mesh = load_mesh(f)
-        if shapes is None:
-            n = mesh.n_vertices
-            shapes = np.empty((m, 3 * n), np.float32)
-            has_colour = mesh.colors is not None
-            colors = np.empty((m, 3 * n), np.float32) if has_colour else None
-            ref_tris = mesh.triangles
+    return _load_scans(files, missing, report) if scans else _load_meshes(files, report)
+
+
+def _scan_grids(files: list[Path], missing: str) -> tuple[list[dict], np.ndarray]:
+    """Every scan's grid and the (H, W) mask of the grid points present in all of them."""
+    grids, keep, g0 = [], None, None
+    for f in files:
+        g = read_cylinder_scan(f)
+        grids.append(g)
+        R = np.asarray(g["radius"], np.float64)
+        C = np.asarray(g["rgb"], np.float64)
+        ok = np.isfinite(R) & (R > 0)
+        if C.shape == R.shape + (3,):
+            ok &= np.all(np.isfinite(C), axis=2)
+        if keep is None:
+            g0, keep = g, ok
         else:
-            if mesh.n_vertices != n or mesh.triangles.shape != ref_tris.shape:
-                raise InputFileError(f, f"{n} vertices and {ref_tris.shape[0]} triangles like {ref_name.name} "
-                                     "(exemplars in correspondence)",
-                                     f"{mesh.n_vertices} vertices and {mesh.triangles.shape[0]} triangles")
-            if not np.array_equal(mesh.triangles, ref_tris):
-                bad = int(np.argmax(np.any(mesh.triangles != ref_tris, axis=1)))
-                raise InputFileError(f, f"the same triangles as {ref_name.name} (exemplars in correspondence)",
-                                     f"triangle {bad} = {mesh.triangles[bad].tolist()} instead of "
-                                     f"{ref_tris[bad].tolist()}")
-            if (mesh.colors is not None) != has_colour:
-                raise InputFileError(f, "vertex colours" if has_colour else "no vertex colours",
-                                     f"{'none' if has_colour else 'vertex colours'} "
-                                     f"(unlike {ref_name.name}: colour all exemplars or none)")
+            if R.shape != g0["radius"].shape or not (np.allclose(g["h"], g0["h"]) and
+                                                     np.allclose(g["phi"], g0["phi"])):
+                raise InputFileError(f, f"a scan on the grid of {files[0].name} "
+                                     f"({g0['radius'].shape[0]} x {g0['radius'].shape[1]} h, phi samples)",
+                                     f"a {R.shape[0]} x {R.shape[1]} grid or other h/phi values")
+            keep = keep & ok
+        if missing == "error" and not np.all(ok):
+            raise InputFileError(f, "a scan without missing samples",
+                                 f"{int(np.sum(~ok))} missing (use missing='drop')")
+    return grids, keep
+
+
+def _load_scans(files: list[Path], missing: str, report) -> Exemplars:
+    grids, keep = _scan_grids(files, missing)
+    m = len(files)
+    shapes = colors = ref_tris = None
+    for i, (f, g) in enumerate(zip(files, grids)):
+        try:
+            cm = _cylinder(g["radius"], g["rgb"], g["h"], g["phi"], keep=keep)
+        except ValueError as e:
+            raise InputFileError(f, "a consistent cylindrical scan", str(e)) from None
+        if shapes is None:
+            shapes = np.empty((m, cm.vertices.size), np.float32)
+            colors = np.empty((m, cm.vertices.size), np.float32)
+            ref_tris = cm.triangles
+        shapes[i] = cm.vertices.reshape(-1)
+        colors[i] = cm.colors.reshape(-1)
+        report("reading", (i + 1) / m)
+    return Exemplars(shapes, colors, ref_tris, tuple(f.stem for f in files))
+
+
+def _check_correspondence(f: Path, mesh, ref, ref_name: str) -> None:
+    """``mesh`` has the vertex count, triangles and colour presence of the first exemplar ``ref``."""
+    n, ref_tris, has_colour = ref.n_vertices, ref.triangles, ref.colors is not None
+    if mesh.n_vertices != n or mesh.triangles.shape != ref_tris.shape:
+        raise InputFileError(f, f"{n} vertices and {ref_tris.shape[0]} triangles like {ref_name} "
+                             "(exemplars in correspondence)",
+                             f"{mesh.n_vertices} vertices and {mesh.triangles.shape[0]} triangles")
+    if not np.array_equal(mesh.triangles, ref_tris):
+        bad = int(np.argmax(np.any(mesh.triangles != ref_tris, axis=1)))
+        raise InputFileError(f, f"the same triangles as {ref_name} (exemplars in correspondence)",
+                             f"triangle {bad} = {mesh.triangles[bad].tolist()} instead of "
+                             f"{ref_tris[bad].tolist()}")
+    if (mesh.colors is not None) != has_colour:
+        raise InputFileError(f, "vertex colours" if has_colour else "no vertex colours",
+                             f"{'none' if has_colour else 'vertex colours'} "
+                             f"(unlike {ref_name}: colour all exemplars or none)")
+
+
+def _load_meshes(files: list[Path], report) -> Exemplars:
+    m = len(files)
+    ref = load_mesh(files[0])
+    n, has_colour = ref.n_vertices, ref.colors is not None
+    shapes = np.empty((m, 3 * n), np.float32)
+    colors = np.empty((m, 3 * n), np.float32) if has_colour else None
+    for i, f in enumerate(files):
+        mesh = ref if i == 0 else load_mesh(f)
+        if i:
+            _check_correspondence(f, mesh, ref, files[0].name)
         shapes[i] = mesh.vertices.reshape(-1)
         if has_colour:
             colors[i] = mesh.colors.reshape(-1)
         report("reading", (i + 1) / m)
-    return Exemplars(shapes, colors, ref_tris, tuple(f.stem for f in files))
-
+    return Exemplars(shapes, colors, ref.triangles, tuple(f.stem for f in files))
 
 
 # ---------------------------------------------------------------- cylinder scans

@@ -147,23 +147,7 @@ def read_image(path, *, allow_grey: bool = False) -> np.ndarray:
     if not path.is_file():
         raise InputFileError(path, "an image file (PNG, JPEG or EXR)", "no such file")
     if path.suffix.lower() == ".exr":
-        layers = read_exr(path)
-        if "rgb" not in layers:
-            grey = [k for k, v in layers.items() if v.ndim == 2]
-            if allow_grey and len(grey) == 1:
-                img = np.repeat(layers[grey[0]][..., None], 3, axis=2)
-            else:
-                raise InputFileError(path, "an EXR image with R, G and B channels",
-                                     f"layers {sorted(layers)}")
-        else:
-            img = layers["rgb"]
-        _check_size(path, *img.shape[:2])
-        bad = ~np.isfinite(img)
-        if bad.any():
-            raise InputFileError(path, "finite pixel values", f"{int(bad.any(axis=-1).sum())} pixels with NaN or "
-                                 "infinity")
-        return np.ascontiguousarray(img, np.float32)
-
+        return _read_exr_photo(path, allow_grey)
     from PIL import Image, UnidentifiedImageError
 
     depth = _png_bit_depth(path)
@@ -172,32 +156,7 @@ def read_image(path, *, allow_grey: bool = False) -> np.ndarray:
                              f"a {depth}-bit PNG; convert it to 8-bit sRGB (or give a linear .exr)")
     try:
         with Image.open(path) as im_file:
-            im = _upright(im_file)
-            mode = im.mode
-            w, h = im.size
-            _check_size(path, h, w)
-            if mode in ("RGBA", "LA", "RGBa", "La", "PA"):
-                raise InputFileError(path, "an RGB image without transparency",
-                                     f"a {mode} image with an alpha channel (drop the alpha channel, "
-                                     "e.g. flatten it onto a background, and save as RGB)")
-            if mode == "P" and "transparency" in im.info:
-                raise InputFileError(path, "an RGB image without transparency",
-                                     "a palette image with a transparent colour "
-                                     "(drop the alpha channel and save as RGB)")
-            if mode in ("I;16", "I;16B", "I;16L", "I;16N", "I", "F") or mode.startswith("I;16"):
-                raise InputFileError(path, "an 8-bit image",
-                                     f"16-bit or 32-bit data (mode {mode}); convert it to 8-bit "
-                                     "sRGB (or give a linear .exr)")
-            if mode in ("1", "L"):
-                if not allow_grey:
-                    raise InputFileError(path, "a colour (RGB) image",
-                                         f"a grey image (mode {mode}); pass --allow-grey (allow_grey=True "
-                                         "from Python) to use it with the same value in R, G and B")
-                data = np.asarray(im.convert("L"), dtype=np.uint8)
-                data = np.repeat(data[..., None], 3, axis=2)
-            else:
-                # RGB, palette, CMYK, YCbCr ... -> 8-bit RGB
-                data = np.asarray(im.convert("RGB"), dtype=np.uint8)
+            data = _rgb8(path, _upright(im_file), allow_grey)
     except InputFileError:
         raise
     except Image.DecompressionBombError as e:
@@ -209,6 +168,50 @@ def read_image(path, *, allow_grey: bool = False) -> np.ndarray:
     if data.ndim != 3 or data.shape[2] != 3:
         raise InputFileError(path, "an RGB image", f"pixel data of shape {data.shape}")
     return srgb_decode(data.astype(np.float32) / 255.0)
+
+
+def _read_exr_photo(path: Path, allow_grey: bool) -> np.ndarray:
+    """A linear photo from an EXR's R, G, B channels (or its one grey channel with ``allow_grey``)."""
+    layers = read_exr(path)
+    if "rgb" not in layers:
+        grey = [k for k, v in layers.items() if v.ndim == 2]
+        if allow_grey and len(grey) == 1:
+            img = np.repeat(layers[grey[0]][..., None], 3, axis=2)
+        else:
+            raise InputFileError(path, "an EXR image with R, G and B channels", f"layers {sorted(layers)}")
+    else:
+        img = layers["rgb"]
+    _check_size(path, *img.shape[:2])
+    bad = ~np.isfinite(img)
+    if bad.any():
+        raise InputFileError(path, "finite pixel values", f"{int(bad.any(axis=-1).sum())} pixels with NaN or "
+                             "infinity")
+    return np.ascontiguousarray(img, np.float32)
+
+
+def _rgb8(path: Path, im, allow_grey: bool) -> np.ndarray:
+    """(H, W, 3) uint8 sRGB of an opened Pillow image; refuses alpha, 16-bit data and (unless
+    ``allow_grey``) grey images, each with a message saying what to do."""
+    mode = im.mode
+    w, h = im.size
+    _check_size(path, h, w)
+    if mode in ("RGBA", "LA", "RGBa", "La", "PA"):
+        raise InputFileError(path, "an RGB image without transparency",
+                             f"a {mode} image with an alpha channel (drop the alpha channel, "
+                             "e.g. flatten it onto a background, and save as RGB)")
+    if mode == "P" and "transparency" in im.info:
+        raise InputFileError(path, "an RGB image without transparency",
+                             "a palette image with a transparent colour (drop the alpha channel and save as RGB)")
+    if mode in ("I;16", "I;16B", "I;16L", "I;16N", "I", "F") or mode.startswith("I;16"):
+        raise InputFileError(path, "an 8-bit image", f"16-bit or 32-bit data (mode {mode}); convert it to 8-bit "
+                                                     "sRGB (or give a linear .exr)")
+    if mode in ("1", "L"):
+        if not allow_grey:
+            raise InputFileError(path, "a colour (RGB) image",
+                                 f"a grey image (mode {mode}); pass --allow-grey (allow_grey=True "
+                                 "from Python) to use it with the same value in R, G and B")
+        return np.repeat(np.asarray(im.convert("L"), dtype=np.uint8)[..., None], 3, axis=2)
+    return np.asarray(im.convert("RGB"), dtype=np.uint8)  # RGB, palette, CMYK, YCbCr ... -> 8-bit RGB
 
 
 # ------------------------------------------------------------------ writing

@@ -343,29 +343,9 @@ def face_region_weights(vertices: np.ndarray, triangles: np.ndarray, ibug68: np.
     d_eye = np.minimum(distance_to_polyline(V, lm[36:42], closed=True),
                        distance_to_polyline(V, lm[42:48], closed=True))
     out["eyelids"] = np.exp(-0.5 * (d_eye / 7.0) ** 2) * front
-    eye_height = lm[36:48, 1].mean()
-    brow_w = np.zeros(n)
-    for ids in (range(17, 22), range(22, 27)):
-        line = lm[list(ids)] - np.array([0.0, 4.5, 0.0])  # the brow hair lies below the landmarks
-        d = distance_to_polyline(V, line)
-        # taper: thinner towards the temple end of each brow
-        outer = lm[17] if ids.start == 17 else lm[26]
-        inner = lm[21] if ids.start == 17 else lm[22]
-        along = np.clip(np.sum((V - inner) * (outer - inner), axis=1) / np.sum((outer - inner) ** 2), 0, 1)
-        width = 4.5 - 1.5 * along
-        band = 1.0 - np.clip((d - width) / 1.8, 0.0, 1.0)
-        brow_w = np.maximum(brow_w, band * (V[:, 1] > eye_height + 4.0) * front)
+    brow_w = _brow_band(V, lm) * front
     out["brows"] = np.clip(_smooth(brow_w, src, dst, deg, 2), 0, 1)
-    nose_bottom = lm[33, 1]
-    # beard line: from under the nose at the midline up to the jaw contour's landmark 1/15
-    # at the sides (sideburns); the beard covers what lies below it, in front of the ears
-    half_width = np.abs(lm[[1, 15], 0]).mean()
-    frac = np.clip(np.abs(V[:, 0] - lm[27, 0]) / half_width, 0.0, 1.0)
-    line_y = (1 - frac) * (nose_bottom - 2.0) + frac * lm[[1, 15], 1].mean()
-    below_line = 1.0 - np.clip((V[:, 1] - line_y) / 6.0, 0.0, 1.0)
-    # thin out on the outer cheeks above the jaw angle (towards the sideburns)
-    below_line *= 1.0 - (np.clip((frac - 0.55) / 0.45, 0.0, 1.0)
-                         * np.clip((V[:, 1] - lm[[4, 12], 1].mean()) / 25.0, 0.0, 1.0))
+    below_line = _below_beard_line(V, lm)
     beard = below_line * (1.0 - out["lips"]) * (1.0 - np.clip(out["nose"] * 1.5, 0, 1)) * front
     out["beard"] = np.clip(_smooth(beard, src, dst, deg, 3), 0, 1)
     brow_top = lm[17:27, 1].max()
@@ -376,6 +356,35 @@ def face_region_weights(vertices: np.ndarray, triangles: np.ndarray, ibug68: np.
             * np.clip((ear_top - V[:, 1]) / 8.0, 0, 1) * np.clip((V[:, 1] - ear_bottom) / 8.0, 0, 1))
     out["ears"] = np.clip(_smooth(ears, src, dst, deg, 3), 0, 1)
     return out
+
+
+def _brow_band(V: np.ndarray, lm: np.ndarray) -> np.ndarray:
+    """(n,) where eyebrow hair grows: a band just below each brow's landmarks, thinner towards
+    the temple, above the eyes."""
+    eye_height = lm[36:48, 1].mean()
+    brow_w = np.zeros(V.shape[0])
+    for ids in (range(17, 22), range(22, 27)):
+        line = lm[list(ids)] - np.array([0.0, 4.5, 0.0])  # the brow hair lies below the landmarks
+        d = distance_to_polyline(V, line)
+        # taper: thinner towards the temple end of each brow
+        outer = lm[17] if ids.start == 17 else lm[26]
+        inner = lm[21] if ids.start == 17 else lm[22]
+        along = np.clip(np.sum((V - inner) * (outer - inner), axis=1) / np.sum((outer - inner) ** 2), 0, 1)
+        width = 4.5 - 1.5 * along
+        band = 1.0 - np.clip((d - width) / 1.8, 0.0, 1.0)
+        brow_w = np.maximum(brow_w, band * (V[:, 1] > eye_height + 4.0))
+    return brow_w
+
+
+def _below_beard_line(V: np.ndarray, lm: np.ndarray) -> np.ndarray:
+    """(n,) 1 below the beard line: from under the nose at the midline up to the jaw contour's
+    landmark 1/15 at the sides (sideburns), thinned on the outer cheeks above the jaw angle."""
+    half_width = np.abs(lm[[1, 15], 0]).mean()
+    frac = np.clip(np.abs(V[:, 0] - lm[27, 0]) / half_width, 0.0, 1.0)
+    line_y = (1 - frac) * (lm[33, 1] - 2.0) + frac * lm[[1, 15], 1].mean()
+    below_line = 1.0 - np.clip((V[:, 1] - line_y) / 6.0, 0.0, 1.0)
+    return below_line * (1.0 - (np.clip((frac - 0.55) / 0.45, 0.0, 1.0)
+                                * np.clip((V[:, 1] - lm[[4, 12], 1].mean()) / 25.0, 0.0, 1.0)))
 
 
 def _random_field(vertices: np.ndarray, rng: np.random.Generator, n_waves: int = 8,
@@ -451,53 +460,58 @@ def sample_albedo_exemplars(vertices: np.ndarray, triangles: np.ndarray, ibug68:
     regions = face_region_weights(V, triangles, ibug68)
     report = progress or (lambda stage, frac: None)
     pop = population
-    g = pop.regional_scale
     X = np.zeros((n_exemplars, 3 * n), np.float32)
     params = []
     fields = np.array([_random_field(V, rng) for _ in range(pop.noise_fields)])  # (f, n)
-    lo_m, hi_m = pop.melanin_range
-    y_dark, y_light = _reference_luminance(np.array([hi_m, lo_m]))
+    y_dark, y_light = _reference_luminance(np.array([pop.melanin_range[1], pop.melanin_range[0]]))
 
     def noise(r):
         return r.standard_normal(fields.shape[0]) @ fields / np.sqrt(max(fields.shape[0], 1))
 
     for i in range(n_exemplars):
-        y = np.clip(rng.normal(0.5 * (y_dark + y_light), (y_light - y_dark) / 5.0), y_dark, y_light)
-        cm = float(melanin_for_luminance(y, pop.melanin_range))
-        ch = _log_uniform(rng, *pop.haemoglobin_range)
-        sat = rng.uniform(*pop.saturation_range)
-        darkness = np.log(cm / lo_m) / np.log(hi_m / lo_m) if hi_m > lo_m else 0.0
-        beta = (1 - darkness) * rng.uniform(*pop.eumelanin_range) + darkness * pop.eumelanin_dark
-        flush = rng.uniform(0.2, 0.9)
-        lip_h = rng.normal(1.6, 0.25)
-        log_m = (np.log(cm) + g * (-0.30 * regions["lips"] + 0.25 * regions["eyelids"]
-                                   + 0.10 * regions["forehead"])
-                 + pop.noise_log_std * noise(rng))
-        log_h = (np.log(ch) + g * (lip_h * regions["lips"] + flush * regions["cheeks"]
-                                   + 0.45 * regions["nose"] + 0.15 * regions["eyelids"]
-                                   + 0.35 * regions["ears"])
-                 + pop.noise_log_std * noise(rng))
-        s = np.clip(sat - g * 0.10 * regions["eyelids"], 0.3, 0.99)
-        rgb = skin_albedo(np.clip(np.exp(log_m), 0, 0.8), np.clip(np.exp(log_h), 0, 0.5),
-                          eumelanin_fraction=beta, saturation=s)
-        # hair: dark brown (light skin) to near black (dark skin), some individual spread
-        hair_dark = np.clip(0.45 + 0.5 * darkness + rng.normal(0, 0.15), 0.0, 1.0)
-        hair = (1 - hair_dark) * np.array([0.11, 0.065, 0.035]) + hair_dark * np.array([0.025, 0.018, 0.014])
-        density = rng.uniform(0.45, 0.9)
-        w = (regions["brows"] * density)[:, None]
-        rgb = (1 - w) * rgb + w * hair
-        beard = 0.0
-        if rng.uniform() < pop.beard_probability:
-            beard = rng.uniform(0.10, 0.35)
-            wb = (regions["beard"] * beard)[:, None]
-            rgb = (1 - wb) * rgb + wb * hair
+        rgb, drawn = _one_exemplar(rng, regions, noise, pop, (y_dark, y_light))
         X[i] = np.clip(rgb, 0.0, 1.0).astype(np.float32).reshape(-1)
-        params.append({"melanin": cm, "haemoglobin": ch, "saturation": float(sat),
-                       "eumelanin_fraction": float(beta), "cheek_flush": float(flush),
-                       "brow_density": float(density), "beard": float(beard)})
+        params.append(drawn)
         if (i + 1) % 50 == 0:
             report("exemplars", (i + 1) / n_exemplars)
     return X, params
+
+
+def _one_exemplar(rng: np.random.Generator, regions: dict, noise, pop: SkinPopulation, y_range) -> tuple:
+    """One exemplar's (n, 3) linear albedo and its drawn global parameters (see
+    :func:`sample_albedo_exemplars`; the draws are made in a fixed order, so a seed gives one model)."""
+    g = pop.regional_scale
+    lo_m, hi_m = pop.melanin_range
+    y_dark, y_light = y_range
+    y = np.clip(rng.normal(0.5 * (y_dark + y_light), (y_light - y_dark) / 5.0), y_dark, y_light)
+    cm = float(melanin_for_luminance(y, pop.melanin_range))
+    ch = _log_uniform(rng, *pop.haemoglobin_range)
+    sat = rng.uniform(*pop.saturation_range)
+    darkness = np.log(cm / lo_m) / np.log(hi_m / lo_m) if hi_m > lo_m else 0.0
+    beta = (1 - darkness) * rng.uniform(*pop.eumelanin_range) + darkness * pop.eumelanin_dark
+    flush = rng.uniform(0.2, 0.9)
+    lip_h = rng.normal(1.6, 0.25)
+    log_m = (np.log(cm) + g * (-0.30 * regions["lips"] + 0.25 * regions["eyelids"] + 0.10 * regions["forehead"])
+             + pop.noise_log_std * noise(rng))
+    log_h = (np.log(ch) + g * (lip_h * regions["lips"] + flush * regions["cheeks"] + 0.45 * regions["nose"]
+                               + 0.15 * regions["eyelids"] + 0.35 * regions["ears"])
+             + pop.noise_log_std * noise(rng))
+    s = np.clip(sat - g * 0.10 * regions["eyelids"], 0.3, 0.99)
+    rgb = skin_albedo(np.clip(np.exp(log_m), 0, 0.8), np.clip(np.exp(log_h), 0, 0.5),
+                      eumelanin_fraction=beta, saturation=s)
+    # hair: dark brown (light skin) to near black (dark skin), some individual spread
+    hair_dark = np.clip(0.45 + 0.5 * darkness + rng.normal(0, 0.15), 0.0, 1.0)
+    hair = (1 - hair_dark) * np.array([0.11, 0.065, 0.035]) + hair_dark * np.array([0.025, 0.018, 0.014])
+    density = rng.uniform(0.45, 0.9)
+    w = (regions["brows"] * density)[:, None]
+    rgb = (1 - w) * rgb + w * hair
+    beard = 0.0
+    if rng.uniform() < pop.beard_probability:
+        beard = rng.uniform(0.10, 0.35)
+        wb = (regions["beard"] * beard)[:, None]
+        rgb = (1 - wb) * rgb + wb * hair
+    return rgb, {"melanin": cm, "haemoglobin": ch, "saturation": float(sat), "eumelanin_fraction": float(beta),
+                 "cheek_flush": float(flush), "brow_density": float(density), "beard": float(beard)}
 
 
 def build_color_model(vertices: np.ndarray, triangles: np.ndarray, ibug68: np.ndarray,

@@ -95,62 +95,31 @@ def nicp(template, triangles, target: SurfaceQuery, *, settings: NicpSettings = 
 
     V0 = np.asarray(template, np.float64)
     n = V0.shape[0]
-    E = edges_of(triangles)
-    m = E.shape[0]
     s = settings
-    # M ⊗ G: one row block per edge, +G at vertex a, -G at vertex b.
-    g = np.array([1.0, 1.0, 1.0, s.gamma])
-    rows = np.repeat(np.arange(m * 4), 2)
-    cols = np.stack([E[:, 0:1] * 4 + np.arange(4), E[:, 1:2] * 4 + np.arange(4)], axis=2).reshape(-1)
-    vals = np.stack([np.tile(g, (m, 1)), -np.tile(g, (m, 1))], axis=2).reshape(-1)
-    MG = sp.csr_matrix((vals, (rows, cols)), shape=(4 * m, 4 * n))
-    MtM = (MG.T @ MG).tocsc()
+    MtM = _stiffness(edges_of(triangles), n, s.gamma)
     Vh = np.hstack([V0, np.ones((n, 1))])
     D = sp.csr_matrix((Vh.reshape(-1), (np.repeat(np.arange(n), 4), np.arange(4 * n))), shape=(n, 4 * n))
     X = np.tile(np.vstack([np.eye(3), np.zeros((1, 3))]), (n, 1))  # identity transforms
     act = np.ones(n, bool) if active is None else np.asarray(active, bool)
     use_lm = landmark_vertices is not None and len(landmark_vertices) > 0
     if use_lm:
-        lv = np.asarray(landmark_vertices, np.int64)
-        UL = np.asarray(landmark_targets, np.float64)
-        DL = D[lv]
-        DLtDL = (DL.T @ DL).tocsc()
-        DLtUL = DL.T @ UL
+        DL = D[np.asarray(landmark_vertices, np.int64)]
+        DLtDL, DLtUL = (DL.T @ DL).tocsc(), DL.T @ np.asarray(landmark_targets, np.float64)
     tri = np.asarray(triangles, np.int64)
     cos_max = np.cos(np.deg2rad(s.max_normal_angle_deg))
-    rng = np.random.default_rng(0)
-    pick = rng.choice(target.vertices.shape[0], min(s.scan_samples, target.vertices.shape[0]), replace=False)
+    pick = np.random.default_rng(0).choice(target.vertices.shape[0], min(s.scan_samples, target.vertices.shape[0]),
+                                           replace=False)
     samples, sample_normals = target.vertices[pick], target.normals[pick]
     steps = len(s.stiffness)
     for si, (alpha, beta) in enumerate(zip(s.stiffness, s.landmark_weight)):
         for it in range(s.max_iterations):
             V = D @ X
-            c = target.query(V[act])
-            N = vertex_normals(V, tri)[act]
-            ok = (~c.on_border) & (c.distance < s.max_distance_mm) & (np.sum(N * c.normal, axis=1) > cos_max)
-            w = np.zeros(n)
-            w[np.nonzero(act)[0][ok]] = s.template_to_scan_weight / max(int(ok.sum()), 1)
-            U = np.zeros((n, 3))
-            U[act] = c.points
-            Wd = sp.diags(w)
-            A = alpha ** 2 * MtM / n + (D.T @ Wd @ D)
-            B = D.T @ (w[:, None] * U)
-            if s.scan_to_template_weight > 0:
-                tq = SurfaceQuery(V, tri)
-                cs = tq.query(samples)
-                oks = (~cs.on_border) & (cs.distance < s.max_distance_mm) & \
-                    (np.sum(cs.normal * sample_normals, axis=1) > cos_max)
-                k = int(oks.sum())
-                if k:
-                    tv = tri[cs.triangle[oks]]  # (k, 3)
-                    bw = cs.bary[oks]
-                    rr = np.repeat(np.arange(k), 12)
-                    cc = (tv[:, :, None] * 4 + np.arange(4)).reshape(-1)
-                    vv = (bw[:, :, None] * Vh[tv]).reshape(-1)
-                    Ds = sp.csr_matrix((vv, (rr, cc)), shape=(k, 4 * n))
-                    ws = s.scan_to_template_weight / k
-                    A = A + ws * (Ds.T @ Ds)
-                    B = B + ws * (Ds.T @ samples[oks])
+            A, B = _template_to_scan(V, D, act, target, tri, s, cos_max)
+            A = alpha ** 2 * MtM / n + A
+            extra = (_scan_to_template(V, Vh, tri, samples, sample_normals, s, cos_max, n)
+                     if s.scan_to_template_weight > 0 else None)
+            if extra is not None:
+                A, B = A + extra[0], B + extra[1]
             if use_lm and beta > 0:
                 A = A + beta ** 2 * DLtDL / n
                 B = B + beta ** 2 * DLtUL / n
@@ -162,3 +131,51 @@ def nicp(template, triangles, target: SurfaceQuery, *, settings: NicpSettings = 
             if moved < s.tolerance_mm:
                 break
     return D @ X
+
+
+def _stiffness(E: np.ndarray, n: int, gamma: float):
+    """(M ⊗ G)ᵀ(M ⊗ G): one row block per edge, +G at vertex a, -G at vertex b (Amberg et al. 2007)."""
+    import scipy.sparse as sp
+
+    m = E.shape[0]
+    g = np.array([1.0, 1.0, 1.0, gamma])
+    rows = np.repeat(np.arange(m * 4), 2)
+    cols = np.stack([E[:, 0:1] * 4 + np.arange(4), E[:, 1:2] * 4 + np.arange(4)], axis=2).reshape(-1)
+    vals = np.stack([np.tile(g, (m, 1)), -np.tile(g, (m, 1))], axis=2).reshape(-1)
+    MG = sp.csr_matrix((vals, (rows, cols)), shape=(4 * m, 4 * n))
+    return (MG.T @ MG).tocsc()
+
+
+def _template_to_scan(V, D, act, target: SurfaceQuery, tri, s: NicpSettings, cos_max: float):
+    """The closest-point data term (A, B) of the active template vertices: their matches on
+    the scan, away from its border, nearer than ``max_distance_mm``, normals agreeing."""
+    import scipy.sparse as sp
+
+    n = V.shape[0]
+    c = target.query(V[act])
+    N = vertex_normals(V, tri)[act]
+    ok = (~c.on_border) & (c.distance < s.max_distance_mm) & (np.sum(N * c.normal, axis=1) > cos_max)
+    w = np.zeros(n)
+    w[np.nonzero(act)[0][ok]] = s.template_to_scan_weight / max(int(ok.sum()), 1)
+    U = np.zeros((n, 3))
+    U[act] = c.points
+    return D.T @ sp.diags(w) @ D, D.T @ (w[:, None] * U)
+
+
+def _scan_to_template(V, Vh, tri, samples, sample_normals, s: NicpSettings, cos_max: float, n: int):
+    """The data term (A, B) of scan samples matched to the template's surface (barycentric rows)."""
+    import scipy.sparse as sp
+
+    cs = SurfaceQuery(V, tri).query(samples)
+    oks = (~cs.on_border) & (cs.distance < s.max_distance_mm) & (np.sum(cs.normal * sample_normals, axis=1) > cos_max)
+    k = int(oks.sum())
+    if not k:
+        return None
+    tv = tri[cs.triangle[oks]]  # (k, 3)
+    bw = cs.bary[oks]
+    rr = np.repeat(np.arange(k), 12)
+    cc = (tv[:, :, None] * 4 + np.arange(4)).reshape(-1)
+    vv = (bw[:, :, None] * Vh[tv]).reshape(-1)
+    Ds = sp.csr_matrix((vv, (rr, cc)), shape=(k, 4 * n))
+    ws = s.scan_to_template_weight / k
+    return ws * (Ds.T @ Ds), ws * (Ds.T @ samples[oks])

@@ -294,6 +294,41 @@ def _moved(sim: Similarity, x) -> Similarity:
     return Similarity(scale, rodrigues(x[:3]) @ sim.rotation, sim.translation + np.asarray(x[3:6], np.float64))
 
 
+def _coefficients(model: MorphableModel, c: np.ndarray, ks: int, ke: int) -> FaceCoefficients:
+    """The solve's vector (ks shape then ke expression coefficients) as the model's coefficients."""
+    shape = np.zeros(model.shape.n_components, np.float32)
+    shape[:ks] = c[:ks]
+    expr = np.zeros(model.n_expressions, np.float32)
+    if ke:
+        expr[:] = c[ks:ks + ke]
+    return FaceCoefficients(shape, np.zeros(model.color.n_components, np.float32), expr)
+
+
+def _used_landmarks(model: MorphableModel, scan_landmarks, use_landmarks):
+    """(model landmark vertex ids, the scan's landmarks) of the landmarks used, or (None, None)."""
+    if scan_landmarks is None or not model.has_ibug68:
+        return None, None
+    use = np.ones(68, bool) if use_landmarks is None else np.asarray(use_landmarks, bool)
+    return model.ibug68[use], np.asarray(scan_landmarks, np.float64)[use]
+
+
+def _scan_to_model_rows(Bm, mean, a_all, Vs, tri, samples, sample_normals, dmax: float, sim: Similarity, nr: int):
+    """Scan -> model: each scan sample against its closest point on the current model
+    surface (no hidden-surface bias: every scan point sees the model).  (A, b, matches) of
+    the point-to-plane rows at the matched points, or None without a match."""
+    cm = SurfaceQuery(Vs, tri).query(samples)
+    okm = (~cm.on_border) & (cm.distance < dmax) & (np.sum(cm.normal * sample_normals, axis=1) > 0.5)
+    if not okm.any():
+        return None
+    tri_m = tri[cm.triangle[okm]]
+    w3 = cm.bary[okm]
+    Bp = np.einsum("kj,kjdc->kdc", w3, Bm[tri_m])  # (k, 3, c) basis at the matched points
+    mp = np.einsum("kj,kjd->kd", w3, mean[tri_m])
+    ap = np.einsum("kj,kjd->kd", w3, a_all[tri_m])
+    A, b = _plane_rows(Bp, mp, ap, cm.normal[okm], samples[okm], sim, nr)
+    return A, b, int(okm.sum())
+
+
 def fit_model_to_surface(model: MorphableModel, target: SurfaceQuery, similarity: Similarity, *,
                          scan_landmarks=None, settings: FitSettings = FitSettings(), region=None,
                          use_landmarks=None, progress: Callable[[str, float], None] | None = None):
@@ -318,22 +353,16 @@ def fit_model_to_surface(model: MorphableModel, target: SurfaceQuery, similarity
     s = settings
     Bm, pstd, ks, ke = _basis(model, s)
     mean = model.shape.mean.astype(np.float64).reshape(-1, 3)
-    n = model.n_vertices
-    region = np.ones(n, bool) if region is None else np.asarray(region, bool)
-    lv = model.ibug68 if (scan_landmarks is not None and model.has_ibug68) else None
-    if lv is not None:
-        use = np.ones(68, bool) if use_landmarks is None else np.asarray(use_landmarks, bool)
-        lv = lv[use]
-        scan_landmarks = np.asarray(scan_landmarks, np.float64)[use]
+    region = np.ones(model.n_vertices, bool) if region is None else np.asarray(region, bool)
+    lv, scan_landmarks = _used_landmarks(model, scan_landmarks, use_landmarks)
     c = np.zeros(Bm.shape[2])
     sim = similarity
     tri = model.triangles
+    samples = sample_normals = None
     if s.scan_to_model:
-        rng = np.random.default_rng(0)
-        sv = target.vertices
-        pick = rng.choice(sv.shape[0], min(s.scan_samples, sv.shape[0]), replace=False)
-        samples = sv[pick]
-        sample_normals = target.normals[pick]
+        pick = np.random.default_rng(0).choice(target.vertices.shape[0], min(s.scan_samples, target.vertices.shape[0]),
+                                               replace=False)
+        samples, sample_normals = target.vertices[pick], target.normals[pick]
     nc = Bm.shape[2]
     nr = (7 if s.estimate_scale else 6) if s.update_similarity else 0
     for it in range(s.iterations):
@@ -352,25 +381,15 @@ def fit_model_to_surface(model: MorphableModel, target: SurfaceQuery, similarity
         ok = (~cl.on_border) & (cl.distance < dmax) & (np.sum(N[region] * cl.normal, axis=1) > 0.5)
         idx = np.nonzero(region)[0][ok]
         if s.model_to_scan_weight > 0 and idx.size:
-            q, nrm = cl.points[ok], cl.normal[ok]
-            A, b = _plane_rows(Bm[idx], mean[idx], a_all[idx], nrm, q, sim, nr)
+            A, b = _plane_rows(Bm[idx], mean[idx], a_all[idx], cl.normal[ok], cl.points[ok], sim, nr)
             wd = s.model_to_scan_weight * (s.effective_points / idx.size) / s.sigma_mm ** 2
             H += wd * A.T @ A
             g += wd * A.T @ b
         if s.scan_to_model:
-            # scan -> model: each scan sample against its closest point on the current
-            # model surface (no hidden-surface bias: every scan point sees the model)
-            mq = SurfaceQuery(Vs, tri)
-            cm = mq.query(samples)
-            okm = (~cm.on_border) & (cm.distance < dmax) & (np.sum(cm.normal * sample_normals, axis=1) > 0.5)
-            if okm.any():
-                tri_m = tri[cm.triangle[okm]]
-                w3 = cm.bary[okm]
-                Bp = np.einsum("kj,kjdc->kdc", w3, Bm[tri_m])  # (k, 3, c) basis at the matched points
-                mp = np.einsum("kj,kjd->kd", w3, mean[tri_m])
-                ap = np.einsum("kj,kjd->kd", w3, a_all[tri_m])
-                A, b = _plane_rows(Bp, mp, ap, cm.normal[okm], samples[okm], sim, nr)
-                w2 = (s.effective_points / int(okm.sum())) / s.sigma_mm ** 2
+            rows = _scan_to_model_rows(Bm, mean, a_all, Vs, tri, samples, sample_normals, dmax, sim, nr)
+            if rows is not None:
+                A, b, k = rows
+                w2 = (s.effective_points / k) / s.sigma_mm ** 2
                 H += w2 * A.T @ A
                 g += w2 * A.T @ b
         if lv is not None:
@@ -385,13 +404,7 @@ def fit_model_to_surface(model: MorphableModel, target: SurfaceQuery, similarity
             sim = _moved(sim, x[nc:])
         if progress:
             progress("model fit", (it + 1) / s.iterations)
-    V = mean + Bm @ c
-    shape = np.zeros(model.shape.n_components, np.float32)
-    shape[:ks] = c[:ks]
-    expr = np.zeros(model.n_expressions, np.float32)
-    if ke:
-        expr[:] = c[ks:ks + ke]
-    return FaceCoefficients(shape, np.zeros(model.color.n_components, np.float32), expr), sim, V
+    return _coefficients(model, c, ks, ke), sim, mean + Bm @ c
 
 
 # ---------------------------------------------------------------- step 4: colour
@@ -523,18 +536,26 @@ def register_scan(model: MorphableModel, scan, landmarks, *,
     dist = surface_distances(reg_s, model.triangles, region, scan_mm.vertices, scan_mm.triangles, outer)
     dfit = surface_distances(fitted_s, model.triangles, region, scan_mm.vertices, scan_mm.triangles, outer)
     times["total_s"] = time.perf_counter() - t0
-    lm_err = np.linalg.norm(reg_s[lv_all] - L, axis=1)
-    lm_fit = np.linalg.norm(fitted_s[lv_all] - L, axis=1)
-    lm_init = np.linalg.norm(sim0.apply(mean[lv_all]) - L, axis=1)
-    metrics = {
-        "method": settings.method,
+    lm = {"registered": reg_s[lv_all], "model_fit": fitted_s[lv_all], "mean_face": sim0.apply(mean[lv_all])}
+    metrics = _metrics(settings.method, f, sim, region, outer, use, dist, dfit, lm, L, valid, mask, times)
+    return Registration(vertices, to_scan, coeffs, fitted, colors, valid, tex, mask, dist["per_vertex"], f,
+                        metrics)
+
+
+def _metrics(method: str, f: float, sim: Similarity, region, outer, use, dist: dict, dfit: dict, lm: dict, L,
+             valid, mask, times: dict) -> dict:
+    """A registration's figures (``registration.json``'s ``metrics``)."""
+    lm_err, lm_fit, lm_init = (np.linalg.norm(lm[k] - L, axis=1) for k in ("registered", "model_fit", "mean_face"))
+    keys = ("reg_to_scan", "reg_to_scan_outer", "scan_to_reg")
+    return {
+        "method": method,
         "units_to_mm": f,
         "scale_model_to_scan_mm": sim.scale,
         "face_region_vertices": int(region.sum()),
         "outer_face_region_vertices": int(outer.sum()),
         "landmarks_used": int(use.sum()),
-        "registered": {k: dist[k] for k in ("reg_to_scan", "reg_to_scan_outer", "scan_to_reg")},
-        "model_fit": {k: dfit[k] for k in ("reg_to_scan", "reg_to_scan_outer", "scan_to_reg")},
+        "registered": {k: dist[k] for k in keys},
+        "model_fit": {k: dfit[k] for k in keys},
         "landmark_error_mm": {"registered_mean": float(lm_err.mean()), "registered_median": float(np.median(lm_err)),
                               "model_fit_mean": float(lm_fit.mean()), "mean_face_similarity_mean": float(lm_init.mean()),
                               "registered_inner_mean": float(lm_err[17:].mean()),
@@ -543,8 +564,6 @@ def register_scan(model: MorphableModel, scan, landmarks, *,
         "texture_coverage": None if mask is None else float(mask.mean()),
         "times_s": {k: round(v, 3) for k, v in times.items()},
     }
-    return Registration(vertices, to_scan, coeffs, fitted, colors, valid, tex, mask, dist["per_vertex"], f,
-                        metrics)
 
 
 # ---------------------------------------------------------------- bootstrapping
