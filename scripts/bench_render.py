@@ -182,7 +182,7 @@ def run_one(cfg: dict) -> dict:
 
 
 def measure_loop(model, renderer: str, p, tgt_rgb, cfg: dict) -> dict:
-    """The real fitting iteration (:func:`mitsuface.fit.optimize.fit`, frozen unless
+    """The real fitting iteration (:func:`mitsuface.fit.loop.fit`, frozen unless
     ``MITSUFACE_FREEZE=0``, with its level of detail) on the same target: one stage
     freeing shape, expression, pose, colour and lights ("geometry": the BVH is rebuilt every
     iteration), one freeing colour and lights only ("appearance": the light and segment
@@ -300,7 +300,7 @@ def main(argv=None) -> int:
     print_table(rows)
     looped = [r for r in ok if "loop_geometry_ms" in r]
     if looped:
-        print("\nthe fitting iteration of mitsuface.fit.optimize (frozen unless MITSUFACE_FREEZE=0), ms per iteration:")
+        print("\nthe fitting iteration of mitsuface.fit.loop (frozen unless MITSUFACE_FREEZE=0), ms per iteration:")
         print(f"{'integrator':10s} {'res':>4s} {'spp':>3s} {'geometry':>9s} {'appearance':>10s} {'compiled/it':>11s} {'traces':>6s}")
         for r in looped:
             print(f"{r['integrator']:10s} {r['res']:4d} {r['spp']:3d} {r['loop_geometry_ms']:9.1f} "

@@ -122,9 +122,9 @@ def fit_photos(model: MorphableModel, photos: Sequence[Photo], *, renderer: str 
                freeze: bool | None = None) -> PhotoFit:
     """Fit the model to one or more photos of the same person (shared identity).
 
-    ``on_stage_end`` receives each stage's :class:`~mitsuface.fit.optimize.StageEnd`, its
+    ``on_stage_end`` receives each stage's :class:`~mitsuface.fit.loop.StageEnd`, its
     parameters in the frame of the fit's face crops (``PhotoFit.crops`` says where they lie).
-    ``freeze``: see :func:`~mitsuface.fit.optimize.fit`.
+    ``freeze``: see :func:`~mitsuface.fit.loop.fit`.
     """
     schedule = schedule or default_schedule(256)
     inits, lfs = [], []

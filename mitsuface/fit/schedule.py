@@ -3,7 +3,7 @@
 A :class:`Schedule` is a tuple of :class:`Stage` values.  Each stage says which latent
 variables are free, how many principal components are active, the image resolution and
 samples per pixel, the iteration count, the learning rates and the energy weights.  The
-optimisation loop (:mod:`mitsuface.fit.optimize`) reads them; it has no constants of its own.
+optimisation loop (:mod:`mitsuface.fit.loop`) reads them; it has no constants of its own.
 
 The default follows the paper: first low resolution and the first components with all
 rendering parameters free; then more components at a higher resolution; finally the
@@ -82,7 +82,7 @@ class EnergyWeights:
             c = ``robust_scale`` σ_I, quadratic for small residuals and logarithmic for
             outliers (occluders, specular highlights, eyebrows the colour model lacks).
         occlusion_threshold: pixels the stage's starting state misses by more than this
-            many σ_I leave E_I for the stage (:func:`~mitsuface.fit.optimize.occlusion_mask`;
+            many σ_I leave E_I for the stage (:func:`~mitsuface.fit.views.occlusion_mask`;
             0 keeps every pixel).
         sigma_landmark_mm: σ_F in millimetres on the face, converted to pixels at the
             face's depth (the landmark fit's :data:`~mitsuface.fit.landmark_fit.LANDMARK_SIGMA_MM`).

@@ -353,7 +353,7 @@ class FaceRenderer:
                        seed_grad=None, spp_grad: int | None = None) -> RenderedImage:
         """Render the scene as the last :meth:`update` left it (``v`` supplies only the
         colour transform).  No host reads and no scene update: it may run inside a frozen
-        function, with ``seed`` an ``mi.UInt32`` (see :mod:`mitsuface.fit.optimize`)."""
+        function, with ``seed`` an ``mi.UInt32`` (see :mod:`mitsuface.fit.loop`)."""
         spp = self.settings.spp if spp is None else int(spp)
         kwargs = {} if seed_grad is None else {"seed_grad": seed_grad}
         if spp_grad is not None:
