@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..model.uv import split_uv_seams
 from .errors import InputFileError
 from .image import to_srgb8, atomic_output, srgb_decode, srgb_encode, write_png
 
@@ -276,13 +277,6 @@ def _write_obj(path, V, T, C, UV, FT, TEX) -> None:
             f.writelines(parts)
 
 
-def _split_corners(T, FT):
-    """Unique (vertex, uv) corner pairs -> new vertex ids, for formats with one UV per vertex."""
-    pairs = np.stack([T.reshape(-1), FT.reshape(-1)], axis=1)
-    uniq, inverse = np.unique(pairs, axis=0, return_inverse=True)
-    return uniq[:, 0], uniq[:, 1], inverse.reshape(T.shape)
-
-
 def _write_glb(path, V, T, C, UV, FT, TEX) -> None:
     import trimesh
     from PIL import Image
@@ -290,7 +284,7 @@ def _write_glb(path, V, T, C, UV, FT, TEX) -> None:
     if TEX is not None and C is not None:
         raise ValueError("GLB: give vertex colours or a texture, not both (glTF multiplies them)")
     if UV is not None:
-        vid, uvid, tri = _split_corners(T, FT)
+        vid, uvid, tri = split_uv_seams(T, FT)
         verts, uv, cols = V[vid], UV[uvid], (C[vid] if C is not None else None)
     else:
         verts, tri, uv, cols = V, T, None, C

@@ -19,7 +19,7 @@ import numpy as np
 
 from .morphable import MorphableModel
 
-__all__ = ["UVLayout", "layout_report", "texel_centres"]
+__all__ = ["UVLayout", "layout_report", "texel_centres", "split_uv_seams"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -63,6 +63,22 @@ class UVLayout:
     def to_uv_vertices(self, per_vertex: np.ndarray) -> np.ndarray:
         """(n, ...) per model vertex -> (T, ...) per UV vertex."""
         return np.asarray(per_vertex)[self.uv_vertex]
+
+
+def split_uv_seams(triangles, face_texcoords) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One new vertex per distinct (vertex, UV) corner pair: for formats and renderers that
+    hold one UV per vertex (glTF, Mitsuba), the mesh is cut along its UV seams.
+
+    Args:
+        triangles: (F, 3) vertex ids; face_texcoords: (F, 3) UV ids of the same corners.
+    Returns:
+        (n,) int vertex id and (n,) int UV id of each new vertex (sorted by vertex, then UV),
+        and (F, 3) int64 triangles of the new vertices (same order and winding).
+    """
+    T = np.asarray(triangles)
+    pairs = np.stack([T.reshape(-1), np.asarray(face_texcoords).reshape(-1)], axis=1)
+    uniq, inverse = np.unique(pairs, axis=0, return_inverse=True)
+    return uniq[:, 0], uniq[:, 1], inverse.reshape(T.shape)
 
 
 def texel_centres(resolution: int) -> tuple[np.ndarray, np.ndarray]:
