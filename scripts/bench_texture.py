@@ -436,6 +436,7 @@ def scan_in_model_frame(model, scan_dir):
     landmarks onto the model's mean landmarks; its (T, 2) UVs, triangles split per UV."""
     from mitsuface.io.scan import load_scan, load_scan_landmarks
     from mitsuface.model.rigid import umeyama
+    from mitsuface.model.uv import split_uv_seams
 
     scan = load_scan(Path(scan_dir) / "james.obj")
     L = load_scan_landmarks(Path(scan_dir) / "james.ljson")
@@ -443,58 +444,24 @@ def scan_in_model_frame(model, scan_dir):
     sim = umeyama(L, target)
     V = sim.apply(scan.vertices)
     T, FT = np.asarray(scan.triangles, np.int64), np.asarray(scan.face_texcoords, np.int64)
-    pairs, inv = np.unique(np.stack([T.reshape(-1), FT.reshape(-1)], 1), axis=0, return_inverse=True)
-    return {"V": V[pairs[:, 0]], "UV": scan.texcoords[pairs[:, 1]], "T": inv.reshape(-1, 3),
+    vid, uvid, tri = split_uv_seams(T, FT)
+    return {"V": V[vid], "UV": scan.texcoords[uvid], "T": tri,
             "texture": scan.texture, "landmarks": sim.apply(L)}
 
 
 def render_scan(sc, pose, cam, il, ct_gains, spp, seed, *, lights=None, envmap=None):
-    """Path-trace the scan (its texture, principled BSDF as the face renderer's)."""
-    import drjit as dr
-    import mitsuba as mi
+    """Path-trace the scan (its texture, principled BSDF of the default Material as the face
+    renderer's), through mitsuface.render.mesh_render (gaussian filter, lights times the gains)."""
+    from mitsuface.params import Material
+    from mitsuface.render.mesh_render import render_textured_mesh
+    from mitsuface.render.relight import Light
 
-    from mitsuface.params import light_direction
-    from mitsuface.render.relight import _sensor
-
-    R = pose.rotation
-    W = (sc["V"] @ R.T + np.asarray(pose.translation_mm)) * 1e-3
-    bsdf = {"type": "principled", "roughness": 0.45, "specular": 0.35,
-            "base_color": {"type": "bitmap", "bitmap": mi.Bitmap(np.clip(sc["texture"], 0, 1).astype(np.float32)),
-                           "raw": True}}
-    mesh = mi.Mesh("scan", W.shape[0], sc["T"].shape[0], props_with_bsdf(bsdf), has_vertex_normals=True,
-                   has_vertex_texcoords=True)
-    p = mi.traverse(mesh)
-    p["vertex_positions"] = mi.Float(W.astype(np.float32).reshape(-1))
-    p["faces"] = mi.UInt32(sc["T"].astype(np.uint32).reshape(-1))
-    uv = np.stack([sc["UV"][:, 0], 1 - sc["UV"][:, 1]], 1)
-    p["vertex_texcoords"] = mi.Float(uv.astype(np.float32).reshape(-1))
-    p.update()  # vertex normals recomputed from the positions
-    d = {"type": "scene", "integrator": {"type": "path", "max_depth": 4, "hide_emitters": True},
-         "sensor": _sensor(cam, spp), "scan": mesh}
-    g = np.asarray(ct_gains)
     if lights is None:
-        from mitsuface.render.relight import Light
-
         lights = [Light(math.degrees(il.light_azimuth_rad), math.degrees(il.light_elevation_rad), il.directed_rgb)]
-    for i, L in enumerate(lights):
-        l = light_direction(math.radians(L.azimuth_deg), math.radians(L.elevation_deg))
-        d[f"light_{i}"] = {"type": "directional", "direction": (-l).tolist(),
-                           "irradiance": {"type": "rgb", "value": (np.asarray(L.irradiance_rgb) * g).tolist()}}
-    if envmap is not None:
-        d["env"] = {"type": "envmap", "filename": envmap}
-    else:
-        d["ambient"] = {"type": "constant", "radiance": {"type": "rgb", "value": (np.asarray(il.ambient_rgb) * g).tolist()}}
-    with dr.suspend_grad():
-        img = np.asarray(mi.render(mi.load_dict(d), spp=int(spp), seed=int(seed)).numpy(), np.float32)
-    return img[..., :3], img[..., 3]
-
-
-def props_with_bsdf(bsdf):
-    import mitsuba as mi
-
-    props = mi.Properties()
-    props["bsdf"] = mi.load_dict(bsdf)
-    return props
+    V = sc["V"] @ pose.rotation.T + np.asarray(pose.translation_mm)  # camera frame, mm
+    return render_textured_mesh(V, sc["T"], sc["UV"], sc["T"], np.clip(sc["texture"], 0, 1), cam, il, spp=spp,
+                                seed=seed, material=Material(), pixel_filter="gaussian", gains=ct_gains,
+                                directed=[(L.direction, L.irradiance_rgb) for L in lights], envmap=envmap)
 
 
 def run_scan(model, args):

@@ -23,6 +23,7 @@ import numpy as np
 
 from ..model.morphable import MorphableModel
 from ..model.uv import UVLayout
+from .scene_parts import bitmap
 
 __all__ = ["AlbedoSource", "VertexAlbedo", "TextureAlbedo", "ConstantAlbedo", "gather3"]
 
@@ -132,8 +133,7 @@ class TextureAlbedo(AlbedoSource):
         return np.stack([uv[:, 0], 1.0 - uv[:, 1]], axis=1)
 
     def texture_dict(self) -> dict:
-        return {"type": "bitmap", "bitmap": mi.Bitmap(self.texture), "raw": True,
-                "filter_type": "bilinear", "wrap_mode": "clamp"}
+        return bitmap(self.texture, wrap_mode="clamp")
 
     def variables(self) -> dict[str, mi.Float]:
         return {"texture": mi.Float(self.texture.reshape(-1))}

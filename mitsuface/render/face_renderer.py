@@ -6,12 +6,17 @@ Dr.Jit from the coefficients and the pose, the camera's field of view from the f
 length, and the lights from the illumination, so that ``dr.backward`` on an image error
 reaches every latent variable of :mod:`mitsuface.render.variables`.
 
-Two renderers share the scene layout and the parameters:
+Two renderers share the scene layout and the parameters; what differs between them is
+asked of their shading type (:mod:`.shading`), chosen by the settings' name:
 
-* ``"pbr"`` — a principled BSDF (diffuse albedo from the model, GGX specular layer)
-  lit by ``mf_directional`` plus a ``constant`` ambient environment, rendered with
-  Mitsuba's ``direct`` (fitting), ``prb`` or ``path`` integrator.
-* ``"phong"`` — the paper's illumination model, integrator ``mf_phong``.
+* ``"pbr"`` (:class:`~.shading.Pbr`) — a principled BSDF (diffuse albedo from the model,
+  GGX specular layer) lit by ``mf_directional`` plus a ``constant`` ambient environment,
+  rendered with Mitsuba's ``direct`` (fitting), ``prb`` or ``path`` integrator.
+* ``"phong"`` (:class:`~.shading.Phong`) — the paper's illumination model, integrator
+  ``mf_phong``.
+
+The sensor comes from :mod:`.scene_parts`, the material's numbers from
+:class:`mitsuface.params.Material`.
 
 The camera sits at the origin looking down -z; the scene is in metres.  The background
 is black and the film's alpha channel is the face's coverage mask.
@@ -28,23 +33,25 @@ import mitsuba as mi
 import numpy as np
 
 from ..model.morphable import MorphableModel
-from ..params import LUMINANCE_WEIGHTS, Camera, RenderParameters
+from ..params import LUMINANCE_WEIGHTS, Camera, Material, RenderParameters
 from .albedo_source import AlbedoSource, VertexAlbedo, gather3
 from .drmodel import DrMorphableModel, rotation_dr
+from .scene_parts import principal_point_offsets, sensor
+from .shading import PBR_INTEGRATORS, RENDERERS, Shading, shading_for
 from .variables import from_variables, to_variables
 
 __all__ = ["RenderSettings", "FaceRenderer", "RenderedImage", "RENDERERS", "PBR_INTEGRATORS", "GEOMETRY_KEYS"]
 
-RENDERERS = ("pbr", "phong")
 GEOMETRY_KEYS = frozenset({"shape", "expression", "rotation", "translation"})
 """The variables that move the mesh (writing them rebuilds the BVH)."""
 VARIABLE_WRITES = GEOMETRY_KEYS | {"color", "texture", "focal", "light", "directed", "ambient"}
 """Every variable :meth:`FaceRenderer.update` writes into the scene."""
-PBR_INTEGRATORS = ("direct", "prb", "path", "direct_projective")
 MM = 1.0e-3  # metres per millimetre
 _SERIALS = itertools.count()
-AMBIENT_SAMPLING_WEIGHT = 1.0e-4
-"""Emitter-sampling weight of the ambient light relative to the directed light (1)."""
+SPECULAR_SAMPLING_RATE = 0.2
+"""The principled BSDF's ``main_specular_sampling_rate`` in the face scene: fewer samples
+wasted on the weak specular lobe (measured per-pixel noise at 2 spp: 0.133 -> 0.083 on the
+default face)."""
 
 
 @dataclass(frozen=True)
@@ -52,7 +59,8 @@ class RenderSettings:
     """How to render.
 
     Attributes:
-        renderer: ``"pbr"`` or ``"phong"`` (the paper's baseline).
+        renderer: ``"pbr"`` or ``"phong"`` (the paper's baseline): the name of a
+            :mod:`.shading` type (:attr:`shading`).
         integrator: for ``pbr``: ``direct`` (fitting), ``prb``/``path`` (final renders),
             ``direct_projective`` (primary silhouettes, ``sppi = 0``).
         spp: samples per pixel.
@@ -79,16 +87,18 @@ class RenderSettings:
     crop: tuple[int, int, int, int] | None = None
 
     def __post_init__(self) -> None:
-        if self.renderer not in RENDERERS:
-            raise ValueError(f"renderer must be one of {RENDERERS}, got {self.renderer!r}")
-        if self.renderer == "pbr" and self.integrator not in PBR_INTEGRATORS:
-            raise ValueError(f"integrator must be one of {PBR_INTEGRATORS}, got {self.integrator!r}")
+        shading_for(self.renderer).check(self)  # an unknown renderer; a pbr integrator
         if self.spp < 1:
             raise ValueError(f"spp must be >= 1, got {self.spp}")
         if self.crop is not None and (len(self.crop) != 4 or min(self.crop) < 0 or min(self.crop[2:]) < 1):
             raise ValueError(f"crop must be (x0, y0, width, height) with width, height >= 1, got {self.crop}")
         if self.pixel_filter not in ("box", "gaussian"):
             raise ValueError(f"pixel_filter must be box or gaussian, got {self.pixel_filter!r}")
+
+    @property
+    def shading(self) -> Shading:
+        """The :mod:`.shading` type of :attr:`renderer`."""
+        return shading_for(self.renderer)
 
 
 @dataclass
@@ -117,16 +127,6 @@ class RenderedImage:
     def numpy_alpha(self) -> np.ndarray:
         """(H, W) float32."""
         return self.alpha.numpy().reshape(self.height, self.width)
-
-
-def _integrator_dict(s: RenderSettings) -> dict:
-    if s.renderer == "phong":
-        return {"type": "mf_phong", "shadows": s.shadows}
-    if s.integrator == "direct":
-        return {"type": "direct", "hide_emitters": True}
-    if s.integrator == "direct_projective":
-        return {"type": "direct_projective", "sppi": 0, "hide_emitters": True}
-    return {"type": s.integrator, "max_depth": s.max_depth, "hide_emitters": True}
 
 
 class FaceRenderer:
@@ -160,12 +160,13 @@ class FaceRenderer:
         self.model = model
         self.camera = camera
         self.settings = settings
+        self.shading = settings.shading
+        """The renderer's :mod:`.shading` type (``Pbr`` or ``Phong``)."""
         self.serial = next(_SERIALS)
         """Unique in the process: frozen functions key their recordings on it (a recording
         replayed on another scene, or at another resolution, would be wrong)."""
         self.albedo = VertexAlbedo() if albedo is None else albedo
         self.albedo.prepare(model)
-        self._albedo_key = "face.bsdf.base_color" if settings.renderer == "pbr" else "face.bsdf.reflectance"
         self.dm = _device_model(model, settings)
         self.n_segments = self.dm.n_segments if settings.segmented else 0
         self.scene = mi.load_dict(self._scene_dict())
@@ -182,16 +183,11 @@ class FaceRenderer:
 
     # ------------------------------------------------------------------ build
     def _mesh(self) -> mi.Mesh:
-        m, s, src = self.model, self.settings, self.albedo
+        m, src = self.model, self.albedo
         props = mi.Properties()
-        if s.renderer == "pbr":
-            # main_specular_sampling_rate 0.2: fewer samples wasted on the weak specular lobe
-            # (measured per-pixel noise at 2 spp: 0.133 -> 0.083 on the default face)
-            bsdf = {"type": "principled", "base_color": src.texture_dict(),
-                    "roughness": 0.45, "specular": 0.35, "main_specular_sampling_rate": 0.2}
-        else:
-            bsdf = {"type": "diffuse", "reflectance": src.texture_dict()}
-        props["bsdf"] = mi.load_dict(bsdf)
+        # the default Material until set_material writes the parameters' own
+        props["bsdf"] = mi.load_dict(self.shading.bsdf(src.texture_dict(), Material(),
+                                                       specular_sampling_rate=SPECULAR_SAMPLING_RATE))
         tris = np.asarray(src.mesh_triangles(m))
         uv = src.mesh_texcoords()
         V = m.shape.mean.reshape(-1, 3)
@@ -210,43 +206,14 @@ class FaceRenderer:
         return mesh
 
     def _scene_dict(self) -> dict:
-        cam, s = self.camera, self.settings
-        d = {
-            "type": "scene",
-            "integrator": _integrator_dict(s),
-            "sensor": {
-                "type": "perspective",
-                "fov_axis": "x",
-                "fov": cam.x_fov_deg,
-                "near_clip": 0.01,
-                "far_clip": 100.0,
-                "to_world": mi.ScalarTransform4f().look_at(origin=[0, 0, 0], target=[0, 0, -1], up=[0, 1, 0]),
-                "film": {"type": "hdrfilm", "width": cam.width_px, "height": cam.height_px,
-                         "pixel_format": "rgba", "sample_border": s.integrator == "direct_projective",
-                         "rfilter": {"type": s.pixel_filter}, **_crop_props(s.crop)},
-                "sampler": {"type": "independent", "sample_count": s.spp},
-            },
-            "face": self._mesh(),
-        }
-        if s.renderer == "pbr":
-            # Emitter sampling always picks the directed light (noise-free); the ambient light
-            # is reached by BSDF sampling, which for the diffuse lobe under a constant
-            # environment is a zero-variance estimator up to self-occlusion.  With equal
-            # weights each sample chose one of the two emitters: measured 0.26 rms noise
-            # per pixel at 2 spp on the default face (0.133 after).
-            d["light"] = {"type": "mf_directional", "direction": [0.0, 0.0, 1.0], "irradiance": [1.0, 1.0, 1.0],
-                          "sampling_weight": 1.0}
-            d["ambient"] = {"type": "constant", "radiance": {"type": "rgb", "value": [0.5, 0.5, 0.5]},
-                            "sampling_weight": AMBIENT_SAMPLING_WEIGHT}
-        return d
+        s = self.settings
+        return {"type": "scene", "integrator": self.shading.integrator(s),
+                "sensor": sensor(self.camera, s.spp, crop=s.crop, pixel_filter=s.pixel_filter,
+                                 sample_border=s.integrator == "direct_projective"),
+                "face": self._mesh(), **self.shading.emitters()}
 
     def _parameter_keys(self) -> dict[str, str]:
-        if self.settings.renderer == "pbr":
-            keys = {"ambient": "ambient.radiance.value", "light_direction": "light.direction",
-                    "directed": "light.irradiance"}
-        else:
-            keys = {"ambient": "integrator.ambient", "light_direction": "integrator.light_direction",
-                    "directed": "integrator.light_irradiance"}
+        keys = dict(self.shading.light_keys)
         keys.update({"positions": "face.vertex_positions", "normals": "face.vertex_normals",
                      "fov": "sensor.x_fov", "ppx": "sensor.principal_point_offset_x",
                      "ppy": "sensor.principal_point_offset_y"})
@@ -269,14 +236,8 @@ class FaceRenderer:
         return from_variables(v, base, self.n_segments, self.camera)
 
     def set_material(self, p: RenderParameters) -> None:
-        """Material constants (not optimised)."""
-        mat = p.material
-        if self.settings.renderer == "pbr":
-            self.params["face.bsdf.roughness.value"] = mat.roughness
-            self.params["face.bsdf.specular"] = mat.specular
-        else:
-            self.params["integrator.ks"] = mat.phong_ks
-            self.params["integrator.shininess"] = mat.phong_shininess
+        """Material constants (not optimised), written as the shading keeps them."""
+        self.shading.set_material(self.params, p.material)
         self.params.update()
 
     # --------------------------------------------------------------- geometry
@@ -320,13 +281,13 @@ class FaceRenderer:
                 self.params[k["positions"]] = dr.ravel(gather3(mi.Point3f, P, self._split_ids) * MM)
                 self.params[k["normals"]] = dr.ravel(self.albedo.normals(P))
         if keys & {"color", "texture"}:
-            self.albedo.write(self.params, self._albedo_key, v, self.dm, self.n_segments > 0)
+            self.albedo.write(self.params, self.shading.albedo_key, v, self.dm, self.n_segments > 0)
         if "focal" in keys:
             f = dr.gather(mi.Float, v["focal"], 0)
             self.params[k["fov"]] = 2.0 * dr.atan(cam.width_px / (2.0 * f)) * (180.0 / math.pi)
-            cx, cy = cam.principal_point
-            self.params[k["ppx"]] = mi.Float((cam.width_px / 2 - cx) / cam.width_px)
-            self.params[k["ppy"]] = mi.Float((cam.height_px / 2 - cy) / cam.height_px)
+            ppx, ppy = principal_point_offsets(cam)
+            self.params[k["ppx"]] = mi.Float(ppx)
+            self.params[k["ppy"]] = mi.Float(ppy)
         if "light" in keys:
             self.params[k["light_direction"]] = self.light_direction(v)
         if "directed" in keys:
@@ -456,13 +417,6 @@ def _device_model(model: MorphableModel, s: RenderSettings) -> DrMorphableModel:
         per_model[key] = DrMorphableModel(model, n_shape=s.n_shape, n_color=s.n_color,
                                           n_expression=s.n_expression, segmented=s.segmented)
     return per_model[key]
-
-
-def _crop_props(crop) -> dict:
-    if crop is None:
-        return {}
-    x0, y0, w, h = (int(c) for c in crop)
-    return {"crop_offset_x": x0, "crop_offset_y": y0, "crop_width": w, "crop_height": h}
 
 
 def color_transform_dr(rgb: mi.Array3f, gains: mi.Float, offsets: mi.Float, contrast: mi.Float) -> mi.Array3f:

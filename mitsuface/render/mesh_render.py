@@ -5,32 +5,30 @@ own topology -- rendered by Mitsuba's path tracer under the same camera and ligh
 conventions as :class:`~mitsuface.render.face_renderer.FaceRenderer` (camera at the
 origin looking down -z, millimetres in, metres inside the scene, light directions
 pointing towards the light, directed irradiance plus ambient radiance; see
-:mod:`mitsuface.params`).  Not differentiable: these renders are targets.
+:mod:`mitsuface.params`).  The scene is assembled from :mod:`.scene_parts`.  Not
+differentiable: these renders are targets.
 """
 from __future__ import annotations
+
+from collections.abc import Sequence
 
 import mitsuba as mi
 import numpy as np
 
-from ..params import Camera, Illumination, light_direction
+from ..model.uv import split_uv_seams
+from ..params import Camera, Illumination, Material
+from .scene_parts import MM, SCAN_MATERIAL, bitmap, lights, mesh, principled, sensor
+from .scene_parts import integrator as integrator_dict
 
 __all__ = ["render_textured_mesh"]
-
-MM = 1.0e-3
-
-
-def _split_uv_corners(triangles: np.ndarray, face_texcoords: np.ndarray):
-    """One Mitsuba vertex per distinct (vertex, uv) corner: (vertex ids, uv ids, new triangles)."""
-    pairs = np.stack([triangles.reshape(-1), face_texcoords.reshape(-1)], axis=1)
-    uniq, inverse = np.unique(pairs, axis=0, return_inverse=True)
-    return uniq[:, 0], uniq[:, 1], inverse.reshape(triangles.shape).astype(np.uint32)
 
 
 def render_textured_mesh(vertices_cam_mm: np.ndarray, triangles: np.ndarray, texcoords: np.ndarray,
                          face_texcoords: np.ndarray, texture: np.ndarray, camera: Camera,
                          illumination: Illumination, *, spp: int = 64, integrator: str = "path",
-                         max_depth: int = 4, roughness: float = 0.4, specular: float = 0.5,
-                         seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+                         max_depth: int = 4, material: Material = SCAN_MATERIAL, seed: int = 0,
+                         pixel_filter: str = "box", gains=(1.0, 1.0, 1.0), directed: Sequence | None = None,
+                         envmap: str | None = None, envmap_scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Path-traced render of a textured mesh in the camera frame.
 
     Args:
@@ -40,48 +38,25 @@ def render_textured_mesh(vertices_cam_mm: np.ndarray, triangles: np.ndarray, tex
         texture: (H, W, 3) linear RGB albedo image, row 0 at the top (v = 1).
         camera: the image's camera; illumination: its lights.
         spp, integrator, max_depth: Mitsuba settings (``path``, ``direct`` or ``prb``).
-        roughness, specular: the principled BSDF's specular layer.
+        material: the principled BSDF's specular layer (roughness, specular level;
+            default :data:`~.scene_parts.SCAN_MATERIAL`).
+        pixel_filter: the film's filter (``box`` or ``gaussian``).
+        gains: RGB factors of every light (a colour transform's gains).
+        directed: (direction towards the light (3,), irradiance RGB) pairs replacing the
+            illumination's directed light (camera frame).
+        envmap, envmap_scale: a lat-long EXR replacing the ambient light.
     Returns:
         ((H, W, 3) float32 linear RGB, (H, W) float32 coverage).
     """
     V = np.asarray(vertices_cam_mm, np.float64)
-    T = np.asarray(triangles, np.int64)
-    vid, tid, tri = _split_uv_corners(T, np.asarray(face_texcoords, np.int64))
+    vid, tid, tri = split_uv_seams(np.asarray(triangles, np.int64), np.asarray(face_texcoords, np.int64))
     uv = np.asarray(texcoords, np.float64)[tid]
     uv = np.stack([uv[:, 0], 1.0 - uv[:, 1]], axis=1)  # Mitsuba looks up row 0 at v = 0
-    props = mi.Properties()
-    props["bsdf"] = mi.load_dict({
-        "type": "principled", "roughness": float(roughness), "specular": float(specular),
-        "base_color": {"type": "bitmap", "bitmap": mi.Bitmap(np.ascontiguousarray(texture, np.float32)),
-                       "raw": True, "filter_type": "bilinear"}})
-    mesh = mi.Mesh("scan", len(vid), len(tri), props, has_vertex_normals=True, has_vertex_texcoords=True)
-    mp = mi.traverse(mesh)
-    mp["vertex_positions"] = mi.Float((V[vid] * MM).astype(np.float32).reshape(-1))
-    mp["vertex_texcoords"] = mi.Float(uv.astype(np.float32).reshape(-1))
-    mp["faces"] = mi.UInt32(tri.reshape(-1))
-    mp.update()
-    il = illumination
-    cx, cy = camera.principal_point
+    scan = mesh("scan", V[vid] * MM, tri, bsdf=principled(bitmap(texture), material), uv=uv)
     scene = mi.load_dict({
-        "type": "scene",
-        "integrator": ({"type": integrator, "hide_emitters": True} if integrator == "direct"
-                       else {"type": integrator, "max_depth": int(max_depth), "hide_emitters": True}),
-        "sensor": {
-            "type": "perspective", "fov_axis": "x", "fov": camera.x_fov_deg,
-            "principal_point_offset_x": (camera.width_px / 2 - cx) / camera.width_px,
-            "principal_point_offset_y": (camera.height_px / 2 - cy) / camera.height_px,
-            "near_clip": 0.01, "far_clip": 100.0,
-            "to_world": mi.ScalarTransform4f().look_at(origin=[0, 0, 0], target=[0, 0, -1], up=[0, 1, 0]),
-            "film": {"type": "hdrfilm", "width": camera.width_px, "height": camera.height_px,
-                     "pixel_format": "rgba", "rfilter": {"type": "box"}},
-            "sampler": {"type": "independent", "sample_count": int(spp)},
-        },
-        "mesh": mesh,
-        "sun": {"type": "directional",
-                "direction": [float(-x) for x in light_direction(il.light_azimuth_rad, il.light_elevation_rad)],
-                "irradiance": {"type": "rgb", "value": [float(x) for x in il.directed_rgb]}},
-        "env": {"type": "constant", "radiance": {"type": "rgb", "value": [float(x) for x in il.ambient_rgb]}},
-    })
+        "type": "scene", "integrator": integrator_dict(integrator, max_depth),
+        "sensor": sensor(camera, spp, pixel_filter=pixel_filter), "mesh": scan,
+        **lights(illumination, gains, directed=directed, envmap_file=envmap, envmap_scale=envmap_scale)})
     img = np.asarray(mi.render(scene, spp=int(spp), seed=int(seed)).numpy(), np.float32)
     if not np.all(np.isfinite(img)):
         raise FloatingPointError("the scan render contains NaN/inf")

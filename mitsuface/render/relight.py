@@ -27,16 +27,15 @@ from ..model.morphable import MorphableModel
 from ..model.uv import UVLayout
 from ..params import Camera, RenderParameters, light_direction
 from .scene_file import FACE_ID, _rotation_y, head_extras, load_face_scene, write_face_ply
+from .scene_parts import CAVITY_MATERIAL, EXTRAS_MATERIAL, bitmap, integrator, mesh, principled, sensor
+from .scene_parts import lights as light_emitters
 
 __all__ = ["Light", "textured_head", "render_textured", "render_textured_in_scene", "EXTRAS_MATERIAL",
            "CAVITY_MATERIAL"]
 
 MM = 1.0e-3
-EXTRAS_MATERIAL = (0.25, 0.5)
-"""Roughness and specular level of the eyeballs and teeth (wet, glossier than skin: the
-eyes get their corneal highlight)."""
-CAVITY_MATERIAL = (1.0, 0.0)
-"""The mouth cavity: matte (a glossy one showed its lit corners as specks)."""
+# EXTRAS_MATERIAL (eyeballs and teeth) and CAVITY_MATERIAL (the mouth cavity): the named
+# Materials of :mod:`.scene_parts`, imported above and exported from here as before.
 
 
 @dataclass(frozen=True)
@@ -59,6 +58,11 @@ class Light:
             raise ValueError(f"--light {spec!r}: expected AZ,EL or AZ,EL,R,G,B")
         rgb = tuple(v[2:5]) if len(v) == 5 else (None if default_rgb is None else tuple(default_rgb))
         return Light(v[0], v[1], rgb)
+
+    @property
+    def direction(self) -> np.ndarray:
+        """(3,) unit vector towards the light, camera frame."""
+        return light_direction(math.radians(self.azimuth_deg), math.radians(self.elevation_deg))
 
 
 @dataclass(frozen=True, eq=False)
@@ -109,43 +113,22 @@ def textured_head(model: MorphableModel, coefficients, texture: np.ndarray, *, e
     return TexturedHead(Vf, lay.triangles, uv, Nf, tex, Vx, Tx, Nx, np.clip(Cx, 0.0, 1.0), part)
 
 
-def _mesh(head: TexturedHead, world_m: np.ndarray, normals: np.ndarray, bsdf: mi.BSDF) -> mi.Mesh:
-    props = mi.Properties()
-    props["bsdf"] = bsdf
-    mesh = mi.Mesh("face", world_m.shape[0], head.triangles.shape[0], props, has_vertex_normals=True,
-                   has_vertex_texcoords=True)
-    p = mi.traverse(mesh)
-    p["vertex_positions"] = mi.Float(world_m.astype(np.float32).reshape(-1))
-    p["faces"] = mi.UInt32(head.triangles.astype(np.uint32).reshape(-1))
-    p["vertex_texcoords"] = mi.Float(head.uv.astype(np.float32).reshape(-1))
-    p["vertex_normals"] = mi.Float(normals.astype(np.float32).reshape(-1))
-    p.update()
-    return mesh
-
-
 def _extras_mesh(head: TexturedHead, world_m: np.ndarray, normals: np.ndarray, triangles: np.ndarray,
-                 material: tuple[float, float], name: str) -> mi.Mesh:
+                 material, name: str) -> mi.Mesh:
     """The extras' ``triangles`` as a mesh of their own vertices, with a ``vertex_color``
-    attribute on a principled BSDF of (roughness, specular) ``material``."""
+    attribute on a principled BSDF of ``material`` (a :class:`~mitsuface.params.Material`)."""
     used, tri = np.unique(triangles, return_inverse=True)
-    props = mi.Properties()
-    props["bsdf"] = mi.load_dict({"type": "principled",
-                                  "base_color": {"type": "mesh_attribute", "name": "vertex_color"},
-                                  "roughness": float(material[0]), "specular": float(material[1])})
-    mesh = mi.Mesh(name, used.shape[0], triangles.shape[0], props, has_vertex_normals=True)
-    p = mi.traverse(mesh)
-    p["vertex_positions"] = mi.Float(world_m[used].astype(np.float32).reshape(-1))
-    p["faces"] = mi.UInt32(tri.reshape(-1, 3).astype(np.uint32).reshape(-1))
-    p["vertex_normals"] = mi.Float(normals[used].astype(np.float32).reshape(-1))
-    p.update()
-    mesh.add_attribute("vertex_color", 3, mi.Float(head.extra_colors[used].astype(np.float32).reshape(-1)))
-    return mesh
+    bsdf = principled({"type": "mesh_attribute", "name": "vertex_color"}, material)
+    m = mesh(name, world_m[used], tri.reshape(-1, 3), bsdf=bsdf, normals=normals[used])
+    m.add_attribute("vertex_color", 3, mi.Float(head.extra_colors[used].astype(np.float32).reshape(-1)))
+    return m
 
 
 def _head_shapes(head: TexturedHead, to_world, rotate_normals, bsdf: mi.BSDF) -> dict:
     """The scene entries of a head: ``face`` (and ``extras``), vertices moved by
     ``to_world`` (mm, model frame -> m, world) and normals by ``rotate_normals``."""
-    out = {"face": _mesh(head, to_world(head.vertices_mm), rotate_normals(head.normals), bsdf)}
+    out = {"face": mesh("face", to_world(head.vertices_mm), head.triangles, bsdf=bsdf, uv=head.uv,
+                        normals=rotate_normals(head.normals))}
     if head.extra_vertices_mm.shape[0]:
         W, N = to_world(head.extra_vertices_mm), rotate_normals(head.extra_normals)
         cavity = np.all(head.extra_parts[head.extra_triangles] == 2, axis=1)
@@ -156,22 +139,8 @@ def _head_shapes(head: TexturedHead, to_world, rotate_normals, bsdf: mi.BSDF) ->
 
 
 def _bsdf(texture: np.ndarray, material) -> mi.BSDF:
-    return mi.load_dict({"type": "principled",
-                         "base_color": {"type": "bitmap", "bitmap": mi.Bitmap(np.clip(texture, 0, 1).astype(np.float32)),
-                                        "raw": True, "filter_type": "bilinear", "wrap_mode": "clamp"},
-                         "roughness": float(material.roughness), "specular": float(material.specular)})
-
-
-def _sensor(cam: Camera, spp: int) -> dict:
-    cx, cy = cam.principal_point
-    return {"type": "perspective", "fov_axis": "x", "fov": cam.x_fov_deg,
-            "principal_point_offset_x": (cam.width_px / 2 - cx) / cam.width_px,
-            "principal_point_offset_y": (cam.height_px / 2 - cy) / cam.height_px,
-            "near_clip": 0.01, "far_clip": 100.0,
-            "to_world": mi.ScalarTransform4f().look_at(origin=[0, 0, 0], target=[0, 0, -1], up=[0, 1, 0]),
-            "film": {"type": "hdrfilm", "width": cam.width_px, "height": cam.height_px, "pixel_format": "rgba",
-                     "rfilter": {"type": "gaussian"}},
-            "sampler": {"type": "independent", "sample_count": int(spp)}}
+    """The face's principled BSDF: the albedo texture (clipped to [0, 1]) and ``material``."""
+    return mi.load_dict(principled(bitmap(np.clip(texture, 0, 1), wrap_mode="clamp"), material))
 
 
 def render_textured(model: MorphableModel, params: RenderParameters, texture: np.ndarray, *,
@@ -198,22 +167,14 @@ def render_textured(model: MorphableModel, params: RenderParameters, texture: np
     t = np.asarray(params.pose.translation_mm)
     il = params.illumination
     g = np.asarray(params.color_transform.gains, np.float64)
-    d = {"type": "scene", "integrator": {"type": "path", "max_depth": int(max_depth), "hide_emitters": True},
-         "sensor": _sensor(cam, spp),
-         **_head_shapes(head, lambda V: (V @ R.T + t) * MM, lambda N: N @ R.T, _bsdf(head.texture, params.material))}
     if lights is None:
         lights = [Light(math.degrees(il.light_azimuth_rad), math.degrees(il.light_elevation_rad), il.directed_rgb)]
-    for i, L in enumerate(lights):
-        if L.irradiance_rgb is None:
-            L = Light(L.azimuth_deg, L.elevation_deg, tuple(il.directed_rgb))
-        l = light_direction(math.radians(L.azimuth_deg), math.radians(L.elevation_deg))
-        d[f"light_{i}"] = {"type": "directional", "direction": (-l).tolist(),
-                           "irradiance": {"type": "rgb", "value": (np.asarray(L.irradiance_rgb) * g).tolist()}}
-    if envmap is not None:
-        d["env"] = {"type": "envmap", "filename": str(envmap), "scale": float(envmap_scale)}
-    elif ambient:
-        d["ambient"] = {"type": "constant", "radiance": {"type": "rgb", "value": (np.asarray(il.ambient_rgb) * g).tolist()}}
-    scene = mi.load_dict(d)
+    directed = [(L.direction, il.directed_rgb if L.irradiance_rgb is None else L.irradiance_rgb) for L in lights]
+    scene = mi.load_dict({
+        "type": "scene", "integrator": integrator("path", max_depth),
+        "sensor": sensor(cam, spp, pixel_filter="gaussian"),
+        **_head_shapes(head, lambda V: (V @ R.T + t) * MM, lambda N: N @ R.T, _bsdf(head.texture, params.material)),
+        **light_emitters(il, g, directed=directed, ambient=ambient, envmap_file=envmap, envmap_scale=envmap_scale)})
     with dr.suspend_grad():
         img = np.asarray(mi.render(scene, spp=int(spp), seed=int(seed)).numpy(), np.float32)
     return np.ascontiguousarray(img[..., :3]), np.ascontiguousarray(img[..., 3])

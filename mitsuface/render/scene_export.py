@@ -11,19 +11,22 @@ specular lobe Mitsuba has no plugin for) whose ``base_color`` is the linear albe
 offsets and contrast are not representable and are left out (the default schedules keep
 gains 1, offsets 0 and contrast 1 for colour photos).  The integrator is ``path``;
 ``$spp``, ``$width``, ``$height`` may be passed to ``load_file``.
+
+The camera, the lights and the BSDF are the scene parts the renderers use
+(:mod:`.scene_parts`, the BSDF of the fit's :mod:`.shading`), written out as XML.
 """
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
-import mitsuba as mi
 import numpy as np
 
 from ..model.geometry import vertex_normals
 from ..model.morphable import MorphableModel
 from ..model.uv import UVLayout
 from ..params import RenderParameters
+from .scene_parts import LOOK_AT, constant, directional, mesh, sensor
+from .shading import shading_for
 
 __all__ = ["write_fit_scene", "write_uv_ply"]
 
@@ -36,15 +39,8 @@ def write_uv_ply(path, model: MorphableModel, V_mm: np.ndarray) -> Path:
     N = vertex_normals(V_mm, model.triangles, weighting="angle")[lay.uv_vertex]
     V = np.asarray(V_mm, np.float64)[lay.uv_vertex] * MM
     uv = np.stack([lay.uv[:, 0], 1.0 - lay.uv[:, 1]], 1)
-    mesh = mi.Mesh("face", V.shape[0], lay.triangles.shape[0], has_vertex_normals=True, has_vertex_texcoords=True)
-    p = mi.traverse(mesh)
-    p["vertex_positions"] = mi.Float(V.astype(np.float32).reshape(-1))
-    p["faces"] = mi.UInt32(lay.triangles.astype(np.uint32).reshape(-1))
-    p["vertex_texcoords"] = mi.Float(uv.astype(np.float32).reshape(-1))
-    p["vertex_normals"] = mi.Float(N.astype(np.float32).reshape(-1))
-    p.update()
     path = Path(path)
-    mesh.write_ply(str(path))
+    mesh("face", V, lay.triangles, uv=uv, normals=N).write_ply(str(path))
     return path
 
 
@@ -52,33 +48,44 @@ def _v(a) -> str:
     return ", ".join(f"{float(x):.9g}" for x in a)
 
 
+def _element(tag: str, d: dict, indent: str, *, name: str | None = None, element_id: str | None = None,
+             fmt: str = ".9g") -> str:
+    """A scene-dict entry ``d`` (plugin ``type`` and its properties) as an XML element;
+    nested plugins are written as ``texture`` elements, ``{"type": "rgb"}`` as ``rgb``."""
+    named = (("type", d["type"]), ("name", name), ("id", element_id))
+    attrs = "".join(f' {k}="{v}"' for k, v in named if v is not None)
+    lines = [f"{indent}<{tag}{attrs}>"]
+    inner = indent + "    "
+    for k, v in d.items():
+        if k == "type":
+            continue
+        if isinstance(v, dict) and v["type"] == "rgb":
+            lines.append(f'{inner}<rgb name="{k}" value="{_v(v["value"])}"/>')
+        elif isinstance(v, dict):
+            lines.append(_element("texture", v, inner, name=k, fmt=fmt))
+        elif isinstance(v, bool):
+            lines.append(f'{inner}<boolean name="{k}" value="{str(v).lower()}"/>')
+        elif isinstance(v, str):
+            lines.append(f'{inner}<string name="{k}" value="{v}"/>')
+        elif isinstance(v, (list, tuple)):
+            lines.append(f'{inner}<vector name="{k}" value="{_v(v)}"/>')
+        else:
+            lines.append(f'{inner}<float name="{k}" value="{float(v):{fmt}}"/>')
+    return "\n".join(lines + [f"{indent}</{tag}>"])
+
+
 def scene_xml(p: RenderParameters, *, mesh_file: str, texture_file: str, renderer: str = "pbr",
               spp: int = 64, max_depth: int = 4) -> str:
-    cam, il, ct, mat = p.camera, p.illumination, p.color_transform, p.material
-    cx, cy = cam.principal_point
-    ppx = (cam.width_px / 2 - cx) / cam.width_px
-    ppy = (cam.height_px / 2 - cy) / cam.height_px
+    """The fit's scene as Mitsuba 3 XML (module docstring); ``renderer``: the fit's
+    (:func:`.shading.shading_for`), which chooses the BSDF."""
+    cam, il, ct = p.camera, p.illumination, p.color_transform
     g = np.asarray(ct.gains, np.float64)
-    E = np.asarray(il.directed_rgb, np.float64) * g
-    A = np.asarray(il.ambient_rgb, np.float64) * g
-    d = -il.direction
-    def texture(name: str) -> str:
-        return f"""<texture type="bitmap" name="{name}">
-                <string name="filename" value="{texture_file}"/>
-                <boolean name="raw" value="true"/>
-                <string name="wrap_mode" value="clamp"/>
-            </texture>"""
-
-    if renderer == "pbr":
-        bsdf = f"""<bsdf type="principled">
-            {texture("base_color")}
-            <float name="roughness" value="{mat.roughness:.6g}"/>
-            <float name="specular" value="{mat.specular:.6g}"/>
-        </bsdf>"""
-    else:
-        bsdf = f"""<bsdf type="diffuse">
-            {texture("reflectance")}
-        </bsdf>"""
+    s = sensor(cam, spp, pixel_filter="gaussian")
+    film = s["film"]
+    albedo = {"type": "bitmap", "filename": texture_file, "raw": True, "wrap_mode": "clamp"}
+    bsdf = _element("bsdf", shading_for(renderer).bsdf(albedo, p.material), " " * 8, fmt=".6g")
+    light = _element("emitter", directional(il.direction, il.directed_rgb, g), " " * 4, element_id="light")
+    ambient = _element("emitter", constant(il.ambient_rgb, g), " " * 4, element_id="ambient")
     return f"""<?xml version="1.0" encoding="utf-8"?>
 <!-- mitsuface fit as a Mitsuba 3 scene (format mitsuface-fit-scene 1, model {p.model_id}).
      Camera frame: camera at the origin looking down -z; metres.  Albedo: linear ({texture_file}).
@@ -92,36 +99,31 @@ def scene_xml(p: RenderParameters, *, mesh_file: str, texture_file: str, rendere
         <integer name="max_depth" value="{int(max_depth)}"/>
         <boolean name="hide_emitters" value="true"/>
     </integrator>
-    <sensor type="perspective">
-        <string name="fov_axis" value="x"/>
-        <float name="fov" value="{math.degrees(2 * math.atan(cam.width_px / (2 * cam.focal_px))):.9g}"/>
-        <float name="principal_point_offset_x" value="{ppx:.9g}"/>
-        <float name="principal_point_offset_y" value="{ppy:.9g}"/>
-        <float name="near_clip" value="0.01"/>
-        <float name="far_clip" value="100"/>
+    <sensor type="{s["type"]}">
+        <string name="fov_axis" value="{s["fov_axis"]}"/>
+        <float name="fov" value="{s["fov"]:.9g}"/>
+        <float name="principal_point_offset_x" value="{s["principal_point_offset_x"]:.9g}"/>
+        <float name="principal_point_offset_y" value="{s["principal_point_offset_y"]:.9g}"/>
+        <float name="near_clip" value="{s["near_clip"]:.9g}"/>
+        <float name="far_clip" value="{s["far_clip"]:.9g}"/>
         <transform name="to_world">
-            <lookat origin="0, 0, 0" target="0, 0, -1" up="0, 1, 0"/>
+            <lookat origin="{_v(LOOK_AT["origin"])}" target="{_v(LOOK_AT["target"])}" up="{_v(LOOK_AT["up"])}"/>
         </transform>
-        <sampler type="independent">
+        <sampler type="{s["sampler"]["type"]}">
             <integer name="sample_count" value="$spp"/>
         </sampler>
-        <film type="hdrfilm">
+        <film type="{film["type"]}">
             <integer name="width" value="$width"/>
             <integer name="height" value="$height"/>
-            <string name="pixel_format" value="rgba"/>
-            <rfilter type="gaussian"/>
+            <string name="pixel_format" value="{film["pixel_format"]}"/>
+            <rfilter type="{film["rfilter"]["type"]}"/>
         </film>
     </sensor>
-    <emitter type="directional" id="light">
-        <vector name="direction" value="{_v(d)}"/>
-        <rgb name="irradiance" value="{_v(E)}"/>
-    </emitter>
-    <emitter type="constant" id="ambient">
-        <rgb name="radiance" value="{_v(A)}"/>
-    </emitter>
+{light}
+{ambient}
     <shape type="ply" id="face">
         <string name="filename" value="{mesh_file}"/>
-        {bsdf}
+{bsdf}
     </shape>
 </scene>
 """

@@ -6,23 +6,24 @@
   seen by the camera (the first hit of the ray from the camera is the point itself) and
   lit by the directed light (a shadow ray towards it is unblocked).
 * :func:`directed_shading` -- the directed light's contribution per point for albedo 1
-  and 0, evaluated with the renderer's own BSDF (principled for ``pbr``, the paper's Phong
-  terms for ``phong``): radiance = ``albedo * S + B``.
+  and 0, evaluated as the renderer's shading does (:meth:`.shading.Shading.directed_shading`:
+  the principled BSDF for ``pbr``, the paper's Phong terms for ``phong``): radiance =
+  ``albedo * S + B``.
 * :func:`ambient_occlusion` -- the fraction of a constant ambient light that reaches
   points (cosine-weighted rays that escape the scene), for the eyes and the mouth, which
   the fit's scene does not hold;
-* :func:`ambient_shading_images` -- the ambient light's contribution in image space (the
-  ``pbr`` renderer's ambient is occluded and reached by BSDF sampling: rendered with albedo
-  1 and 0, noise smoothed inside the face).
+* :func:`ambient_shading_images` -- the ambient light's contribution in image space (an
+  occluded ambient, as ``pbr``'s, reached by BSDF sampling: rendered with albedo 1 and 0,
+  noise smoothed inside the face).
 
 All positions in millimetres, camera frame (see :mod:`mitsuface.params`); radiances
-linear RGB before the colour transform.
+linear RGB before the colour transform.  ``renderer`` arguments take a name (``"pbr"``,
+``"phong"``) or a :class:`~.shading.Shading`.
 """
 from __future__ import annotations
 
 import math
 
-import drjit as dr
 import mitsuba as mi
 import numpy as np
 
@@ -30,6 +31,7 @@ from ..imaging import box_blur
 from ..params import ColorTransform, Illumination
 from .albedo_source import ConstantAlbedo
 from .face_renderer import FaceRenderer, RenderSettings
+from .shading import Shading, shading_for
 
 __all__ = ["rasterise_uv", "visibility_and_shadow", "directed_shading", "ambient_shading_images",
            "ambient_occlusion"]
@@ -148,7 +150,7 @@ def ambient_occlusion(V_mm: np.ndarray, T: np.ndarray, points_mm: np.ndarray, no
 
 
 def directed_shading(points_mm: np.ndarray, normals: np.ndarray, light_dir: np.ndarray, lit: np.ndarray,
-                     irradiance_rgb, material, renderer: str = "pbr") -> tuple[np.ndarray, np.ndarray]:
+                     irradiance_rgb, material, renderer: str | Shading = "pbr") -> tuple[np.ndarray, np.ndarray]:
     """The directed light's radiance towards the camera: ``albedo * S + B`` per point.
 
     Args:
@@ -168,32 +170,7 @@ def directed_shading(points_mm: np.ndarray, normals: np.ndarray, light_dir: np.n
     n = np.where((np.einsum("ij,ij->i", n, v) < 0)[:, None], -n, n)
     l = np.asarray(light_dir, np.float64) / np.linalg.norm(light_dir)
     E = np.asarray(irradiance_rgb, np.float64)
-    lit = np.asarray(lit, bool)
-    if renderer == "phong":
-        ndotl = np.maximum(n @ l, 0.0)
-        r = 2.0 * (n @ l)[:, None] * n - l
-        rdotv = np.maximum(np.einsum("ij,ij->i", r, v), 0.0)
-        spec = material.phong_ks * np.power(rdotv + 1e-12, material.phong_shininess)
-        w = lit & (ndotl > 0)
-        S = np.where(w[:, None], E / math.pi * ndotl[:, None], 0.0)
-        B = np.where(w[:, None], E / math.pi * spec[:, None], 0.0)
-        return S.astype(np.float32), B.astype(np.float32)
-    out = []
-    for base in (1.0, 0.0):
-        bsdf = mi.load_dict({"type": "principled", "base_color": {"type": "rgb", "value": [base] * 3},
-                             "roughness": float(material.roughness), "specular": float(material.specular)})
-        si = dr.zeros(mi.SurfaceInteraction3f, P.shape[0])
-        nn = mi.Normal3f(*(mi.Float(n[:, k].astype(np.float32)) for k in range(3)))
-        si.n = nn
-        si.sh_frame = mi.Frame3f(nn)
-        vv = mi.Vector3f(*(mi.Float(v[:, k].astype(np.float32)) for k in range(3)))
-        si.wi = si.sh_frame.to_local(vv)
-        wo = si.sh_frame.to_local(mi.Vector3f(float(l[0]), float(l[1]), float(l[2])))
-        f = bsdf.eval(mi.BSDFContext(), si, wo, mi.Bool(lit))  # includes the cosine
-        out.append(np.stack([np.asarray(f[k].numpy(), np.float64) for k in range(3)], 1) * E)
-    S = np.where(lit[:, None], out[0] - out[1], 0.0)
-    B = np.where(lit[:, None], out[1], 0.0)
-    return S.astype(np.float32), B.astype(np.float32)
+    return shading_for(renderer).directed_shading(n, v, l, E, np.asarray(lit, bool), material)
 
 
 def _smooth_inside(img: np.ndarray, mask: np.ndarray, radius: int) -> np.ndarray:
@@ -207,12 +184,13 @@ def _smooth_inside(img: np.ndarray, mask: np.ndarray, radius: int) -> np.ndarray
     return np.where(mask[..., None], num / np.maximum(den[..., None], 1e-9), 0.0).astype(np.float32)
 
 
-def ambient_shading_images(model, params, camera, *, renderer: str = "pbr", spp: int = 32, seed: int = 0,
+def ambient_shading_images(model, params, camera, *, renderer: str | Shading = "pbr", spp: int = 32, seed: int = 0,
                            smooth_px: int = 2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The ambient light's radiance in image space: ``albedo * S + B`` per pixel.
 
-    For ``phong`` the ambient term is unoccluded and purely diffuse (S = ambient, B = 0);
-    for ``pbr`` the face is rendered with the directed light off and a constant albedo of
+    Where the shading's ambient is unoccluded and purely diffuse (``phong``,
+    :attr:`.shading.Shading.ambient_occluded` false): S = ambient, B = 0; where it is
+    occluded (``pbr``) the face is rendered with the directed light off and a constant albedo of
     1 and 0 (same seed), then smoothed inside the face.
 
     Returns:
@@ -223,7 +201,7 @@ def ambient_shading_images(model, params, camera, *, renderer: str = "pbr", spp:
                        illumination=Illumination(il.ambient_rgb, (0.0, 0.0, 0.0), il.light_azimuth_rad,
                                                  il.light_elevation_rad))
     seg = params.coefficients.segmented
-    if renderer == "phong":
+    if not shading_for(renderer).ambient_occluded:
         r = FaceRenderer(model, camera, RenderSettings(renderer="pbr", spp=4, segmented=seg),
                          albedo=ConstantAlbedo(1.0))
         _, alpha = r.render_numpy(p, seed=seed)

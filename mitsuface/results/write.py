@@ -49,6 +49,8 @@ def write_fit_folder(model: MorphableModel, pf, out, *, renderer: str = "pbr", f
     Returns:
         name -> final path of every file written.
     """
+    from ..render.shading import shading_for
+
     out = Path(out)
     with atomic_folder(out) as tmp:
         p0 = pf.result.params[0]
@@ -61,7 +63,7 @@ def write_fit_folder(model: MorphableModel, pf, out, *, renderer: str = "pbr", f
             ex, extras = fit_texture(model, pf, renderer=renderer)
             write_texture_files(model, ex, p0, tmp, renderer=renderer, extras=extras)
             textured = (ex.albedo, extras.colors if extras.colors.shape[0] else None)
-        integrator = final_integrator if renderer == "pbr" else "direct"
+        integrator = shading_for(renderer).final_integrator(final_integrator)
         for i, (photo, p) in enumerate(zip(pf.photos, pf.result.params)):
             files = _photo_files(model, photo, p, i, pf.result.history, renderer=renderer, integrator=integrator,
                                  spp=spp, textured=textured)

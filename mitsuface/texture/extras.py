@@ -10,9 +10,11 @@ per vertex, made like the texture's (:mod:`.extract`) but per vertex:
    extras together);
 2. the photo sampled at its projection and the fitted colour transform undone (a grey
    photo gives only the luminance: the default colour's chroma is kept);
-3. the fitted directed light's shading (with the materials the relit renders give the
-   extras: glossy eyes and teeth, :data:`mitsuface.render.relight.EXTRAS_MATERIAL`, and a
-   matte cavity) and the ambient light times the vertex's ambient occlusion divided out;
+3. the fitted directed light's shading (for ``pbr`` with the materials the relit renders
+   give the extras, :meth:`mitsuface.render.shading.Shading.extras_materials`: glossy eyes
+   and teeth, :data:`mitsuface.render.scene_parts.EXTRAS_MATERIAL`, and a matte cavity)
+   and the ambient light times the vertex's ambient occlusion (where the shading occludes
+   the ambient light) divided out;
 4. a confidence: visible x viewing angle x shading magnitude x unclipped x how far inside
    the photo's eye or inner-lip outline (its landmarks) the vertex projects, so that lids,
    lashes and lips at the outline do not paint the eyeball or the teeth;
@@ -25,7 +27,6 @@ default colour.  Several photos blend by confidence (:func:`blend_extras`).
 """
 from __future__ import annotations
 
-import dataclasses
 import time
 from dataclasses import dataclass
 
@@ -67,6 +68,26 @@ def _depth_inside(xy: np.ndarray, polygon: np.ndarray) -> np.ndarray:
     return np.where(inside_polygon(xy, polygon), distance_to_polyline(xy, polygon, closed=True), 0.0)
 
 
+def _extras_shading(shading, P: np.ndarray, N: np.ndarray, part: np.ndarray, lit: np.ndarray,
+                    params: RenderParameters, occluders: tuple[np.ndarray, np.ndarray], seed: int):
+    """The fitted lights' radiance at the extras' vertices, ``albedo * S + B``: S (k, 3)
+    and B (k, 3) for points ``P`` and normals ``N`` (camera frame, mm), as ``shading`` (a
+    :class:`~mitsuface.render.shading.Shading`) shades them; the ambient light occluded by
+    ``occluders`` (vertices mm, triangles) where the shading occludes it."""
+    from ..render.texture_queries import ambient_occlusion, directed_shading
+
+    il = params.illumination
+    materials = shading.extras_materials(params.material)
+    if materials is None:
+        S, B = directed_shading(P, N, il.direction, lit, il.directed_rgb, params.material, shading)
+    else:  # eyes and teeth; the mouth cavity
+        S, B = np.zeros((P.shape[0], 3), np.float32), np.zeros((P.shape[0], 3), np.float32)
+        for sel, m in zip((part != 2, part == 2), materials):
+            S[sel], B[sel] = directed_shading(P[sel], N[sel], il.direction, lit[sel], il.directed_rgb, m, shading)
+    ao = (ambient_occlusion(*occluders, P, N, seed=seed) if shading.ambient_occluded else np.ones(P.shape[0]))
+    return S + np.asarray(il.ambient_rgb, np.float64)[None] * ao[:, None], B
+
+
 def extract_extras(model: MorphableModel, image: np.ndarray, params: RenderParameters, *,
                    landmarks: np.ndarray | None = None, renderer: str = "pbr", settings=None,
                    texture: np.ndarray | None = None, refine_spp: int = 64, seed: int = 0) -> ExtrasAlbedo:
@@ -84,9 +105,9 @@ def extract_extras(model: MorphableModel, image: np.ndarray, params: RenderParam
             ambient as occlusion only, no light bounced inside the eye socket and the
             mouth) gets wrong.
     """
-    from ..render.relight import CAVITY_MATERIAL, EXTRAS_MATERIAL
     from ..render.scene_file import head_extras
-    from ..render.texture_queries import ambient_occlusion, directed_shading, visibility_and_shadow
+    from ..render.shading import shading_for
+    from ..render.texture_queries import visibility_and_shadow
     t0 = time.perf_counter()
     s = settings or ExtractionSettings()
     img = np.asarray(image, np.float32)
@@ -110,17 +131,9 @@ def extract_extras(model: MorphableModel, image: np.ndarray, params: RenderParam
     xy = project_points(P, cam)
     seen &= (xy[:, 0] >= 0.5) & (xy[:, 0] <= W - 0.5) & (xy[:, 1] >= 0.5) & (xy[:, 1] <= H - 0.5)
     photo = sample_bilinear(img, xy[:, 0], xy[:, 1])
-    if renderer == "phong":
-        S, B = directed_shading(P, N, ldir, lit, il.directed_rgb, params.material, renderer)
-    else:  # the relit renders' materials: glossy eyes and teeth, a matte cavity
-        S, B = np.zeros((k, 3), np.float32), np.zeros((k, 3), np.float32)
-        for sel, (rough, spec) in ((part != 2, EXTRAS_MATERIAL), (part == 2, CAVITY_MATERIAL)):
-            m = dataclasses.replace(params.material, roughness=rough, specular=spec)
-            S[sel], B[sel] = directed_shading(P[sel], N[sel], ldir, lit[sel], il.directed_rgb, m, renderer)
-    # the ambient light: occluded by the lids and lips for pbr (the phong baseline's is not)
-    ao = (ambient_occlusion(np.concatenate([V_cam, P]), np.concatenate([T, Tx + V_cam.shape[0]]), P, N, seed=seed)
-          if renderer != "phong" else np.ones(k))
-    S = S + np.asarray(il.ambient_rgb, np.float64)[None] * ao[:, None]
+    # the ambient light is occluded by the lids and lips for pbr (the phong baseline's is not)
+    S, B = _extras_shading(shading_for(renderer), P, N, part, lit, params,
+                           (np.concatenate([V_cam, P]), np.concatenate([T, Tx + V_cam.shape[0]])), seed)
     ct = params.color_transform
     y = _inverse_color_transform(photo, ct)
     grey = ct.contrast < s.grey_contrast
