@@ -180,27 +180,28 @@ def project_points(points_cam_mm: np.ndarray, camera: Camera) -> np.ndarray:
 
 @dataclass(frozen=True)
 class Illumination:
-    """The paper's illumination: ambient plus one directed light, optional environment map.
+    """The paper's illumination: ambient plus one directed light.
 
     Attributes:
         ambient_rgb: ambient radiance, linear RGB.
         directed_rgb: directed light irradiance, linear RGB.
         light_azimuth_rad, light_elevation_rad: direction towards the light, camera frame.
-        envmap: optional path of a lat-long EXR environment map (PBR renders only).
-        envmap_scale: its intensity scale.
+
+    An environment map is not part of the fitted illumination: the renders that take one
+    are given it (:func:`mitsuface.render.relight.render_textured`'s ``envmap=``).  The
+    fields ``envmap`` and ``envmap_scale`` that parameter files once carried (no renderer
+    read them) are ignored on reading (:meth:`RenderParameters.from_dict`).
     """
 
     ambient_rgb: tuple[float, float, float] = (0.5, 0.5, 0.5)
     directed_rgb: tuple[float, float, float] = (1.5, 1.5, 1.5)
     light_azimuth_rad: float = 0.0
     light_elevation_rad: float = 0.0
-    envmap: str | None = None
-    envmap_scale: float = 1.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "ambient_rgb", _vec3(self.ambient_rgb, "Illumination.ambient_rgb"))
         object.__setattr__(self, "directed_rgb", _vec3(self.directed_rgb, "Illumination.directed_rgb"))
-        for k in ("light_azimuth_rad", "light_elevation_rad", "envmap_scale"):
+        for k in ("light_azimuth_rad", "light_elevation_rad"):
             v = float(getattr(self, k))
             if not math.isfinite(v):
                 raise ValueError(f"Illumination.{k} must be finite")
@@ -214,6 +215,13 @@ class Illumination:
 
 
 Illumination.OFF = Illumination((0, 0, 0), (0, 0, 0))
+_IGNORED_ILLUMINATION_KEYS = ("envmap", "envmap_scale")
+"""Illumination fields of older parameter files, read and dropped (no renderer used them)."""
+
+
+def _without(d, keys):
+    """``d`` without ``keys`` (anything but a dict as it is: the constructor then says why)."""
+    return {k: v for k, v in d.items() if k not in keys} if isinstance(d, dict) else d
 
 
 @dataclass(frozen=True)
@@ -325,7 +333,7 @@ class RenderParameters:
                 coefficients=FaceCoefficients.from_dict(d["coefficients"]),
                 pose=Pose(**d["pose"]),
                 camera=Camera(**cam),
-                illumination=Illumination(**d["illumination"]),
+                illumination=Illumination(**_without(d["illumination"], _IGNORED_ILLUMINATION_KEYS)),
                 material=Material(**d["material"]),
                 color_transform=ColorTransform(**d["color_transform"]),
                 model_id=str(d.get("model_id", "")),

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from mitsuface.model.uv import split_uv_seams
-from mitsuface.params import Camera, Illumination, Material
+from mitsuface.params import Camera, Illumination, Material, RenderParameters
 
 
 def test_split_uv_seams_gives_one_vertex_per_corner_pair():
@@ -59,3 +59,11 @@ def test_lights_follow_the_conventions():
     assert list(lights(il, directed=[], ambient=False)) == []
     assert principal_point_offsets(Camera(200, 100, 300.0)) == (0.0, 0.0)
     assert principal_point_offsets(Camera(200, 100, 300.0, (90.0, 60.0))) == (0.05, -0.1)
+
+
+def test_parameter_files_with_the_old_envmap_fields_still_load():
+    p = RenderParameters(illumination=Illumination((0.2, 0.3, 0.4), (1.0, 2.0, 3.0), 0.4, 0.2))
+    d = p.to_dict()
+    assert "envmap" not in d["illumination"]
+    d["illumination"].update(envmap=None, envmap_scale=1.0)  # as files written before
+    assert RenderParameters.from_dict(d).illumination == p.illumination
