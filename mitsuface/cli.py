@@ -251,9 +251,12 @@ def _add_reconstruction_commands(sub) -> None:
     p = sub.add_parser("texture", help="extract the illumination-corrected texture of an earlier fit again")
     _model_arg(p)
     p.add_argument("fit_dir", metavar="FITDIR", help="a folder written by `mitsuface fit` (its texture is replaced)")
-    p.add_argument("--texture-size", type=int, default=1024, help="texture side (texels, default 1024)")
-    p.add_argument("--symmetric", action="store_true", help="fill unseen texels from their mirror image first")
-    p.add_argument("--ambient-spp", type=int, default=32, help="samples of the ambient shading render (default 32)")
+    p.add_argument("--texture-size", type=int, default=None,
+                   help="texture side (texels; default: as the fit folder's texture.json records, 1024 for a fit)")
+    p.add_argument("--symmetric", action=argparse.BooleanOptionalAction, default=None,
+                   help="fill unseen texels from their mirror image first (default: as recorded)")
+    p.add_argument("--ambient-spp", type=int, default=None,
+                   help="samples of the ambient shading render (default: as recorded, 16 for a fit)")
     p.add_argument("--image", default=None, help="the fitted photo, if not where summary.json says")
     p.add_argument("--refine", type=int, default=0, metavar="N",
                    help="N steps of differentiable refinement of the texture against the photos (default 0)")
@@ -266,7 +269,8 @@ def _add_reconstruction_commands(sub) -> None:
     p.add_argument("--out", required=True, metavar="DIR_OR_IMAGE",
                    help="a folder for every output (replaced as a set), or an image file (.png, .exr) for the "
                         "relit photo alone")
-    p.add_argument("--scene", default=None, help="a Mitsuba scene file with the $face hook (scenes/*.xml)")
+    p.add_argument("--scene", default=None, help="a Mitsuba scene file with the $face hook, or a shipped scene's name: "
+                                                 "studio, envmap, objects")
     p.add_argument("--env", default=None, help="a lat-long environment map (EXR)")
     p.add_argument("--light", action="append", default=None, metavar="AZ,EL[,R,G,B]",
                    help="a directional light, degrees (repeatable; write --light=-40,10 for a negative azimuth); "
@@ -312,13 +316,18 @@ def _add_model_commands(sub) -> None:
     p = sub.add_parser("convert-model", help="convert BFM/eos/mitsuface models to the mitsuface format")
     p.add_argument("input", metavar="INPUT", help="BFM 2009 .mat, BFM 2017/2019 .h5, eos .bin or mitsuface .npz")
     p.add_argument("output", metavar="OUTPUT.npz", help="the mitsuface model file to write")
+    p.add_argument("--landmarks", default=None, metavar="MAPPING",
+                   help="eos models: the iBUG landmark mapping (ibug_to_sfm.txt), so that photos can be fitted")
+    p.add_argument("--blendshapes", default=None, metavar="FILE",
+                   help="eos models: the expression blendshapes file (expression_blendshapes_3448.bin)")
     p.add_argument("--float16", action="store_true", help="store the bases as float16 (half the size)")
     p.set_defaults(func=cmd_convert_model)
 
     p = sub.add_parser("render", help="render a face into a Mitsuba scene file")
     _model_arg(p)
     p.add_argument("params", help="render-parameter/coefficient JSON, or a mesh (.ply)")
-    p.add_argument("--scene", required=True, help="a Mitsuba scene file with the $face hook (scenes/*.xml)")
+    p.add_argument("--scene", required=True, help="a Mitsuba scene file with the $face hook, or a shipped scene's "
+                                                  "name: studio, envmap, objects")
     p.add_argument("--out", required=True, help=".exr/.png, or a folder with --turntable")
     p.add_argument("--spp", type=int, default=64, help="samples per pixel (default 64)")
     p.add_argument("--width", type=int, default=None, help="image width (default: the scene's)")
@@ -354,6 +363,8 @@ def _add_fit_commands(sub) -> None:
     p.add_argument("--detector", choices=("auto", "mediapipe", "dlib"), default="auto",
                    help="landmark detector for --landmarks auto (auto: MediaPipe, else the dlib extra)")
     p.add_argument("--allow-grey", action="store_true", help="accept grey photos (colour contrast starts at 0)")
+    p.add_argument("--force", action="store_true",
+                   help="fit given landmarks even where the detector finds no face near them")
     _fit_args(p, "the fit folder (replaced as a set)")
     p.set_defaults(func=cmd_fit)
 
@@ -373,6 +384,8 @@ def _add_fit_commands(sub) -> None:
     p.add_argument("--detector", choices=("auto", "mediapipe", "dlib"), default="auto",
                    help="landmark detector for --landmarks auto")
     p.add_argument("--allow-grey", action="store_true", help="accept grey photos (colour contrast starts at 0)")
+    p.add_argument("--force", action="store_true",
+                   help="fit given landmarks even where the detector finds no face near them")
     _fit_args(p, "the batch folder: one fit folder per job, results.csv/json, report.html")
     p.set_defaults(func=cmd_fit_batch)
 
@@ -468,17 +481,23 @@ def cmd_edit(args) -> int:
 def cmd_texture(args) -> int:
     _variant(args)
     from .results.write import redo_fit_texture
-    from .texture.extract import ExtractionSettings
 
     m = _model(args.model)
-    s = ExtractionSettings(resolution=args.texture_size, symmetric_fill=args.symmetric, ambient_spp=args.ambient_spp)
-    for f in redo_fit_texture(m, args.fit_dir, settings=s, image=args.image, refine=args.refine).values():
+    given = {"resolution": args.texture_size, "symmetric_fill": args.symmetric, "ambient_spp": args.ambient_spp}
+    overrides = {k: v for k, v in given.items() if v is not None}
+    for f in redo_fit_texture(m, args.fit_dir, overrides=overrides, image=args.image, refine=args.refine).values():
         print(f)
+    ref = json.loads((Path(args.fit_dir) / "texture.json").read_text()).get("refine")
+    if ref and not ref["kept"]:
+        e, sp = ref["image_errors"], ref["speckle_fraction"]
+        print(f"note: the refinement was not kept (image error {e[0]:.3g} -> {e[-1]:.3g}, isolated texels "
+              f"{sp[0]:.2%} -> {sp[1]:.2%}); the texture is the extraction's", file=sys.stderr)
     return 0
 
 
 def cmd_relight(args) -> int:
     _variant(args)
+    from .data import scene_path
     from .render.relight import Light
     from .results.folder import read_fit_folder
     from .results.relight import parse_pose, relight_fit
@@ -487,7 +506,8 @@ def cmd_relight(args) -> int:
     fd = read_fit_folder(args.fit_dir, m)
     lights = [Light.parse(s) for s in args.light] if args.light else None
     poses = [parse_pose(s) for s in args.pose or []]
-    for f in relight_fit(m, fd, args.out, lights=lights, envmap=args.env, scene=args.scene, poses=poses,
+    scene = None if args.scene is None else scene_path(args.scene)
+    for f in relight_fit(m, fd, args.out, lights=lights, envmap=args.env, scene=scene, poses=poses,
                          turntable=args.turntable, spp=_reconstruction_spp(args)).values():
         print(f)
     return 0
@@ -537,10 +557,16 @@ def cmd_build_model(args) -> int:
 
 
 def cmd_convert_model(args) -> int:
+    from .io.formats import load_any_model
     from .io.model_file import save_model
 
-    m = _model(args.input)
+    m = load_any_model(args.input, landmarks=args.landmarks, blendshapes=args.blendshapes)
     print(save_model(m, args.output, basis_dtype=np.float16 if args.float16 else np.float32))
+    if not m.has_ibug68:
+        k = len(m.landmark_names)
+        print(f"note: {args.output} has {k} of the 68 iBUG landmarks, so photos cannot be fitted with it"
+              + (" (give an eos model its ibug_to_sfm.txt with --landmarks)" if args.landmarks is None
+                 else " (the mapping names no more)"), file=sys.stderr)
     return 0
 
 
@@ -549,11 +575,12 @@ def cmd_render(args) -> int:
     src = Path(args.params)
     face = _load_coefficients(m, src) if src.suffix.lower() == ".json" else src
     _variant(args)
+    from .data import scene_path
     from .io.image import write_exr, write_png
     from .render.scene_file import render_in_scene
     from .results.relight import contact_sheet
 
-    images = render_in_scene(m, face, args.scene, spp=args.spp, width=args.width, height=args.height,
+    images = render_in_scene(m, face, scene_path(args.scene), spp=args.spp, width=args.width, height=args.height,
                              turntable=args.turntable)
     out = Path(args.out)
     if len(images) == 1:

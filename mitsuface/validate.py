@@ -24,6 +24,7 @@ from pathlib import Path
 from .checks import (FACE_FILE_BYTES, FIT_OUTPUT_BYTES, LIMITS, MIN_FIT_RESOLUTION_PX, MIN_RENDER_SIDE_PX,
                      SEED_LIMIT, ArgumentError, check_fit_inputs, check_float, check_input_file, check_int,
                      check_model_arg, check_output_file, check_output_folder, require_extra)
+from .data import scene_path, shipped_scenes
 from .io.errors import InputFileError
 from .io.exemplars import EXEMPLAR_SUFFIXES
 from .results.folder import check_fit_folder
@@ -61,11 +62,11 @@ FLOAT_ARGS = (  # attribute, flag, lowest, lowest excluded, highest, soft limit 
 INPUT_FILES = (  # attribute, argument as shown, what it must be
     ("a", "a", "a render-parameter JSON file"), ("b", "b", "a render-parameter JSON file"),
     ("face", "face", "a render-parameter JSON file"), ("env", "--env", "an environment map (EXR)"),
-    ("scan", "scan", "a scan mesh (.obj, .ply or .glb)"), ("scene", "--scene", "a Mitsuba scene file (.xml)"),
+    ("scan", "scan", "a scan mesh (.obj, .ply or .glb)"),
     ("params", "params", "a render-parameter JSON file or a mesh"), ("schedule", "--schedule", "a schedule TOML file"),
 )
 INPUT_ARGS = ("a", "b", "face", "face_or_fit", "fit_dir", "env", "image", "images", "landmarks", "scan", "scene",
-              "params", "schedule", "model", "input", "folder", "manifest")
+              "params", "schedule", "model", "input", "folder", "manifest", "blendshapes")
 """Every argument that names an input (an output may be none of them)."""
 
 
@@ -128,9 +129,16 @@ def _check_inputs(args, cmd: str, nl: bool) -> None:
         check_model_arg("model" if cmd == "info" else "--model", args.model)
     if cmd == "convert-model":
         check_model_arg("input", args.input)
+        for attr, what in (("landmarks", "an eos landmark mapping (ibug_to_sfm.txt)"),
+                           ("blendshapes", "an eos blendshapes file (.bin)")):
+            if _has(args, attr):
+                check_input_file(f"--{attr}", getattr(args, attr), what)
     for attr, shown, what in INPUT_FILES:
         if _has(args, attr):
             check_input_file(shown, getattr(args, attr), what)
+    if _has(args, "scene"):
+        check_input_file("--scene", scene_path(args.scene), "a Mitsuba scene file (.xml) or the name of a shipped "
+                                                            f"scene ({', '.join(shipped_scenes())})")
     if _has(args, "image") and cmd != "fit":
         check_input_file("--image", args.image, "the fitted photo (PNG, JPEG or EXR)")
     if _has(args, "face_or_fit"):

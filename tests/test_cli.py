@@ -162,3 +162,32 @@ def test_render_deterministic_is_bitwise_repeatable(tmp_path):
     a, b = (read_exr(o)["rgb"] for o in outs)
     assert a.shape == (48, 48, 3) and a.max() > 0
     np.testing.assert_array_equal(a, b)
+
+
+def test_every_argument_has_help_and_no_abbreviations():
+    """Issue 24/29: --help documents every argument; a prefix of a flag is not taken for it."""
+    from mitsuface.cli import _parser
+
+    ap = _parser()
+    sub = next(a for a in ap._actions if isinstance(a, __import__("argparse")._SubParsersAction))
+    missing = []
+    for name, p in sub.choices.items():
+        assert not p.allow_abbrev, name
+        for a in p._actions:
+            if a.help in (None, "") and a.dest != "help":
+                missing.append(f"{name} {'/'.join(a.option_strings) or a.dest}")
+    assert not missing, f"arguments without help: {missing}"
+    r = run("fit", "x.png", "--landmark", "x.pts", "--out", "o", check=False)
+    assert r.returncode == 2 and "--landmark" in r.stderr
+
+
+def test_a_shipped_scene_by_name_from_any_folder(tmp_path):
+    run("sample", "-n", 1, "--out", tmp_path)
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "mitsuface.cli", "render", "face_000.json", "--scene", "studio",
+                        "--out", "studio.png", "--spp", "2", "--width", "48", "--height", "48"],
+                       capture_output=True, text=True, cwd=tmp_path, timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "studio.png").is_file()

@@ -361,3 +361,15 @@ def test_crop_warp_is_an_exact_crop_for_a_shift():
     np.testing.assert_array_equal(_warp(img, A, c, 20), img[20:40, 30:50])
     A, c = _square_frame((40.0, 30.0), 20.0, np.pi / 2, 20)     # a quarter turn
     np.testing.assert_array_equal(_warp(img, A, c, 20), np.rot90(img[20:40, 30:50], k=1))
+
+
+def test_landmarks_of_another_photo_are_told_apart(mp_detector):
+    """The check behind ``fit``'s refusal of landmarks that belong to no face of the photo."""
+    from mitsuface.io.image import read_image
+    from mitsuface.landmarks.detect import LANDMARK_MATCH_IOD, landmark_disagreement
+
+    img = read_image(data_path("astronaut.png"))
+    own = read_pts(data_path("astronaut.pts"))
+    assert landmark_disagreement(img, own, mp_detector) < 0.25 * LANDMARK_MATCH_IOD
+    assert landmark_disagreement(img, own + np.array([220.0, 200.0]), mp_detector) > 4 * LANDMARK_MATCH_IOD
+    assert landmark_disagreement(np.full((256, 256, 3), 0.3, np.float32), own * 0.5, mp_detector) is None

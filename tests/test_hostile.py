@@ -117,7 +117,7 @@ def _assert_one_line_error(res: dict, culprits, rc: int = 2) -> None:
     lines = [ln for ln in err.strip().splitlines() if ln.strip()]
     assert lines and (lines[-1].startswith("mitsuface: error:") or lines[-1].startswith("usage:")
                       or "error:" in lines[-1]), err
-    if rc == 2 and lines[-1].startswith("mitsuface: error:"):
+    if rc == 2 and lines[-1].startswith("mitsuface: error:") and not lines[0].startswith("usage:"):
         assert len(lines) == 1, f"more than one line:\n{err}"
     for c in ([culprits] if isinstance(culprits, str) else culprits):
         assert str(c) in err, f"message does not name {c!r}:\n{err}"
@@ -178,6 +178,7 @@ def ws(tmp_path_factory) -> Path:
     _write_pts(w / "on_a_line.pts", np.stack([3 * i, 2 * i + 5], 1))
     _write_pts(w / "far_away.pts", gt - 0.5 + 1e5)
     _write_pts(w / "copy_of_photo.pts", gt - 0.5)
+    _write_pts(w / "elsewhere.pts", gt - 0.5 + np.array([220.0, 200.0]))  # a face where the photo has none
     (w / "nan.pts").write_text("version: 1\nn_points: 68\n{\n" + "nan nan\n" * 68 + "}\n")
     (w / "binary.pts").write_bytes(bytes(range(256)))
     # ---- schedules
@@ -236,9 +237,13 @@ def earlier_fit(ws) -> Path:
     exif[0x0112] = 6
     src.transpose(Image.Transpose.ROTATE_90).save(ws / "phone.png", exif=exif)
     out = ws / "earlier_fit"
-    r = _cli("fit", ws / "phone.png", "--landmarks", ws / "photo.pts", "--schedule", ws / "tiny.toml",
-             "--renderer", "phong", "--spp", 1, "--quiet", "--out", out)
+    r = subprocess.run([sys.executable, "-m", "mitsuface.cli", "fit", "phone.png", "--landmarks", "photo.pts",
+                        "--schedule", "tiny.toml", "--renderer", "phong", "--spp", "1", "--out", "earlier_fit"],
+                       capture_output=True, text=True, timeout=600, cwd=ws)  # relative paths, from ws
     assert r.returncode == 0, r.stderr
+    assert "\r" not in r.stderr and "coarse: started" in r.stderr, r.stderr  # a log, not terminal frames
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["images"][0]["image"] == str(ws / "phone.png")  # absolute: the folder means the same anywhere
     return out
 
 
@@ -426,6 +431,31 @@ def _cases(w: Path) -> list[tuple[str, list, object]]:
          ["not_a_result", "params.json"]),
         ("edit-expression-nan", ["edit", str(w / "earlier_fit"), "--expression", "smile=nan", "--out", out],
          "--expression smile"),
+        # an output never replaces an input (issue 29)
+        ("relight-out-is-the-fit", ["relight", str(w / "earlier_fit"), "--out", str(w / "earlier_fit")],
+         ["--out", "earlier_fit", "input"]),
+        ("edit-fitdir-out-is-the-fit", ["edit", str(w / "earlier_fit"), "--attribute", "smile=1", "--name", "face",
+                                        "--out", str(w / "earlier_fit")], ["--out", "earlier_fit", "input"]),
+        ("edit-json-overwrites-its-input", ["edit", F, "--attribute", "smile=1", "--name", "face_000",
+                                            "--out", str(w / "earlier_faces")], ["--out", "face_000.json"]),
+        ("morph-overwrites-an-input", ["morph", F, G, "--name", "face", "--steps", "2",
+                                       "--out", str(w / "earlier_faces")], ["--out", "face_000.json"]),
+        ("build-model-out-is-input", ["build-model", str(w / "two_scans"), "--out", str(w / "two_scans")],
+         ["--out"]),
+        # checks that come before the work (issue 29)
+        ("build-register-two-scans", ["build-model", str(w / "two_scans"), "--register", "--out", str(w / "b.npz")],
+         ["two_scans", "at least 3 scans"]),
+        ("register-out-existing-file", ["register", str(w / "two_scans" / "face_000.ply"), "--landmarks", "auto",
+                                        "--out", str(w / "a_file")], ["--out", "a_file"]),
+        ("fit-landmarks-of-another-photo", fit[:2] + ["--landmarks", str(w / "elsewhere.pts"), "--out", out],
+         ["elsewhere.pts", "inter-ocular", "--force"]),
+        ("fit-abbreviated-flag", ["fit", photo, "--landmark", pts, "--out", out], "--landmark"),
+        ("relight-out-image-with-turntable", ["relight", str(w / "earlier_fit"), "--turntable", "3",
+                                              "--out", str(w / "relit.png")], ["--out", "folder"]),
+        ("render-scene-unknown-name", ["render", F, "--scene", "no_such_scene", "--out", str(w / "r.png")],
+         ["no_such_scene", "studio"]),
+        ("convert-landmarks-for-npz", ["convert-model", str(default_model_path()), str(w / "c.npz"),
+                                       "--landmarks", pts], "landmark mapping"),
         # demo
         ("demo-out-is-file", ["demo", "--out", str(w / "a_file")], ["--out", "a_file"]),
         ("demo-seed-negative", ["demo", "--seed", "-1", "--out", out], "--seed"),
@@ -687,3 +717,37 @@ def test_deterministic_fits_are_bitwise_identical(ws, tmp_path):
     assert a == b
     assert (outs[0] / "landmarks.pts").read_bytes() == (outs[1] / "landmarks.pts").read_bytes()
     assert json.loads((outs[0] / "summary.json").read_text())["deterministic"] is True
+
+
+@pytest.mark.slow
+def test_texture_keeps_the_recorded_settings_and_redraws_the_report(ws, earlier_fit, tmp_path):
+    """``texture`` starts from the settings texture.json records (issue 29: a 2048 --symmetric
+    texture stayed neither after --refine), and the report and novel views show the new texture."""
+    out = tmp_path / "fit"
+    shutil.copytree(earlier_fit, out)
+    r = _cli("texture", out, "--texture-size", 64, "--symmetric", "--ambient-spp", 2)
+    assert r.returncode == 0, r.stderr
+    before = {n: (out / n).read_bytes() for n in ("report.png", "novel_views.png")}
+    r = _cli("texture", out, "--ambient-spp", 4)  # no size, no --symmetric: as recorded
+    assert r.returncode == 0, r.stderr
+    meta = json.loads((out / "texture.json").read_text())
+    assert meta["resolution"] == 64 and meta["settings"]["symmetric_fill"] and meta["settings"]["ambient_spp"] == 4
+    r = _cli("texture", out, "--no-symmetric", "--ambient-spp", 4)
+    assert r.returncode == 0 and not json.loads((out / "texture.json").read_text())["settings"]["symmetric_fill"]
+    for n, b in before.items():
+        assert (out / n).read_bytes() != b, f"{n} still shows the old texture"
+    from mitsuface.io.image import read_image
+
+    rep, old = read_image(out / "report.png"), read_image(earlier_fit / "report.png")
+    assert rep.shape == old.shape
+    np.testing.assert_array_equal(rep[:256, :256], old[:256, :256])  # the photo tile stays
+    np.testing.assert_array_equal(rep[256:, 768:], old[256:, 768:])  # and the energy curves
+
+
+@pytest.mark.slow
+def test_relight_from_another_folder_finds_the_photo(ws, earlier_fit, tmp_path):
+    """The fit ran in ws with a relative photo path; relit from elsewhere, the composite is made."""
+    r = subprocess.run([sys.executable, "-m", "mitsuface.cli", "relight", str(earlier_fit), "--spp", "2",
+                        "--out", "relit"], capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "relit" / "composite.png").is_file()

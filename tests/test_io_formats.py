@@ -295,3 +295,21 @@ def test_load_any_model_wrong_kinds(tmp_path):
     np.savez(zip_npz, a=np.zeros(3))
     with pytest.raises(InputFileError, match="format"):
         load_any_model(zip_npz)
+
+
+def test_convert_an_eos_model_with_its_landmarks_and_blendshapes(tmp_path):
+    """Issue 29: convert-model gave an eos model no landmarks and no way to attach them; the
+    blendshapes file given as the model said only "found version 6"."""
+    from conftest import run_cli
+
+    model = shared_file("sfm/sfm_shape_3448.bin")
+    mapping, blend = shared_file("sfm/ibug_to_sfm.txt"), shared_file("sfm/expression_blendshapes_3448.bin")
+    out = tmp_path / "sfm.npz"
+    r = run_cli("convert-model", model, out, "--landmarks", mapping, "--blendshapes", blend)
+    from mitsuface.io import load_model
+
+    m = load_model(out)
+    assert len(m.landmark_names) > 40 and m.n_expressions == 6
+    assert "of the 68 iBUG landmarks" in r.stderr  # the SFM mapping names 50: said, not silent
+    r = run_cli("convert-model", blend, tmp_path / "x.npz", check=False)
+    assert r.returncode == 2 and "--blendshapes" in r.stderr and not (tmp_path / "x.npz").exists()

@@ -97,3 +97,15 @@ def test_model_file_errors(tmp_path):
     np.savez(other, x=np.zeros(3))
     with pytest.raises(InputFileError, match="without a 'format' entry"):
         load_model(other)
+
+
+def test_contact_sheet_has_no_black_empty_cells(tiny_model):
+    """Issue 29: morph --sheet of 5 faces left 3 black cells (4 per row)."""
+    from mitsuface.model.preview import BACKGROUND, contact_sheet
+    from mitsuface.model.synthesis import average_face
+
+    c = average_face(tiny_model)
+    for n, cols in ((5, 5), (7, 4), (9, 5)):
+        s = contact_sheet(tiny_model, [c] * n, size=32, gap=2)
+        assert s.shape[1] == cols * 32 + (cols + 1) * 2, n
+        assert (s.max(axis=-1) > 0).all() and np.allclose(s[0, 0], BACKGROUND), n

@@ -279,6 +279,7 @@ def test_cli_build_model_register_skips_bad_scans(tmp_path, model):
         save_mesh(folder / f"s{i}.ply", s.scan.vertices, s.scan.triangles, colors=s.scan.colors)
         (folder / f"s{i}.txt").write_text("".join(f"{x} {y} {z}\n" for x, y, z in s.landmarks))
     save_mesh(folder / "nolandmarks.ply", s.scan.vertices, s.scan.triangles)
+    (folder / "LICENSE-scans.txt").write_text("Scans by the test suite, CC0\n")
     out = tmp_path / "m.npz"
     r = subprocess.run([sys.executable, "-m", "mitsuface.cli", "build-model", str(folder), "--register",
                         "--rounds", "0", "--method", "none", "--components", "2", "--out", str(out)],
@@ -290,3 +291,5 @@ def test_cli_build_model_register_skips_bad_scans(tmp_path, model):
     m = load_model(out)
     assert m.n_vertices == model.n_vertices and m.shape.n_components == 2 and m.has_ibug68
     assert m.metadata["exemplars"] == ["s0", "s1", "s2"]
+    lic = m.metadata["licence"]  # the reference model's licence and each scan's (issue 29)
+    assert "MIT" in lic and lic.count("Scans by the test suite, CC0") == 3, lic

@@ -537,3 +537,21 @@ def test_extraction_settings_reject_bad_values():
                 {"outlier_radius": 1.5}, {"detached_fraction": 1.5}, {"tone_reach": -0.1}):
         with pytest.raises(ValueError):
             ExtractionSettings(**bad)
+
+
+@pytest.mark.parametrize("R", [1024, 2048])
+def test_a_detached_patch_is_found_at_any_texture_size(R):
+    """Issue 29: at 2048 the demo's fair hair above its fringe kept its confidence (the reach of
+    "touches what the photo does not show" was 2 texels at every size)."""
+    from mitsuface.texture.extract import detached_patches
+
+    k = R / 1024  # the same layout at both sizes
+    y, x = np.mgrid[0:R, 0:R] / k
+    seen = (np.abs(x - 512) < 400) & (np.abs(y - 512) < 400)  # what the photo shows
+    conf = np.zeros((R, R))
+    conf[(x - 512) ** 2 + (y - 560) ** 2 < 300 ** 2] = 1.0  # the face
+    hair = (np.abs(x - 512) < 60) & (y >= 114) & (y < 200)  # a band 2 texels (at 1024) from the edge, cut off ...
+    conf[hair] = 1.0
+    conf[(y >= 200) & (y < 262)] = 0.0  # (the fringe)
+    cut = detached_patches(conf, seen, 0.25)
+    assert cut[hair].all() and not cut[(x - 512) ** 2 + (y - 600) ** 2 < 100 ** 2].any()

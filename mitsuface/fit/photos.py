@@ -43,14 +43,21 @@ class Photo:
     name: str
     grey: bool = False
     source: str = ""
+    landmark_check_iod: float | None = None
+    """Given landmarks: their distance from the detector's face (:func:`mitsuface.landmarks.detect.landmark_disagreement`;
+    None: detected landmarks, no face found, no detector installed, or not checked)."""
 
 
 def load_photo(path, landmarks: str | Path | None = None, *, allow_grey: bool = False,
-               detector_name: str = "auto") -> Photo:
+               detector_name: str = "auto", force: bool = False) -> Photo:
     """Read a photo and its landmarks (``landmarks``: a .pts path, or None/"auto" to detect).
 
+    Given landmarks are checked against the detector's face (when a detector is installed
+    and finds one): landmarks of another photo stop the fit unless ``force``.
+
     Raises:
-        InputFileError: bad image or landmark file, or no face found.
+        InputFileError: bad image or landmark file, no face found, or
+            :class:`~mitsuface.landmarks.detect.LandmarkMismatchError`.
     """
     path = Path(path)
     img = read_image(path, allow_grey=allow_grey)
@@ -66,7 +73,27 @@ def load_photo(path, landmarks: str | Path | None = None, *, allow_grey: bool = 
         if not np.all(inside):
             raise InputFileError(landmarks, f"landmarks inside the {w}x{h} image {path.name}",
                                  f"{int((~inside).sum())} points far outside it")
+        check = _landmark_check(img, lm, landmarks, path, detector_name, force)
+        return Photo(img, np.asarray(lm, np.float64), path.stem, grey, str(path), check)
     return Photo(img, np.asarray(lm, np.float64), path.stem, grey, str(path))
+
+
+def _landmark_check(img, lm, landmarks, path: Path, detector_name: str, force: bool) -> float | None:
+    """The given landmarks' distance from the detector's face; raises when they belong to
+    another photo (unless ``force``)."""
+    from ..landmarks.detect import (LANDMARK_MATCH_IOD, DetectorUnavailableError, LandmarkMismatchError,
+                                    get_detector, landmark_disagreement)
+
+    try:
+        d = landmark_disagreement(img, lm, get_detector(detector_name))
+    except DetectorUnavailableError:
+        return None
+    if d is not None and d > LANDMARK_MATCH_IOD and not force:
+        raise LandmarkMismatchError(landmarks, f"the landmarks of {path.name} (the detector's face within "
+                                               f"{LANDMARK_MATCH_IOD} inter-ocular distances of them)",
+                                    f"the nearest face {d:.1f} inter-ocular distances away: landmarks of another "
+                                    "photo? (--force fits them anyway)")
+    return d
 
 
 def initial_parameters(model: MorphableModel, photo: Photo, *, n_shape: int = DEFAULT_N_SHAPE,

@@ -92,15 +92,22 @@ def sniff_model_kind(path) -> str:
     return kind
 
 
-def load_any_model(path) -> MorphableModel:
+def load_any_model(path, *, landmarks=None, blendshapes=None) -> MorphableModel:
     """Read a morphable model of any supported kind (see the module docstring).
 
+    Args:
+        landmarks, blendshapes: for an eos model, its iBUG landmark mapping
+            (``ibug_to_sfm.txt``) and expression blendshapes file (the eos shape file
+            holds neither); refused for the other kinds, which carry their own.
     Raises:
         InputFileError: a missing file, an unknown kind, or a file of the wrong kind for
             its name (e.g. a PNG renamed ``.npz``, an ``.h5`` without ``shape/model``).
     """
     path = Path(path)
     kind = sniff_model_kind(path)
+    if kind != "eos" and (landmarks is not None or blendshapes is not None):
+        raise InputFileError(path, "an eos model (.bin) for a landmark mapping or blendshapes file",
+                             f"{_KIND_NAMES.get(kind, kind)}, which carries its own")
     if kind == "mitsuface":
         from .model_file import load_model
 
@@ -115,4 +122,4 @@ def load_any_model(path) -> MorphableModel:
         return load_bfm_h5(path)
     from .eos import load_eos
 
-    return load_eos(path)
+    return load_eos(path, blendshapes=blendshapes, landmark_mapping=landmarks)

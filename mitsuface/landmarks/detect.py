@@ -59,7 +59,8 @@ from ..io.image import to_srgb8
 __all__ = ["Detection", "LandmarkDetector", "DlibDetector", "MediaPipeDetector", "MeshFace",
            "DetectorUnavailableError",
            "NoFaceError", "get_detector", "available_detectors", "detect_face",
-           "detect_landmarks", "choose_detection", "to_srgb_uint8", "DETECTORS"]
+           "detect_landmarks", "choose_detection", "to_srgb_uint8", "DETECTORS", "landmark_disagreement",
+           "LandmarkMismatchError", "LANDMARK_MATCH_IOD"]
 
 log = logging.getLogger(__name__)
 
@@ -610,6 +611,32 @@ def detect_face(image: np.ndarray, detector: LandmarkDetector | None = None, *,
     for n in notes:
         log.warning("%s: %s", source, n)
     return best, notes
+
+
+LANDMARK_MATCH_IOD = 0.5
+"""Given landmarks belong to a photo when the detector finds a face whose inner 51 landmarks
+lie within this many inter-ocular distances of them (mean).  Measured on the real photos with
+annotated landmarks: astronaut's (dlib) 0.05 and einstein's (ground truth) 0.11 from
+MediaPipe's detection; each photo's landmarks on the other photo 6.2 and 8.3."""
+
+
+def landmark_disagreement(image: np.ndarray, landmarks: np.ndarray,
+                          detector: LandmarkDetector | None = None) -> float | None:
+    """How far given landmarks lie from every face the detector finds in ``image``: the
+    smallest mean distance of the inner 51 points (17-67, the jaw left out: a 2-D annotation
+    puts it on the outline, a mesh's on the 3-D jaw), in inter-ocular distances of the given
+    landmarks; None when no face is found."""
+    det = get_detector("auto") if detector is None else detector
+    found = det.detect(to_srgb_uint8(image))
+    lm = np.asarray(landmarks, np.float64)
+    iod = max(float(np.linalg.norm(lm[36:42].mean(0) - lm[42:48].mean(0))), 1e-6)
+    if not found:
+        return None
+    return min(float(np.linalg.norm(d.points[17:] - lm[17:], axis=1).mean()) / iod for d in found)
+
+
+class LandmarkMismatchError(InputFileError):
+    """A landmark file that does not belong to its photo."""
 
 
 def detect_landmarks(image: np.ndarray, detector: LandmarkDetector | None = None, *,

@@ -161,14 +161,15 @@ def contact_sheet(model, coefficients_list: Sequence, size: int = 256, *, column
         model: a :class:`~mitsuface.model.MorphableModel`.
         coefficients_list: sequence of :class:`~mitsuface.model.FaceCoefficients`.
         size: tile width and height in pixels.
-        columns: tiles per row (default: up to 4).
+        columns: tiles per row (default: all in one row up to 6, else 4 to 6 per row, whichever
+            leaves the fewest empty cells).
     Returns:
         (H, W, 3) float32 linear RGB, H = rows * size + gaps, W = columns * size + gaps.
     """
     coeffs = list(coefficients_list)
     if not coeffs:
         raise ValueError("contact_sheet: no faces given")
-    cols = int(columns) if columns else min(4, len(coeffs))
+    cols = int(columns) if columns else _columns(len(coeffs))
     rows = int(np.ceil(len(coeffs) / cols))
     mean = model.shape.mean.reshape(-1, 3).astype(np.float64)
     lo, hi = mean.min(axis=0), mean.max(axis=0)
@@ -176,7 +177,8 @@ def contact_sheet(model, coefficients_list: Sequence, size: int = 256, *, column
     extent = float(np.max(hi[:2] - lo[:2])) * 1.15
     H = rows * size + (rows + 1) * gap
     W = cols * size + (cols + 1) * gap
-    sheet = np.zeros((H, W, 3), np.float32)
+    sheet = np.empty((H, W, 3), np.float32)
+    sheet[:] = BACKGROUND
     for i, c in enumerate(coeffs):
         r, q = divmod(i, cols)
         tile = render_preview(model.vertices(c), model.triangles, model.colors(c), size=size,
@@ -185,3 +187,11 @@ def contact_sheet(model, coefficients_list: Sequence, size: int = 256, *, column
         x0 = gap + q * (size + gap)
         sheet[y0:y0 + size, x0:x0 + size] = tile
     return sheet
+
+
+def _columns(n: int) -> int:
+    """Tiles per row of a sheet of ``n``: one row up to 6, else the width of 6, 5 or 4 that
+    leaves the fewest empty cells (the wider on a tie)."""
+    if n <= 6:
+        return max(n, 1)
+    return min((6, 5, 4), key=lambda c: (-(-n // c) * c - n, -c))

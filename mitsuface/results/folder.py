@@ -4,7 +4,8 @@ One folder per fit (written as a set by :func:`mitsuface.results.write.write_fit
 
 * per photo ``i`` (suffix ``""`` for the first, ``_i`` after, :func:`image_file`):
   ``params.json`` (versioned render parameters with the model id), ``landmarks.pts`` (the
-  fitted model's 68 landmarks in the photo's pixels, iBUG convention), ``fit.png`` (the
+  fitted model's 68 landmarks in the photo's pixels, iBUG convention),
+  ``input_landmarks.pts`` (the landmarks the fit was given or detected), ``fit.png`` (the
   render over the photo), ``fit.exr`` (linear, with albedo, normals, depth and mask
   channels), ``render.png``, ``residual.png``, ``novel_views.png``, ``report.png``;
 * ``face.ply`` / ``face.obj`` (the fitted mesh, model frame, mm) and ``summary.json``
@@ -97,6 +98,7 @@ def fit_summary(model: MorphableModel, pf, seconds: float) -> dict:
             "image": str(Path(ph.source).resolve()) if ph.source else ph.source, "grey": ph.grey,
             "landmark_error_px_mean": float(np.linalg.norm(lm - ph.landmarks, axis=1).mean()),
             "landmark_only_fit_rms_px": float(lf.rms_px),
+            "landmark_check_iod": ph.landmark_check_iod,
         })
     last = pf.result.history[-1] if pf.result.history else None
     stages = [{"name": e.stage.name, "start_energy": e.start_energy, "best_energy": e.best_energy,

@@ -129,3 +129,14 @@ def report_image(photo: np.ndarray, fit_rgb: np.ndarray, alpha: np.ndarray, view
         bottom_tiles.append(np.zeros((tile, tile, 3), np.float32))
     bottom = np.concatenate(bottom_tiles + [_curves(history, tile, tile)], axis=1)
     return np.concatenate([top, bottom], axis=0)
+
+
+def refresh_report(report: np.ndarray, recon: tuple[np.ndarray, np.ndarray], views: list[np.ndarray],
+                   tile: int = REPORT_TILE) -> np.ndarray:
+    """A report picture (of :func:`report_image`) with its picture of the reconstruction (the
+    top row's second tile) and its novel views (the bottom row's first three) replaced."""
+    out = np.array(report, np.float32, copy=True)
+    out[:tile, tile:2 * tile] = _tile(recon[0] * recon[1][..., None], tile)
+    for k, v in enumerate(views[:3]):
+        out[tile:2 * tile, k * tile:(k + 1) * tile] = _tile(v, tile)
+    return out

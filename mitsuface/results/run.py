@@ -35,6 +35,8 @@ class FitOptions:
     allow_grey: bool = False
     detector: str = "auto"
     no_limits: bool = False
+    force: bool = False
+    """Fit landmarks that the detector places on no face of the photo."""
 
     @classmethod
     def from_args(cls, args) -> "FitOptions":
@@ -73,7 +75,7 @@ def load_photos(images: Sequence, landmarks: Sequence[str], options: FitOptions)
     from ..fit.photos import load_photo
 
     return [load_photo(img, None if lm == "auto" else lm, allow_grey=options.allow_grey,
-                       detector_name=options.detector) for img, lm in zip(images, landmarks)]
+                       detector_name=options.detector, force=options.force) for img, lm in zip(images, landmarks)]
 
 
 def fit_and_write(model, photos, images: Sequence, out, options: FitOptions, schedule, *,
@@ -107,7 +109,8 @@ def fit_and_write(model, photos, images: Sequence, out, options: FitOptions, sch
     seconds = time.perf_counter() - t0
     phase("fit", seconds)
     summary = fit_summary(model, pf, seconds)
-    summary.update(deterministic=bool(options.deterministic), seed=int(options.seed), phase_seconds=phases)
+    summary.update(deterministic=bool(options.deterministic), seed=int(options.seed), output_spp=int(options.spp),
+                   phase_seconds=phases)
     for entry, img in zip(summary["images"], images):
         entry["exif_orientation"] = exif_orientation(img)  # applied on reading (1 = none)
     writers = {SUMMARY_FILE: lambda path: path.write_text(json.dumps(summary, indent=1))}

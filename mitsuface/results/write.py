@@ -21,8 +21,8 @@ import numpy as np
 
 from ..imaging import face_crop, resize_image
 from ..io.atomic import atomic_folder
-from ..io.image import srgb_decode, write_exr, write_png
-from ..io.landmarks import write_pts
+from ..io.image import read_image, srgb_decode, write_exr, write_png
+from ..io.landmarks import read_pts, write_pts
 from ..io.mesh import save_mesh
 from ..model.morphable import MorphableModel
 from ..params import RenderParameters, project_landmarks
@@ -30,8 +30,8 @@ from ..texture.extract import ExtractionSettings, TextureExtraction
 from ..texture.extras import ExtrasAlbedo
 from ..texture.multi import extract_from_fit, extras_from_fit, refine_from_fit
 from .compose import as_photo
-from .folder import TEXTURE_FILES, TEXTURE_FORMAT, TEXTURE_VERSION, image_file, read_fit_folder
-from .report import NOVEL_VIEW_SPP_FACTOR, REPORT_TILE, novel_views, report_image, view_camera
+from .folder import SUMMARY_FILE, TEXTURE_FILES, TEXTURE_FORMAT, TEXTURE_VERSION, image_file, read_fit_folder
+from .report import NOVEL_VIEW_SPP_FACTOR, REPORT_TILE, novel_views, refresh_report, report_image, view_camera
 
 __all__ = ["write_fit_folder", "write_texture_files", "fit_texture", "redo_fit_texture", "OUTPUT_RESOLUTION"]
 
@@ -112,33 +112,21 @@ def _photo_files(model: MorphableModel, photo, p: RenderParameters, i: int, hist
     box = face_crop(photo.landmarks * cam.width_px / w, cam.width_px, cam.height_px)
     over = alpha[..., None] * rgb + (1 - alpha[..., None]) * photo_small
     resid = np.abs(rgb - photo_small) * alpha[..., None]
-    vcam = view_camera(model, p)
-    view_spp = spp * NOVEL_VIEW_SPP_FACTOR
     t_views = time.perf_counter()
-    recon = None
     if textured is not None:  # the reconstruction: extracted texture, eyes, mouth and teeth, path traced
-        from ..render.relight import render_textured
-
-        tex, extra = textured
-
-        def view(q):
-            v_rgb, v_alpha = render_textured(model, q, tex, camera=vcam, spp=view_spp, seed=i, extra_colors=extra)
-            return as_photo(v_rgb, p), v_alpha  # the camera's offsets and contrast: grey photo, grey views
-
-        # rendered in the report's tile: the face box's view at 256², view_spp
-        tcam = cam.window(box[0], box[1], box[2], box[2]).scaled(REPORT_TILE)
-        r_rgb, r_alpha = render_textured(model, p, tex, camera=tcam, spp=view_spp, seed=i, extra_colors=extra)
-        recon = (as_photo(r_rgb, p), r_alpha)
+        recon, views = textured_views(model, p, cam, box, *textured, spp=spp * NOVEL_VIEW_SPP_FACTOR, seed=i)
     else:
-        view = partial(FaceRenderer(model, vcam, RenderSettings(
+        vcam = view_camera(model, p)
+        view_spp = spp * NOVEL_VIEW_SPP_FACTOR
+        recon, views = None, novel_views(partial(FaceRenderer(model, vcam, RenderSettings(
             renderer=renderer, integrator=integrator, spp=view_spp, pixel_filter="gaussian",
-            segmented=p.coefficients.segmented)).render_numpy, spp=view_spp)
-    views = novel_views(view, p, vcam)
+            segmented=p.coefficients.segmented)).render_numpy, spp=view_spp), p, vcam)
     if on_phase is not None:
         on_phase("novel views", time.perf_counter() - t_views)
     return {
         "params.json": lambda path: p.save(path),
         "landmarks.pts": lambda path: write_pts(path, project_landmarks(model, p)),
+        "input_landmarks.pts": lambda path: write_pts(path, photo.landmarks),
         "fit.png": lambda path: write_png(path, over),
         "fit.exr": lambda path: write_exr(path, rgb, {"albedo": aov["albedo"], "normals": aov["normals"],
                                                       "depth": aov["depth"], "mask": alpha}),
@@ -148,6 +136,25 @@ def _photo_files(model: MorphableModel, photo, p: RenderParameters, i: int, hist
         "report.png": lambda path: write_png(path, report_image(photo_small, rgb, alpha, views, history, box=box,
                                                                 recon=recon)),
     }
+
+
+def textured_views(model: MorphableModel, p: RenderParameters, cam, box, tex: np.ndarray, extra, *, spp: int,
+                   seed: int):
+    """The textured reconstruction (extracted texture, eyes, mouth and teeth), path traced at
+    ``spp``: (its picture in the report's tile, the face box's view in ``cam`` at
+    :data:`~mitsuface.results.report.REPORT_TILE` px, as (rgb, alpha); the novel views).
+    Both show the camera's offsets and contrast (a grey photo gives grey views)."""
+    from ..render.relight import render_textured
+
+    vcam = view_camera(model, p)
+
+    def view(q):
+        v_rgb, v_alpha = render_textured(model, q, tex, camera=vcam, spp=spp, seed=seed, extra_colors=extra)
+        return as_photo(v_rgb, p), v_alpha
+
+    tcam = cam.window(box[0], box[1], box[2], box[2]).scaled(REPORT_TILE)
+    r_rgb, r_alpha = render_textured(model, p, tex, camera=tcam, spp=spp, seed=seed, extra_colors=extra)
+    return (as_photo(r_rgb, p), r_alpha), novel_views(view, p, vcam)
 
 
 def write_texture_files(model: MorphableModel, ex: TextureExtraction, params, folder, *, renderer: str = "pbr",
@@ -208,26 +215,44 @@ def fit_texture(model: MorphableModel, pf, *, renderer: str = "pbr",
     return ex, extras_from_fit(model, *views, renderer=renderer, settings=settings, texture=ex.albedo)
 
 
-def redo_fit_texture(model: MorphableModel, fit_dir, *, settings: ExtractionSettings = ExtractionSettings(),
-                     image: str | None = None, refine: int = 0) -> dict[str, Path]:
-    """Extract the texture of an earlier fit again (other settings) and replace the fit
-    folder's texture files; the folder is replaced as a set (:func:`mitsuface.io.atomic.atomic_folder`),
-    so a failure leaves it as it was.  ``refine``: that many steps of differentiable
-    refinement of the texture against the photos (:func:`refine_from_fit`; 0: none).
+def recorded_settings(fit_dir) -> dict:
+    """The extraction settings ``texture.json`` of a fit folder records (its ExtractionSettings
+    fields only, tuples restored), or {} without one."""
+    try:
+        rec = json.loads((Path(fit_dir) / "texture.json").read_text()).get("settings", {})
+    except (OSError, ValueError, AttributeError):
+        return {}
+    fields = {f.name: f for f in dataclasses.fields(ExtractionSettings)}
+    return {k: tuple(v) if isinstance(v, list) else v for k, v in rec.items() if k in fields}
 
+
+def redo_fit_texture(model: MorphableModel, fit_dir, *, overrides: dict | None = None, image: str | None = None,
+                     refine: int = 0) -> dict[str, Path]:
+    """Extract the texture of an earlier fit again and replace the fit folder's texture files,
+    its novel views and its report's pictures of the reconstruction; the folder is replaced as a
+    set (:func:`mitsuface.io.atomic.atomic_folder`), so a failure leaves it as it was.
+
+    Args:
+        overrides: :class:`~mitsuface.texture.extract.ExtractionSettings` fields to change;
+            the others are the ones the folder's ``texture.json`` records (so ``texture
+            --symmetric`` then ``texture --refine 8`` keeps the symmetric fill).
+        refine: that many steps of differentiable refinement of the texture against the
+            photos (:func:`~mitsuface.texture.multi.refine_from_fit`; 0: none).
     Raises:
         InputFileError: not a fit folder, another model's parameters, the photo missing.
     """
     fd = read_fit_folder(fit_dir, model, need_texture=False, need_photo=True, image=image)
-    lms = list(fd.landmarks)
-    views = (list(fd.photos), list(fd.params), lms)
+    settings = ExtractionSettings(**{**recorded_settings(fit_dir), **(overrides or {})})
+    views = (list(fd.photos), list(fd.params), list(fd.landmarks))
     ex = extract_from_fit(model, *views, renderer=fd.renderer, settings=settings)
     refined = None
     if refine > 0:
         tex, errors = refine_from_fit(model, *views, ex.albedo, renderer=fd.renderer, iterations=refine)
-        kept = errors[-1] < errors[0]  # a refinement that did not lower the error is not kept
-        refined = {"iterations": int(refine), "image_errors": [round(e, 7) for e in errors], "kept": bool(kept)}
-        if kept:
+        speckle = (speckle_fraction(ex.albedo), speckle_fraction(tex))
+        kept = errors[-1] < errors[0] and speckle[1] <= speckle[0] + SPECKLE_TOLERANCE
+        refined = {"iterations": int(refine), "image_errors": [round(e, 7) for e in errors],
+                   "speckle_fraction": [round(v, 5) for v in speckle], "kept": bool(kept)}
+        if kept:  # a refinement that did not lower the error, or that left isolated texels, is not kept
             ex = dataclasses.replace(ex, albedo=tex)
     extras = extras_from_fit(model, *views, renderer=fd.renderer, settings=settings, texture=ex.albedo)
     fit_dir = Path(fit_dir)
@@ -237,4 +262,52 @@ def redo_fit_texture(model: MorphableModel, fit_dir, *, settings: ExtractionSett
                 shutil.copy2(f, tmp / f.name)
         written = write_texture_files(model, ex, fd.params[0], tmp, renderer=fd.renderer, settings=settings,
                                       extras=extras, refined=refined)
+        written.update(_refresh_pictures(model, fd, tmp, ex.albedo, extras.colors if extras.colors.shape[0] else None))
     return {name: fit_dir / name for name in written}
+
+
+SPECKLE_TOLERANCE = 0.001
+"""A refined texture may have at most this fraction more isolated texels (:func:`speckle_fraction`)
+than the extracted one.  On the demo's fit, 8 steps took it from 0.0001 to 0.0043 (dark and
+bright texels around the brows and nostrils; the image error fell from 0.00122 to 0.00098),
+so that refinement is not kept; summing the update over 5 x 5 texels was tried and left
+out (0.0036, and the image error rose above its start after the first step)."""
+
+
+def speckle_fraction(texture: np.ndarray, *, ratio: float = 1.2) -> float:
+    """The fraction of texels whose luminance differs from the median of their 3 x 3
+    neighbours by more than the factor ``ratio``: isolated dark or bright texels (salt and
+    pepper), which no skin has at one texel's scale (every texel counts: a refinement
+    changes the filled ones too)."""
+    from scipy.ndimage import median_filter
+
+    lum = np.maximum(np.asarray(texture, np.float64) @ np.array([0.2126, 0.7152, 0.0722]), 1e-4)
+    med = median_filter(lum, size=3, mode="nearest")
+    return float((np.abs(np.log(lum / med)) > np.log(ratio)).mean())
+
+
+def _refresh_pictures(model: MorphableModel, fd, folder: Path, tex: np.ndarray, extra) -> dict[str, Path]:
+    """The novel views and the report's pictures of the reconstruction, rendered again with a
+    new texture (the fit's own pictures and its energy curves stay as they are)."""
+    out = {}
+    try:
+        summary = json.loads((Path(fd.path) / SUMMARY_FILE).read_text())
+    except (OSError, ValueError):
+        summary = {}
+    spp = int(summary.get("output_spp", 32)) * NOVEL_VIEW_SPP_FACTOR
+    for i, (photo, p) in enumerate(zip(fd.photos, fd.params)):
+        report_path = folder / image_file("report.png", i)
+        if photo is None or not report_path.is_file():
+            continue
+        h, w = photo.shape[:2]
+        cam = p.camera.at_longer_side(min(OUTPUT_RESOLUTION, max(w, h)))
+        lm_file = Path(fd.path) / image_file("input_landmarks.pts", i)
+        lm = read_pts(lm_file, expected=68) if lm_file.is_file() else fd.landmarks[i]
+        if lm is None:
+            continue
+        box = face_crop(lm * cam.width_px / w, cam.width_px, cam.height_px)
+        recon, views = textured_views(model, p, cam, box, tex, extra, spp=spp, seed=i)
+        out[report_path.name] = write_png(report_path, refresh_report(read_image(report_path), recon, views))
+        nv = folder / image_file("novel_views.png", i)
+        out[nv.name] = write_png(nv, np.concatenate(views, axis=1))
+    return out

@@ -100,7 +100,33 @@ def build_model_from_scans(folder, reference: MorphableModel, *, rounds: int = 1
     meta["exemplars"] = [n for n, r in zip(names, results) if isinstance(r, Registration)]
     meta["provenance"] = (f"{model.metadata.get('provenance', '')}; registered to {reference.id} with {method}, "
                           f"{rounds} bootstrapping rounds, from {folder}")
+    used = [f for f, n in zip(files, names) if n in meta["exemplars"]]
+    meta["licence"] = _licences(reference, used)
     return dataclasses.replace(model, metadata=meta), report_lines
+
+
+LICENCE_PATTERNS = ("LICENSE*", "LICENCE*", "COPYING*", "*.LICENSE*")
+"""Files beside a scan that hold its licence."""
+
+
+def scan_licence(scan: Path) -> str:
+    """The licence of a scan: the first line of each licence file beside it (its folder),
+    or a note that none was found."""
+    texts = []
+    for pattern in LICENCE_PATTERNS:
+        for f in sorted(scan.parent.glob(pattern)):
+            if f.is_file():
+                first = next((ln.strip() for ln in f.read_text(errors="replace").splitlines() if ln.strip()), "")
+                texts.append(f"{f.name}: {first[:200]}")
+    return "; ".join(dict.fromkeys(texts)) or "no licence file found beside the scan"
+
+
+def _licences(reference: MorphableModel, scans: list[Path]) -> str:
+    """The bootstrapped model's licence: the reference model's and every registered scan's."""
+    parts = [f"reference model {reference.metadata.get('name', reference.id)}: "
+             f"{reference.metadata.get('licence', 'unknown')}"]
+    parts += [f"scan {f.name}: {scan_licence(f)}" for f in scans]
+    return " | ".join(parts)
 
 
 def _colour_exemplars(good, reference: MorphableModel):

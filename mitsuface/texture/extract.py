@@ -345,25 +345,32 @@ def _outlier_weight(rho, conf, M, s: ExtractionSettings) -> np.ndarray:
     return 1.0 - _ramp(frac, *s.outlier_fraction)
 
 
+TOUCH_FRACTION = 2.0 / 1024
+"""How near (a fraction of the texture's side) a detached patch must come to what the photo
+does not show to count as touching it (:func:`detached_patches`)."""
+
+
 def detached_patches(conf: np.ndarray, seen_region: np.ndarray, max_fraction: float) -> np.ndarray:
     """(R, R) bool: the texels of the confident patches to drop (``ExtractionSettings.detached_fraction``).
 
     The patches are the connected components of ``conf > 0.05``; the main one is that of
     the largest summed confidence.  Another is dropped when its sum is below
-    ``max_fraction`` of the main one's and it touches (within 2 texels) the outside of
-    ``seen_region`` -- the texels seen before the outlier test, holes (eyes, nostrils,
-    mouth) filled -- so that a patch walled in by outliers alone (an eye behind the
-    frame of glasses) stays.
+    ``max_fraction`` of the main one's and it touches (within :data:`TOUCH_FRACTION` of the
+    texture's side, 2 texels at 1024²) the outside of ``seen_region`` -- the texels seen
+    before the outlier test, holes (eyes, nostrils, mouth) filled -- so that a patch walled
+    in by outliers alone (an eye behind the frame of glasses) stays.  The reach scales with
+    the resolution: a fixed 2 texels at 2048² kept the demo's fair hair above its fringe.
     """
     from scipy import ndimage
 
+    touch = max(2, int(round(TOUCH_FRACTION * conf.shape[0])))
     lab, n = ndimage.label(conf > 0.05)
     if n < 2:
         return np.zeros(conf.shape, bool)
     idx = np.arange(1, n + 1)
     mass = np.asarray(ndimage.sum(conf, lab, index=idx))
     main = int(np.argmax(mass))
-    outside = ndimage.binary_dilation(~ndimage.binary_fill_holes(seen_region), iterations=2)
+    outside = ndimage.binary_dilation(~ndimage.binary_fill_holes(seen_region), iterations=touch)
     touches = np.asarray(ndimage.maximum(outside, lab, index=idx)) > 0
     drop = touches & (mass < max_fraction * mass[main])
     drop[main] = False
