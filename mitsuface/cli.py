@@ -355,16 +355,20 @@ def _fit_args(p, out_help: str) -> None:
     p.add_argument("--out", required=True, metavar="DIR", help=out_help)
 
 
-def _add_fit_commands(sub) -> None:
-    p = sub.add_parser("fit", help="fit the model to one or more photos of one person")
-    p.add_argument("images", nargs="+", metavar="PHOTO", help="photos of one person (PNG, JPEG or EXR)")
-    p.add_argument("--landmarks", nargs="+", default=None, metavar="PTS",
-                   help=".pts per photo (iBUG 68), or 'auto' (detected); default auto")
+def _photo_args(p) -> None:
     p.add_argument("--detector", choices=("auto", "mediapipe", "dlib"), default="auto",
                    help="landmark detector for --landmarks auto (auto: MediaPipe, else the dlib extra)")
     p.add_argument("--allow-grey", action="store_true", help="accept grey photos (colour contrast starts at 0)")
     p.add_argument("--force", action="store_true",
                    help="fit given landmarks even where the detector finds no face near them")
+
+
+def _add_fit_commands(sub) -> None:
+    p = sub.add_parser("fit", help="fit the model to one or more photos of one person")
+    p.add_argument("images", nargs="+", metavar="PHOTO", help="photos of one person (PNG, JPEG or EXR)")
+    p.add_argument("--landmarks", nargs="+", default=None, metavar="PTS",
+                   help=".pts per photo (iBUG 68), or 'auto' (detected); default auto")
+    _photo_args(p)
     _fit_args(p, "the fit folder (replaced as a set)")
     p.set_defaults(func=cmd_fit)
 
@@ -381,11 +385,7 @@ def _add_fit_commands(sub) -> None:
     p.add_argument("--scheduler", default=None, metavar="tcp://HOST:PORT",
                    help="run the jobs on this Dask distributed scheduler instead of local workers")
     p.add_argument("--retries", type=int, default=2, help="retries of a job that raised or whose worker died")
-    p.add_argument("--detector", choices=("auto", "mediapipe", "dlib"), default="auto",
-                   help="landmark detector for --landmarks auto")
-    p.add_argument("--allow-grey", action="store_true", help="accept grey photos (colour contrast starts at 0)")
-    p.add_argument("--force", action="store_true",
-                   help="fit given landmarks even where the detector finds no face near them")
+    _photo_args(p)
     _fit_args(p, "the batch folder: one fit folder per job, results.csv/json, report.html")
     p.set_defaults(func=cmd_fit_batch)
 

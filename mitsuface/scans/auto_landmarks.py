@@ -110,6 +110,18 @@ def lift_points(points_px, tri_id, xy, vertices, triangles):
     return out, ok
 
 
+def _view_and_detect(scan, direction, det):
+    """(direction, rotation, image, triangle ids, xy, 2-D landmarks) of the scan seen from
+    ``direction``, or None when the detector finds no face there."""
+    R = view_rotation(direction)
+    img, tri, _, xy = render_view(scan, R)
+    try:
+        pts = detect_landmarks(img, det, source=scan.source)
+    except NoFaceError:
+        return None
+    return direction, R, img, tri, xy, pts
+
+
 def scan_landmarks_auto(scan, *, detector: str = "auto", model=None):
     """Detect the 68 iBUG landmarks of a scan in 3D (see the module docstring).
 
@@ -125,14 +137,9 @@ def scan_landmarks_auto(scan, *, detector: str = "auto", model=None):
     dirs += [np.array([0.0, 1.0, 0.3]), np.array([0.0, -1.0, 0.3])]
     found = None
     for d in dirs:
-        R = view_rotation(d)
-        img, tri, bary, xy = render_view(scan, R)
-        try:
-            pts = detect_landmarks(img, det, source=scan.source)
-        except NoFaceError:
-            continue
-        found = (d, R, img, tri, xy, pts)
-        break
+        found = _view_and_detect(scan, d, det)
+        if found is not None:
+            break
     if found is None:
         raise InputFileError(scan.source, "a face a landmark detector finds in a rendered view of the scan",
                              "no face in 10 views (give --landmarks FILE)")
@@ -143,14 +150,10 @@ def scan_landmarks_auto(scan, *, detector: str = "auto", model=None):
             break
         mean = model.shape.mean.reshape(-1, 3).astype(np.float64)
         sim = umeyama(mean[model.ibug68][ok], L[ok])
-        front = sim.rotation @ np.array([0.0, 0.0, 1.0])
-        R2 = view_rotation(front)
-        img2, tri2, _, xy2 = render_view(scan, R2)
-        try:
-            pts2 = detect_landmarks(img2, det, source=scan.source)
-        except NoFaceError:
+        again = _view_and_detect(scan, sim.rotation @ np.array([0.0, 0.0, 1.0]), det)
+        if again is None:
             break
-        found = (front, R2, img2, tri2, xy2, pts2)
+        found = again
     d, R, img, tri, xy, pts = found
     L, ok = lift_points(pts, tri, xy, scan.vertices, scan.triangles)
     if not np.all(ok):

@@ -213,8 +213,6 @@ def extract_texture(model: MorphableModel, image: np.ndarray, params: RenderPara
         landmarks: (68, 2) the photo's landmarks (for the face-region weight), or None.
         renderer: the renderer of the fit (``pbr`` or ``phong``): its shading is divided out.
     """
-    from ..render.texture_queries import ambient_shading_images, directed_shading, visibility_and_shadow
-
     t0 = time.perf_counter()
     s = settings
     img = np.asarray(image, np.float32)
@@ -223,31 +221,10 @@ def extract_texture(model: MorphableModel, image: np.ndarray, params: RenderPara
     if (cam.width_px, cam.height_px) != (W, H):
         raise ValueError(f"params.camera is {cam.width_px}x{cam.height_px}, the image {W}x{H}")
     tm = texel_map(model, s.resolution)
-    R = tm.resolution
-    ids = tm.ids
+    R, ids = tm.resolution, tm.ids
     c = params.coefficients
-    V_cam = params.pose.transform(model.vertices(c))
-    T = np.asarray(model.triangles, np.int64)
-    N_cam = vertex_normals(V_cam, T, weighting="angle")
-    P = tm.interpolate(V_cam, ids)
-    N = tm.interpolate(N_cam, ids)
-    N /= np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-12)
-    il = params.illumination
-    ldir = il.direction
-    seen, lit = visibility_and_shadow(V_cam, T, P, N, ldir)
-    xy = project_points(P, cam)
-    inside = (xy[:, 0] >= 0.5) & (xy[:, 0] <= W - 0.5) & (xy[:, 1] >= 0.5) & (xy[:, 1] <= H - 0.5)
-    seen &= inside
-    photo = sample_bilinear(img, xy[:, 0], xy[:, 1])
-    # the shading: directed light per texel, ambient in image space
-    S_dir, B_dir = directed_shading(P, N, ldir, lit, il.directed_rgb, params.material, renderer)
-    scale = min(1.0, s.ambient_max_px / max(W, H))
-    acam = cam.scaled(max(1, int(round(W * scale))), max(1, int(round(H * scale))))
-    S_amb_img, B_amb_img, alpha = ambient_shading_images(model, params, acam, renderer=renderer,
-                                                         spp=s.ambient_spp, seed=seed)
-    ax, ay = xy[:, 0] * acam.width_px / W, xy[:, 1] * acam.height_px / H
-    S = S_dir + sample_bilinear(S_amb_img, ax, ay)
-    B = B_dir + sample_bilinear(B_amb_img, ax, ay)
+    P, N, seen, lit, xy, photo = _texel_geometry(model, params, tm, img)
+    S, B, alpha, acam, axy = _texel_shading(model, params, P, N, lit, xy, (W, H), renderer, s, seed)
     M = np.clip(tm.interpolate(np.clip(model.colors(c), 0, 1), ids), 0, 1)
     # undo the colour transform
     ct = params.color_transform
@@ -259,57 +236,104 @@ def extract_texture(model: MorphableModel, image: np.ndarray, params: RenderPara
         rho = M * (num / den)[:, None]
     else:
         rho = (_undo_contrast(y, ct.contrast) - B) / np.maximum(S, 1e-6)
-    # confidence
-    v = -P / np.maximum(np.linalg.norm(P, axis=1, keepdims=True), 1e-9)
-    conf = seen.astype(np.float64) * _ramp(np.einsum("ij,ij->i", N, v), *s.view_cos)
-    face_px = _face_size_px(alpha, landmarks, acam.width_px / W)
-    r_border = max(1, int(round(s.border_fraction * face_px)))
-    sil = soft_border(alpha > 0.5, r_border)
-    conf *= sample_bilinear(sil, ax, ay)
-    if s.use_face_region and landmarks is not None:
-        region = face_region_mask(np.asarray(landmarks) * acam.width_px / W, acam.width_px, acam.height_px)
-        conf *= sample_bilinear(soft_border(region > 0.5, r_border), ax, ay)
-    SL = S @ LUM
-    med = float(np.median(SL[conf > 0])) if np.any(conf > 0) else 1.0
-    conf *= _ramp(SL / max(med, 1e-9), *s.shading_fraction)
-    clipped = _clipped(img, xy, s.clip_low, s.clip_high)
-    conf *= ~clipped
+    conf = _texel_confidence(P, N, seen, S, alpha, acam, axy, landmarks, W, s)
+    conf *= ~_clipped(img, xy, s.clip_low, s.clip_high)
     bad = ~np.all(np.isfinite(rho), axis=1)
     rho = np.where(bad[:, None], M, rho)
     conf[bad] = 0.0
     rho = np.clip(rho, 0.0, 1.0)
-    extracted = np.zeros((R * R, 3))
-    extracted[ids] = rho * (conf > 0)[:, None]
-    conf_full = np.zeros(R * R)
-    conf_full[ids] = conf
-    lit_tex = np.zeros((R * R, 3))
-    lit_tex[ids] = photo * seen[:, None]
-    Mtex = np.zeros((R * R, 3))
-    Mtex[ids] = M
-    raw = np.zeros((R * R, 3))
-    raw[ids] = rho
-    seen_full = np.zeros(R * R, bool)
-    seen_full[ids] = seen
+
+    def full(values, dtype=np.float64):
+        out = np.zeros((R * R,) + values.shape[1:], dtype)
+        out[ids] = values
+        return out
+
+    extracted = full(rho * (conf > 0)[:, None])
+    conf_full, lit_tex, Mtex, raw = full(conf), full(photo * seen[:, None]), full(M), full(rho)
+    seen_full = full(seen, bool)
     if s.blend == "confidence":
-        w = _outlier_weight(raw.reshape(R, R, 3), conf_full.reshape(R, R), Mtex.reshape(R, R, 3), s).reshape(-1)
-        if model.has_ibug68:  # lashes, the eyes' openings, nostrils and the mouth are dark by nature
-            w[ids] = np.maximum(w[ids], feature_exemption(model, tm.interpolate(model.shape.mean.reshape(-1, 3), ids)))
-        seen_region = conf_full.reshape(R, R) > 0
-        conf_full = conf_full * w
-        if s.detached_fraction > 0:
-            cut = detached_patches(conf_full.reshape(R, R), seen_region, s.detached_fraction).reshape(-1)
-            conf_full[cut] = 0.0
-        extracted *= (conf_full > 0)[:, None]
-        if s.detail_radius > 0:
-            raw = _detail_only(raw.reshape(R, R, 3), conf_full.reshape(R, R), Mtex.reshape(R, R, 3),
-                               tm.covered, s).reshape(-1, 3)
-            extracted = raw * (conf_full > 0)[:, None]
+        conf_full, extracted, raw = _confident_texels(model, tm, raw, conf_full, Mtex, extracted, s)
     albedo = _blend(raw.reshape(R, R, 3), conf_full.reshape(R, R), Mtex.reshape(R, R, 3), tm,
                     s, seen_full.reshape(R, R), model.shape.mean.reshape(-1, 3))
     return TextureExtraction(albedo.astype(np.float32), extracted.reshape(R, R, 3).astype(np.float32),
                              conf_full.reshape(R, R).astype(np.float32), lit_tex.reshape(R, R, 3).astype(np.float32),
                              Mtex.reshape(R, R, 3).astype(np.float32), tm.covered, bool(grey),
                              time.perf_counter() - t0)
+
+
+def _texel_geometry(model: MorphableModel, params: RenderParameters, tm, img: np.ndarray):
+    """Per seen-able texel (the layout's ``ids``): camera-frame points and unit normals, whether
+    the camera sees it and the light reaches it, its image position and the photo there."""
+    from ..render.texture_queries import visibility_and_shadow
+
+    H, W = img.shape[:2]
+    V_cam = params.pose.transform(model.vertices(params.coefficients))
+    T = np.asarray(model.triangles, np.int64)
+    N_cam = vertex_normals(V_cam, T, weighting="angle")
+    P = tm.interpolate(V_cam, tm.ids)
+    N = tm.interpolate(N_cam, tm.ids)
+    N /= np.maximum(np.linalg.norm(N, axis=1, keepdims=True), 1e-12)
+    seen, lit = visibility_and_shadow(V_cam, T, P, N, params.illumination.direction)
+    xy = project_points(P, params.camera)
+    inside = (xy[:, 0] >= 0.5) & (xy[:, 0] <= W - 0.5) & (xy[:, 1] >= 0.5) & (xy[:, 1] <= H - 0.5)
+    seen &= inside
+    return P, N, seen, lit, xy, sample_bilinear(img, xy[:, 0], xy[:, 1])
+
+
+def _texel_shading(model, params, P, N, lit, xy, size, renderer: str, s: ExtractionSettings, seed: int):
+    """(S, B): the shading and the specular term per texel (the directed light per texel, the
+    ambient in image space), the coverage of the ambient render, its camera and the texels'
+    positions in it."""
+    from ..render.texture_queries import ambient_shading_images, directed_shading
+
+    W, H = size
+    il = params.illumination
+    S_dir, B_dir = directed_shading(P, N, il.direction, lit, il.directed_rgb, params.material, renderer)
+    scale = min(1.0, s.ambient_max_px / max(W, H))
+    acam = params.camera.scaled(max(1, int(round(W * scale))), max(1, int(round(H * scale))))
+    S_amb_img, B_amb_img, alpha = ambient_shading_images(model, params, acam, renderer=renderer,
+                                                         spp=s.ambient_spp, seed=seed)
+    ax, ay = xy[:, 0] * acam.width_px / W, xy[:, 1] * acam.height_px / H
+    S = S_dir + sample_bilinear(S_amb_img, ax, ay)
+    B = B_dir + sample_bilinear(B_amb_img, ax, ay)
+    return S, B, alpha, acam, (ax, ay)
+
+
+def _texel_confidence(P, N, seen, S, alpha, acam, axy, landmarks, W: int, s: ExtractionSettings) -> np.ndarray:
+    """The confidence of each texel's division: seen, facing the camera, away from the
+    silhouette and the face region's border, and well lit."""
+    ax, ay = axy
+    v = -P / np.maximum(np.linalg.norm(P, axis=1, keepdims=True), 1e-9)
+    conf = seen.astype(np.float64) * _ramp(np.einsum("ij,ij->i", N, v), *s.view_cos)
+    face_px = _face_size_px(alpha, landmarks, acam.width_px / W)
+    r_border = max(1, int(round(s.border_fraction * face_px)))
+    conf *= sample_bilinear(soft_border(alpha > 0.5, r_border), ax, ay)
+    if s.use_face_region and landmarks is not None:
+        region = face_region_mask(np.asarray(landmarks) * acam.width_px / W, acam.width_px, acam.height_px)
+        conf *= sample_bilinear(soft_border(region > 0.5, r_border), ax, ay)
+    SL = S @ LUM
+    med = float(np.median(SL[conf > 0])) if np.any(conf > 0) else 1.0
+    return conf * _ramp(SL / max(med, 1e-9), *s.shading_fraction)
+
+
+def _confident_texels(model: MorphableModel, tm, raw, conf_full, Mtex, extracted, s: ExtractionSettings):
+    """The full method's confidence: dark outlier regions (hair) out, the face's own dark
+    features kept, patches the outliers cut off the face dropped; (conf, extracted, raw)."""
+    R, ids = tm.resolution, tm.ids
+    w = _outlier_weight(raw.reshape(R, R, 3), conf_full.reshape(R, R), Mtex.reshape(R, R, 3), s).reshape(-1)
+    if model.has_ibug68:  # lashes, the eyes' openings, nostrils and the mouth are dark by nature
+        w[ids] = np.maximum(w[ids], feature_exemption(model, tm.interpolate(model.shape.mean.reshape(-1, 3), ids)))
+    seen_region = conf_full.reshape(R, R) > 0
+    conf_full = conf_full * w
+    if s.detached_fraction > 0:
+        cut = detached_patches(conf_full.reshape(R, R), seen_region, s.detached_fraction).reshape(-1)
+        conf_full[cut] = 0.0
+    extracted = extracted * (conf_full > 0)[:, None]
+    if s.detail_radius > 0:
+        raw = _detail_only(raw.reshape(R, R, 3), conf_full.reshape(R, R), Mtex.reshape(R, R, 3),
+                           tm.covered, s).reshape(-1, 3)
+        extracted = raw * (conf_full > 0)[:, None]
+    return conf_full, extracted, raw
 
 
 def _face_size_px(alpha: np.ndarray, landmarks, scale: float) -> float:

@@ -88,6 +88,46 @@ def _extras_shading(shading, P: np.ndarray, N: np.ndarray, part: np.ndarray, lit
     return S + np.asarray(il.ambient_rgb, np.float64)[None] * ao[:, None], B
 
 
+def _outline_weight(landmarks, part: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """(k,) per extra vertex: 0 outside its eye's or the inner lips' outline (from the
+    landmarks), rising to 1 at :data:`OUTLINE_MARGIN` of the outline's height inside it."""
+    L = np.asarray(landmarks, np.float64)
+    w = np.ones(part.shape[0])
+    for pid, ids in OUTLINES.items():
+        sel = part == pid
+        poly = L[list(ids)]
+        height = float(np.ptp(poly[:, 1]))
+        w[sel] = 0.0 if height <= 0 else _ramp(_depth_inside(xy[sel], poly) / (OUTLINE_MARGIN * height), 0.0, 1.0)
+    return w
+
+
+def _corrected(model, params: RenderParameters, texture, rho, conf, Cx, y, xy, grey: bool, spp: int, seed: int):
+    """One correction step of the seen extras' albedo: the textured head with these colours
+    path traced at the photo's view (``spp``), and each seen vertex's albedo multiplied by
+    photo / render (clipped to [0.5, 2])."""
+    from ..render.relight import render_textured
+
+    cam, ct = params.camera, params.color_transform
+    W, H = cam.width_px, cam.height_px
+    # render the photo's own colours where it sees the extras (not the blend with the
+    # defaults, which would make the ratio overshoot at partial confidence)
+    seen_colors = np.where((conf > 0)[:, None], rho, Cx)
+    # only the window around the seen vertices is rendered (the same camera, cropped)
+    sel = xy[conf > 0]
+    x0, y0 = (int(max(0, np.floor(v) - 4)) for v in sel.min(0))
+    x1, y1 = int(min(W, np.ceil(sel[:, 0].max()) + 4)), int(min(H, np.ceil(sel[:, 1].max()) + 4))
+    cx, cy = cam.principal_point
+    window = Camera(x1 - x0, y1 - y0, cam.focal_px, (cx - x0, cy - y0))
+    rgb, _ = render_textured(model, params, texture, camera=window, spp=spp, seed=seed + 7, extra_colors=seen_colors)
+    r = sample_bilinear(rgb, xy[:, 0] - x0, xy[:, 1] - y0) / np.asarray(ct.gains, np.float64)[None]
+    if grey:
+        ratio = np.repeat(((y @ LUM) / np.maximum(r @ LUM, 1e-6))[:, None], 3, 1)
+    else:
+        ratio = _undo_contrast(y, ct.contrast) / np.maximum(r, 1e-6)
+    ratio = np.where(np.isfinite(ratio), np.clip(ratio, 0.5, 2.0), 1.0)
+    return np.where((conf > 0)[:, None], np.clip(rho * ratio, 0.0, 1.0), rho)
+
+
 def extract_extras(model: MorphableModel, image: np.ndarray, params: RenderParameters, *,
                    landmarks: np.ndarray | None = None, renderer: str = "pbr", settings=None,
                    texture: np.ndarray | None = None, refine_spp: int = 64, seed: int = 0) -> ExtrasAlbedo:
@@ -149,42 +189,13 @@ def extract_extras(model: MorphableModel, image: np.ndarray, params: RenderParam
     full = (np.mean(il.directed_rgb) / np.pi + np.mean(il.ambient_rgb))
     conf *= _ramp((S @ LUM) / max(full, 1e-9), *s.shading_fraction)
     conf *= ~_clipped(img, xy, s.clip_low, s.clip_high)
-    if landmarks is None:
-        landmarks = project_landmarks(model, params)
-    L = np.asarray(landmarks, np.float64)
-    for pid, ids in OUTLINES.items():
-        sel = part == pid
-        poly = L[list(ids)]
-        height = float(np.ptp(poly[:, 1]))
-        if height <= 0:
-            conf[sel] = 0.0
-            continue
-        conf[sel] *= _ramp(_depth_inside(xy[sel], poly) / (OUTLINE_MARGIN * height), 0.0, 1.0)
+    conf *= _outline_weight(project_landmarks(model, params) if landmarks is None else landmarks, part, xy)
     bad = ~np.all(np.isfinite(rho), axis=1)
     rho = np.where(bad[:, None], Cx, np.clip(rho, 0.0, 1.0))
     conf[bad] = 0.0
     colors = conf[:, None] * rho + (1.0 - conf[:, None]) * Cx
     if texture is not None and np.any(conf > 0):
-        from ..render.relight import render_textured
-
-        # render the photo's own colours where it sees the extras (not the blend with the
-        # defaults, which would make the ratio overshoot at partial confidence)
-        seen_colors = np.where((conf > 0)[:, None], rho, Cx)
-        # only the window around the seen vertices is rendered (the same camera, cropped)
-        sel = xy[conf > 0]
-        x0, y0 = (int(max(0, np.floor(v) - 4)) for v in sel.min(0))
-        x1, y1 = int(min(W, np.ceil(sel[:, 0].max()) + 4)), int(min(H, np.ceil(sel[:, 1].max()) + 4))
-        cx, cy = cam.principal_point
-        window = Camera(x1 - x0, y1 - y0, cam.focal_px, (cx - x0, cy - y0))
-        rgb, _ = render_textured(model, params, texture, camera=window, spp=refine_spp, seed=seed + 7,
-                                 extra_colors=seen_colors)
-        r = sample_bilinear(rgb, xy[:, 0] - x0, xy[:, 1] - y0) / np.asarray(ct.gains, np.float64)[None]
-        if grey:
-            ratio = np.repeat(((y @ LUM) / np.maximum(r @ LUM, 1e-6))[:, None], 3, 1)
-        else:
-            ratio = _undo_contrast(y, ct.contrast) / np.maximum(r, 1e-6)
-        ratio = np.where(np.isfinite(ratio), np.clip(ratio, 0.5, 2.0), 1.0)
-        rho = np.where((conf > 0)[:, None], np.clip(rho * ratio, 0.0, 1.0), rho)
+        rho = _corrected(model, params, texture, rho, conf, Cx, y, xy, grey, refine_spp, seed)
         colors = conf[:, None] * rho + (1.0 - conf[:, None]) * Cx
     return ExtrasAlbedo(colors.astype(np.float32), rho.astype(np.float32), conf.astype(np.float32),
                         Cx.astype(np.float32), bool(grey), time.perf_counter() - t0)
