@@ -701,12 +701,23 @@ def _one_line(e: BaseException) -> str:
     return text[0] if text else type(e).__name__
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """A warning as one line on stderr (``mitsuface: warning: ...``), not Python's two lines
+    with the source line (issue 29: ``register`` printed its scan warnings that way)."""
+    _end_progress_line()
+    print(f"mitsuface: warning: {str(message).strip().splitlines()[0] if str(message).strip() else category.__name__}",
+          file=sys.stderr if file is None else file)
+
+
 def main(argv=None) -> int:
-    from .io.errors import InputFileError
+    import warnings
+
     from .checks import ArgumentError
+    from .io.errors import InputFileError
     from .validate import validate
 
     _install_signal_handlers()
+    warnings.showwarning = _show_warning
     try:
         args = _parser().parse_args(argv)
     except KeyboardInterrupt as e:

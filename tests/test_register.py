@@ -228,6 +228,8 @@ def test_cli_registers_the_real_scan(tmp_path):
                         "--texture-size", "256", "--quiet", "--out", str(out)],
                        capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-2000:]
+    # the scan's fragments are said in one line, not as Python's warning with its source line (issue 29)
+    assert "mitsuface: warning: james.obj: dropped" in r.stderr and "warnings.warn" not in r.stderr, r.stderr
     for name in ("registered.ply", "registered.obj", "registered.png", "coefficients.json", "residual.txt",
                  "residual.png", "report.png", "registration.json", "texture_mask.png", "landmarks.txt"):
         assert (out / name).is_file(), name
