@@ -9,7 +9,9 @@ fit per job -- the photos of one person, see :mod:`mitsuface.batch.manifest` -- 
   reuses its compiled kernels from photo to photo); with a ``dask.distributed.Client`` or a
   scheduler address (``tcp://HOST:PORT``) the jobs go to that cluster.  Every worker is set
   up once and must report the same mitsuface (version and code digest), model id and
-  variant; nothing is installed on it.
+  variant; nothing is installed on it.  Every path handed out (images, landmarks, ``out``,
+  the model and schedule files) is made absolute here first, so that workers in other
+  folders or on other machines (a shared file system) find them.
 * **Resumable and safe.** Each job writes ``out/JOB/`` as a set (built beside it and swapped
   in, with its ``job.json``: model id, options and input checksums); a rerun skips a job
   whose folder is complete with the same key.  A job whose inputs are bad is recorded as
@@ -131,11 +133,11 @@ def fit_batch(jobs: Iterable[Job], out, *, options: FitOptions | None = None, ex
         KeyboardInterrupt: after the clean-up (results written for what finished).
     """
     t_start = time.perf_counter()
-    out = Path(out)
+    out = Path(os.path.abspath(out))  # workers in other folders or on other machines see the same paths
     if out.exists() and not out.is_dir():
         raise InputFileError(out, "a folder for the batch's results", "a file")
-    options = options or FitOptions()
-    jobs = list(jobs)
+    options = (options or FitOptions()).absolute()
+    jobs = [j.absolute() for j in jobs]
     names = [j.name for j in jobs]
     dup = sorted({n for n in names if names.count(n) > 1})
     if dup:

@@ -8,7 +8,9 @@ id, fit options (the schedule in full) and the SHA-256 of every input file -- un
 """
 from __future__ import annotations
 
+import dataclasses
 import json
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,6 +46,13 @@ class Job:
         if not self.images or len(self.images) != len(self.landmarks):
             raise ValueError(f"job {self.name!r}: one landmark source per image "
                              f"({len(self.images)} images, {len(self.landmarks)} landmark entries)")
+
+    def absolute(self) -> "Job":
+        """The same job with every path absolute (from this process's working folder): what a
+        worker in another folder or on another machine needs."""
+        return dataclasses.replace(self, images=tuple(os.path.abspath(i) for i in self.images),
+                                   landmarks=tuple(lm if lm == "auto" else os.path.abspath(lm)
+                                                   for lm in self.landmarks))
 
 
 # ------------------------------------------------------------------ job keys and validity

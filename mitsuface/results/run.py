@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,6 +46,13 @@ class FitOptions:
             if v is not None:
                 kw[f.name] = v
         return cls(**kw)
+
+    def absolute(self) -> "FitOptions":
+        """The same options with the model and schedule files as absolute paths (from this
+        process's working folder), as a batch hands them to its workers."""
+        model = self.model if self.model in (None, "default") else os.path.abspath(self.model)
+        schedule = os.path.abspath(self.schedule) if self.schedule else self.schedule
+        return dataclasses.replace(self, model=model, schedule=schedule)
 
     def key(self, schedule) -> dict[str, Any]:
         """What changes a result: everything but the model path (its id stands for it) and the limits."""
