@@ -260,6 +260,183 @@ def test_ctrl_c_leaves_complete_results_and_the_rerun_does_only_the_missing_jobs
     assert_same_fits(out, data["refs"])
 
 
+# ------------------------------------------------------------------ a real cluster: its own processes, another folder
+def _env() -> dict:
+    """This process's environment for processes that run in other folders: PYTHONPATH (if set, e.g. to a
+    checkout) made absolute; with an installed mitsuface it stays unset."""
+    env = dict(os.environ)
+    if env.get("PYTHONPATH"):
+        env["PYTHONPATH"] = os.pathsep.join(os.path.abspath(p) for p in env["PYTHONPATH"].split(os.pathsep) if p)
+    return env
+
+
+def _dask_script() -> str:
+    """The ``dask`` console script of the installed ``dask`` extra (beside this Python, else on PATH)."""
+    pytest.importorskip("distributed")
+    beside = Path(sys.executable).parent / "dask"
+    found = str(beside) if beside.is_file() else shutil.which("dask")
+    if not found:
+        pytest.skip("needs the dask console script (the mitsuface[dask] extra)")
+    return found
+
+
+class RealCluster:
+    """``dask scheduler`` and ``dask worker`` s as processes of their own, in ``folder`` (not the
+    test's working folder), on 127.0.0.1 with a port the system chose."""
+
+    def __init__(self, folder: Path) -> None:
+        self.folder, self.dask, self.procs = folder, _dask_script(), {}
+        folder.mkdir(parents=True, exist_ok=True)
+        info = folder / "scheduler.json"
+        self._start("scheduler", [self.dask, "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard",
+                                  "--scheduler-file", str(info)])
+        t0 = time.monotonic()
+        while not info.is_file() or "address" not in info.read_text():
+            self._alive("scheduler")
+            assert time.monotonic() - t0 < 60, "dask scheduler did not start"
+            time.sleep(0.1)
+        time.sleep(0.2)
+        self.address = json.loads(info.read_text())["address"]
+        assert self.address.startswith("tcp://127.0.0.1:"), self.address
+
+    def _start(self, name: str, cmd: list[str]) -> None:
+        log = open(self.folder / f"{name}.log", "w")
+        self.procs[name] = subprocess.Popen(cmd, cwd=self.folder, env=_env(), stdout=log, stderr=subprocess.STDOUT,
+                                            start_new_session=True)
+
+    def _alive(self, name: str) -> None:
+        if self.procs[name].poll() is not None:
+            raise AssertionError(f"{name} ended:\n{(self.folder / f'{name}.log').read_text()[-3000:]}")
+
+    def add_worker(self, name: str, hide: Path | None = None) -> dict:
+        """Start a worker (``hide``: in a mount namespace of its own with an empty tmpfs over that
+        folder, as a machine without the shared file system); its scheduler entry once registered."""
+        import distributed
+
+        cmd = [self.dask, "worker", self.address, "--nthreads", "1", "--no-dashboard", "--name", name,
+               "--death-timeout", "60"]
+        if hide is not None:
+            cmd = ["unshare", "-m", "sh", "-c", 'mount -t tmpfs none "$0" && exec "$@"', str(hide), *cmd]
+        self._start(name, cmd)
+        with distributed.Client(self.address, timeout="30s") as client:
+            t0 = time.monotonic()
+            while True:
+                self._alive(name)
+                found = [(a, w) for a, w in client.scheduler_info()["workers"].items() if str(w.get("name")) == name]
+                if found:
+                    addr = found[0][0]
+                    return {"address": addr, "pid": client.run(os.getpid, workers=[addr])[addr]}
+                assert time.monotonic() - t0 < 120, f"worker {name} did not register"
+                time.sleep(0.2)
+
+    def stop(self, name: str) -> None:
+        p = self.procs.pop(name)
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGTERM)  # the worker's nanny stops its worker process
+            try:
+                p.wait(30)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait(10)
+
+    def close(self) -> None:
+        for name in [n for n in self.procs if n != "scheduler"] + ["scheduler"]:
+            self.stop(name)
+
+
+def _hiding_works(folder: Path) -> bool:
+    """Whether this process may start one with its own mount namespace (``unshare -m``, root)."""
+    if not shutil.which("unshare"):
+        return False
+    folder.mkdir(exist_ok=True)
+    r = subprocess.run(["unshare", "-m", "sh", "-c", 'mount -t tmpfs none "$0"', str(folder)], capture_output=True)
+    return r.returncode == 0
+
+
+@pytest.fixture(scope="module")
+def real_cluster(tmp_path_factory):
+    cluster = RealCluster(tmp_path_factory.mktemp("cluster"))
+    try:
+        cluster.add_worker("seeing")
+        yield cluster
+    finally:
+        cluster.close()
+
+
+def _fit_batch_in(folder: Path, *args) -> subprocess.CompletedProcess:
+    """``mitsuface fit-batch ARGS`` run in ``folder`` (so that relative paths are relative to it)."""
+    return subprocess.run(_cli("fit-batch", *args), cwd=folder, env=_env(), capture_output=True, text=True,
+                          timeout=600)
+
+
+@pytest.mark.slow
+def test_real_cluster_fits_a_manifest_given_by_relative_paths(data, local_run, real_cluster):
+    """The coordinator runs in the data folder, the cluster in another: every path it hands out is absolute."""
+    d = data["dir"]
+    assert real_cluster.folder != d and Path.cwd() != d
+    (d / "good.csv").write_text("image,landmarks,person\nphotos/a.png,photos/a.pts,alpha\n"
+                                "photos/b.png,photos/b.pts,beta\nphotos/c.png,photos/c.pts,beta\nphotos/e.png,,\n")
+    r = _fit_batch_in(d, "good.csv", "--out", "on_cluster", "--scheduler", real_cluster.address,
+                      "--schedule", data["schedule"].name, *FIT_FLAGS)
+    assert r.returncode == 0, r.stderr
+    out = d / "on_cluster"
+    res = _results(out)
+    assert {j: res[j]["status"] for j in res} == {j: "done" for j in GOOD_JOBS}
+    assert json.loads((out / "results.json").read_text())["executor"] == "dask"
+    assert res["beta"]["images"] == [str(data["photos"] / "b.png"), str(data["photos"] / "c.png")]
+    assert_same_fits(out, {j: local_run["out"] / j for j in GOOD_JOBS})  # the local pool's results
+    _no_temporaries(out)
+
+
+@pytest.mark.slow
+def test_real_cluster_refuses_a_worker_that_cannot_see_the_inputs(data, real_cluster, tmp_path):
+    if not _hiding_works(tmp_path / "probe"):
+        pytest.skip("needs unshare -m and mount (root) to start a worker that does not see the photos")
+    hidden = real_cluster.add_worker("hidden", hide=data["photos"])
+    try:
+        r = _fit_batch_in(data["dir"], "manifest.csv", "--out", "refused", "--scheduler", real_cluster.address,
+                          "--schedule", data["schedule"].name, *FIT_FLAGS)
+    finally:
+        real_cluster.stop("hidden")
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1, r.stderr
+    assert lines[0].startswith("mitsuface: error: worker ") and f":{hidden['pid']} ({hidden['address']})" in lines[0]
+    assert f"expected to read {data['photos'] / 'a.png'} (photo 1 of job alpha)" in lines[0], lines[0]
+    assert "found no such file" in lines[0]
+    assert not (data["dir"] / "refused").exists()  # nothing marked failed, no folder left
+
+
+def test_probe_says_what_a_worker_finds_and_paths_are_made_absolute(tmp_path, monkeypatch):
+    from mitsuface.batch.executors import WorkerAccessError, WorkerMismatchError, check_access
+    from mitsuface.batch.jobs import Job
+    from mitsuface.batch.worker import probe
+    from mitsuface.results.run import FitOptions
+
+    (tmp_path / "a.png").write_bytes(b"x")
+    (tmp_path / "f").write_text("")
+    rep = probe([str(tmp_path / "a.png"), str(tmp_path / "gone.png"), str(tmp_path)], str(tmp_path))
+    assert rep["pid"] == os.getpid() and list(tmp_path.glob(".mitsuface-probe-*")) == []
+    assert [(p["path"], p["found"]) for p in rep["problems"]] == [(str(tmp_path / "gone.png"), "no such file"),
+                                                                 (str(tmp_path), "a folder")]
+    assert probe([], str(tmp_path / "none"))["problems"][0]["found"] == "no such folder"
+    assert probe([], str(tmp_path / "f"))["problems"][0]["found"] == "a file, not a folder"
+    check_access([probe([str(tmp_path / "a.png")], str(tmp_path))], {})
+    with pytest.raises(WorkerAccessError, match=r"worker h:7 \(tcp://x:1\): expected to read /p/a.png \(photo 1 "
+                                                r"of job a\) .*found no such file") as e:
+        check_access([{"host": "h", "pid": 7, "address": "tcp://x:1",
+                       "problems": [{"path": "/p/a.png", "access": "read", "found": "no such file"}]}],
+                     {"/p/a.png": "photo 1 of job a"})
+    assert isinstance(e.value, WorkerMismatchError)  # the CLI: exit status 2, one line
+    monkeypatch.chdir(tmp_path)
+    job = Job("a", ("in/a.png",), ("in/a.pts",)).absolute()
+    assert job.images == (str(tmp_path / "in/a.png"),) and job.landmarks == (str(tmp_path / "in/a.pts"),)
+    assert Job("a", ("/x/a.png",), ("auto",)).absolute().landmarks == ("auto",)
+    o = FitOptions(schedule="s.toml", model="m.npz").absolute()
+    assert (o.schedule, o.model) == (str(tmp_path / "s.toml"), str(tmp_path / "m.npz"))
+    assert FitOptions().absolute() == FitOptions() and FitOptions(model="default").absolute().model == "default"
+
+
 def test_report_html_renders_in_headless_chromium(local_run, tmp_path):
     if not CHROMIUM.exists():
         pytest.skip(f"needs {CHROMIUM} (Debian package chromium) for the browser check")

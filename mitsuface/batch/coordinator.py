@@ -10,8 +10,9 @@ fit per job -- the photos of one person, see :mod:`mitsuface.batch.manifest` -- 
   scheduler address (``tcp://HOST:PORT``) the jobs go to that cluster.  Every worker is set
   up once and must report the same mitsuface (version and code digest), model id and
   variant; nothing is installed on it.  Every path handed out (images, landmarks, ``out``,
-  the model and schedule files) is made absolute here first, so that workers in other
-  folders or on other machines (a shared file system) find them.
+  the model and schedule files) is made absolute here first, and every worker must read the
+  first job's inputs and write into ``out`` at those paths, else the batch is refused before
+  any job runs (nothing is written; see :func:`~mitsuface.batch.executors.check_access`).
 * **Resumable and safe.** Each job writes ``out/JOB/`` as a set (built beside it and swapped
   in, with its ``job.json``: model id, options and input checksums); a rerun skips a job
   whose folder is complete with the same key.  A job whose inputs are bad is recorded as
@@ -42,7 +43,7 @@ from ..io.atomic import is_replaceable_result
 from ..io.errors import InputFileError
 from ..io.formats import load_any_model
 from ..results.run import FitOptions, fit_schedule
-from .executors import IDENTITY_FIELDS, WorkerMismatchError, check_identities, make_executor
+from .executors import IDENTITY_FIELDS, WorkerMismatchError, check_access, check_identities, make_executor
 from .jobs import Job, is_complete, job_key, read_job_file, result_fields
 from .progress import Progress
 from .report import write_results
@@ -93,6 +94,16 @@ def _lock(out: Path):
     return f
 
 
+def _remove_made(made: list[Path]) -> None:
+    """Remove the batch folder and its state folder if this run made them (and they hold
+    nothing but the state), under the lock."""
+    for p in made:
+        if p.name == STATE_DIR:
+            shutil.rmtree(p, ignore_errors=True)
+        elif p.is_dir() and [q.name for q in p.iterdir()] in ([], [STATE_DIR]):
+            shutil.rmtree(p, ignore_errors=True)
+
+
 def _remove_temporaries(out: Path, name: str) -> None:
     """Temporary folders of a job's atomic writer left by a worker that was killed."""
     for p in list(out.glob(f".{name}.new.*")) + list(out.glob(f".{name}.old.*")):
@@ -129,7 +140,10 @@ def fit_batch(jobs: Iterable[Job], out, *, options: FitOptions | None = None, ex
     Raises:
         InputFileError: ``out`` is not a usable folder or is in use by another batch; a
             schedule or model file is bad.
-        WorkerMismatchError: a worker differs from the batch (mitsuface, model, variant).
+        WorkerMismatchError: a worker differs from the batch (mitsuface, model, variant);
+            :class:`~mitsuface.batch.executors.WorkerAccessError`, a worker cannot read the
+            inputs or write into ``out``.  Raised before any job is handed out, nothing is
+            written (a folder ``out`` made by this call is removed again).
         KeyboardInterrupt: after the clean-up (results written for what finished).
     """
     t_start = time.perf_counter()
@@ -147,18 +161,24 @@ def fit_batch(jobs: Iterable[Job], out, *, options: FitOptions | None = None, ex
     schedule = fit_schedule(options)
     batch = _Batch(jobs, out, options, _model_id(options.model), options.key(schedule), retries,
                    Progress(len(jobs), stream=stream, enabled=progress))
+    made = [p for p in (out, out / STATE_DIR) if not p.exists()]
     out.mkdir(parents=True, exist_ok=True)
     lock = _lock(out)
+    refused = False
     try:
         batch.plan()
         try:
             batch.run(executor, workers)
         except BaseException as e:  # Ctrl-C, or an error of the coordinator: stop the workers now
+            refused = isinstance(e, WorkerMismatchError) and not any(batch.submissions.values())
             batch.stop(e)
             raise
         finally:
             batch.close()
-            files = batch.write_results(time.perf_counter() - t_start)
+            if refused:  # no job ran: leave the folder as it was
+                _remove_made(made)
+            else:
+                files = batch.write_results(time.perf_counter() - t_start)
     finally:
         lock.close()
     return BatchResult(out, batch.ordered(), batch.counts(), files, batch.meta["wall_s"], batch.interrupted)
@@ -238,8 +258,22 @@ class _Batch:
         self.common = check_identities(self.ex.start(WorkerSetup(o.model, o.variant, o.deterministic)), {
             "mitsuface": __version__, "code": code_digest(), "model_id": self.model_id,
             "variant": None if o.variant == "auto" else o.variant})
+        self._probe()
         self.meta.update(variant=self.common["variant"], workers=len(self.ex.identities()),
                          worker_identity=self.common, worker_setup_s=[i.get("setup_s") for i in self.ex.identities()])
+
+    def _probe(self) -> None:
+        """Every worker must read the first job's inputs (and the schedule) and write into the
+        batch folder at the coordinator's paths (WorkerAccessError names the first that cannot)."""
+        job = self.pending[0][0]
+        what = {}
+        for k, (img, lm) in enumerate(zip(job.images, job.landmarks)):
+            what[img] = f"photo {k + 1} of job {job.name}"
+            if lm != "auto":
+                what.setdefault(lm, f"the landmarks of photo {k + 1} of job {job.name}")
+        if self.options.schedule:
+            what.setdefault(self.options.schedule, "--schedule")
+        check_access(self.ex.probe(list(what), str(self.out)), {**what, str(self.out): "--out, the batch folder"})
 
     def _submit(self, job: Job, key: dict) -> None:
         (self.running_dir / f"{job.name}.json").unlink(missing_ok=True)

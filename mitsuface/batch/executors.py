@@ -1,9 +1,10 @@
 """Where batch jobs run: a local pool of warm worker processes, or a Dask distributed cluster.
 
 Both give the coordinator (:func:`mitsuface.batch.coordinator.fit_batch`) the same small interface:
-``start(setup)`` (set every worker up; their identities), ``free(in_flight)`` (how many more
-jobs to hand out now), ``submit(spec)``, ``outcome(handle)`` once ``handle.done()``,
-``after_death(handle)``, ``stop()`` (Ctrl-C) and ``close()``.
+``start(setup)`` (set every worker up; their identities), ``probe(read, write)`` (what every
+worker finds at the batch's paths), ``free(in_flight)`` (how many more jobs to hand out now),
+``submit(spec)``, ``outcome(handle)`` once ``handle.done()``, ``after_death(handle)``,
+``stop()`` (Ctrl-C) and ``close()``.
 
 :class:`LocalPool` runs N worker processes started with the ``spawn`` method, each its own
 one-process :class:`concurrent.futures.ProcessPoolExecutor`, so a worker that dies (SIGKILL,
@@ -14,7 +15,9 @@ warm worker takes the slot and the other workers go on undisturbed.
 ``tcp://HOST:PORT``, or a client of yours).  Every worker must already have the same
 mitsuface (version and code), and must see the model, the inputs and the batch folder
 at the same paths (a shared file system): workers write their results into the batch
-folder themselves.  Dask reschedules a job whose worker died (the scheduler's
+folder themselves.  The coordinator hands out absolute paths only, and refuses (before any job)
+a worker that cannot read the first job's inputs or write into the batch folder
+(:func:`check_access`).  Dask reschedules a job whose worker died (the scheduler's
 ``distributed.scheduler.allowed-failures``); the death is still recorded (see
 :mod:`.worker`), and a job Dask gives up on (``KilledWorker``) is retried by the
 coordinator like any failure.
@@ -30,10 +33,10 @@ from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 
-from .worker import WorkerSetup, identity, pool_initializer, run_job, set_up
+from .worker import WorkerSetup, identity, pool_initializer, probe, run_job, set_up
 
-__all__ = ["LocalPool", "DaskExecutor", "make_executor", "check_identities", "WorkerMismatchError",
-           "default_workers", "IDENTITY_FIELDS"]
+__all__ = ["LocalPool", "DaskExecutor", "make_executor", "check_identities", "check_access", "WorkerMismatchError",
+           "WorkerAccessError", "default_workers", "IDENTITY_FIELDS"]
 
 IDENTITY_FIELDS = ("mitsuface", "code", "model_id", "variant", "mitsuba", "drjit")
 """What must be the same on every worker."""
@@ -41,6 +44,11 @@ IDENTITY_FIELDS = ("mitsuface", "code", "model_id", "variant", "mitsuba", "drjit
 
 class WorkerMismatchError(ValueError):
     """A worker differs from the batch in mitsuface, model or variant (or lacks mitsuface)."""
+
+
+class WorkerAccessError(WorkerMismatchError):
+    """A worker cannot read the batch's inputs or write into its folder at the paths the
+    coordinator uses (no shared file system, or not mounted there)."""
 
 
 def default_workers() -> int:
@@ -62,6 +70,19 @@ def check_identities(identities: list[dict], expected: dict) -> dict:
                 raise WorkerMismatchError(f"worker {_where(ident)}: expected {k} {ref.get(k)} (as on "
                                           f"{_where(ref)}), found {ident.get(k)}")
     return {k: ref.get(k) for k in IDENTITY_FIELDS}
+
+
+def check_access(reports: list[dict], what: dict[str, str]) -> None:
+    """Raises WorkerAccessError naming the first worker (of :func:`~.worker.probe` ``reports``)
+    that found a problem at one of the batch's paths; ``what``: path -> what it is (shown)."""
+    for r in reports:
+        for p in r["problems"]:
+            worker = _where(r) + (f" ({r['address']})" if r.get("address") else "")
+            verb = "read" if p["access"] == "read" else "write in"
+            raise WorkerAccessError(
+                f"worker {worker}: expected to {verb} {p['path']} ({what.get(p['path'], 'a batch path')}) "
+                f"at the same path as the coordinator, found {p['found']} (every worker must see the inputs and "
+                "--out on a shared file system)")
 
 
 def _where(ident: dict) -> str:
@@ -121,6 +142,10 @@ class LocalPool:
             raise
         self._slots = [_Slot(p, i) for p, i in zip(pools, idents)]
         return idents
+
+    def probe(self, read: list[str], write: str) -> list[dict]:
+        """:func:`~.worker.probe` on every worker."""
+        return [f.result() for f in [s.pool.submit(probe, read, write) for s in self._slots]]
 
     def free(self, in_flight: int) -> int:
         return sum(not s.busy for s in self._slots)
@@ -246,6 +271,20 @@ class DaskExecutor:
         self._n_workers = len(workers)
         self._checked = time.monotonic()
         return idents
+
+    def probe(self, read: list[str], write: str) -> list[dict]:
+        """:func:`~.worker.probe` on every worker set up by :meth:`start`, each on its own."""
+        tag = uuid.uuid4().hex[:8]
+        futs = [self._client.submit(probe, read, write, workers=[i["address"]], allow_other_workers=False,
+                                    pure=False, key=f"mitsuface-probe-{tag}-{k}") for k, i in enumerate(self._idents)]
+        out = []
+        for ident, f in zip(self._idents, futs):
+            try:
+                out.append({**f.result(timeout=120), "address": ident["address"]})
+            except Exception as e:  # noqa: BLE001 -- e.g. the worker left
+                raise WorkerAccessError(f"Dask worker {ident['address']}: the check of the batch's paths "
+                                        f"failed: {_line(e)}") from None
+        return out
 
     def free(self, in_flight: int) -> int:
         if time.monotonic() - self._checked > 5.0:  # workers come and go

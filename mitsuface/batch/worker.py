@@ -4,7 +4,9 @@ A worker process loads the model and chooses the Mitsuba variant once (:func:`se
 renders one small image to start Dr.Jit's backend, and then runs job after job in the same
 state, so kernels compiled for one photo are reused for the next.  Nothing is installed:
 a worker without mitsuface (or with another version, model or variant) is refused by the
-coordinator, which compares every worker's :func:`identity`.
+coordinator, which compares every worker's :func:`identity`.  Before any job is handed out,
+:func:`probe` says whether this process can read the first job's inputs and write into the
+batch folder (a worker that does not see the shared file system is refused).
 
 While a job runs, its marker ``DIR/.mitsuface-batch/running/JOB.json`` says which process
 (host, pid) runs it.  A marker found at the start of a job is left by an earlier attempt
@@ -13,18 +15,20 @@ so the death is recorded.
 """
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import os
 import platform
 import signal
 import socket
+import tempfile
 import threading
 import time
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
 from .. import __version__
 from ..checks import ArgumentError, check_fit_inputs
@@ -37,7 +41,7 @@ from ..params import Pose, RenderParameters
 from ..results.run import fit_and_write, fit_schedule
 from .jobs import job_document
 
-__all__ = ["WorkerSetup", "set_up", "identity", "run_job", "code_digest", "STATE_DIR", "JOB_FAILED_INPUT"]
+__all__ = ["WorkerSetup", "set_up", "identity", "probe", "run_job", "code_digest", "STATE_DIR", "JOB_FAILED_INPUT"]
 
 STATE_DIR = ".mitsuface-batch"
 """The batch folder's own state: the lock and the running markers."""
@@ -120,6 +124,56 @@ def _warm_up(model) -> None:
 def identity() -> dict:
     """The identity of this (set-up) worker."""
     return dict(_STATE["identity"])
+
+
+def probe(read: Sequence[str], write: str) -> dict:
+    """What this process finds at a batch's paths, before any job is handed out.
+
+    Args:
+        read: files the jobs read (absolute paths): each is opened and its first byte read.
+        write: the batch folder: a temporary file is made in it and removed.
+    Returns:
+        ``{"host", "pid", "problems": [{"path", "access": "read" | "write", "found"}]}``, with
+        ``found`` e.g. "no such file", "permission denied", "a read-only file system".
+    """
+    problems = [{"path": p, "access": "read", "found": f} for p in read if (f := _read_problem(p))]
+    found = _write_problem(write)
+    if found:
+        problems.append({"path": write, "access": "write", "found": found})
+    return {"host": socket.gethostname(), "pid": os.getpid(), "problems": problems}
+
+
+def _read_problem(path: str) -> str | None:
+    try:
+        with open(path, "rb") as f:
+            f.read(1)
+    except OSError as e:
+        return _found(e, "file")
+    return None
+
+
+def _write_problem(folder: str) -> str | None:
+    try:
+        fd, name = tempfile.mkstemp(prefix=f".mitsuface-probe-{os.getpid()}-", dir=folder)
+    except OSError as e:
+        return _found(e, "folder")
+    os.close(fd)
+    os.unlink(name)
+    return None
+
+
+def _found(e: OSError, kind: str) -> str:
+    if isinstance(e, FileNotFoundError):
+        return f"no such {kind}"
+    if isinstance(e, PermissionError):
+        return "permission denied"
+    if isinstance(e, IsADirectoryError):
+        return "a folder"
+    if isinstance(e, NotADirectoryError):
+        return "a file, not a folder" if kind == "folder" else "a path through a file"
+    if e.errno == errno.EROFS:
+        return "a read-only file system"
+    return e.strerror or str(e)
 
 
 def ignore_interrupts() -> None:
