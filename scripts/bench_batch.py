@@ -10,7 +10,13 @@ landmarks (1 px Gaussian noise) in a ``.pts`` beside it.  The same jobs are then
    the first kernel compilations;
 2. **fit-batch, W workers** for each W in ``--workers`` (default 1 and 2): ``mitsuface
    fit-batch FOLDER --workers W``, a pool of warm processes set up once;
-3. **resume**: the last batch run again on its complete folder (every job skipped): the
+3. **fit-batch on a real Dask cluster** of W workers for each W in ``--dask`` (default none):
+   ``dask scheduler`` on 127.0.0.1 (a port the system chooses) and ``dask worker --nworkers W
+   --nthreads 1`` started as processes of their own in another folder, then ``mitsuface
+   fit-batch photos --scheduler tcp://...`` with relative paths from the work folder; the
+   workers are started (interpreter and Dask) before the clock starts, their mitsuface set-up
+   (model, variant, warm-up) is inside the batch's wall time as for the local pool;
+4. **resume**: the last local batch run again on its complete folder (every job skipped): the
    coordinator's cost per job (hashing inputs, checking the job folder).
 
 Every run is a real command line with the same fit options (``--renderer``, ``--schedule``,
@@ -32,6 +38,7 @@ Usage::
 
     nice -n 10 .venv/bin/python scripts/bench_batch.py --json out/bench_batch.json
     .venv/bin/python scripts/bench_batch.py --n 12 --iterations-scale 0.3 --workers 1,2
+    nice .venv/bin/python scripts/bench_batch.py --n 6 --iterations-scale 0.3 --workers 2 --dask 2
 """
 from __future__ import annotations
 
@@ -41,6 +48,7 @@ import math
 import os
 import platform
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -97,21 +105,87 @@ def _folder_bytes(p: Path) -> int:
     return sum(f.stat().st_size for f in p.rglob("*") if f.is_file())
 
 
-def run_cli(args: list, log: Path) -> float:
+def _env() -> dict:
+    """The environment of the processes started here: this checkout's mitsuface first."""
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT)] + [p for p in env.get("PYTHONPATH", "").split(os.pathsep) if p])
+    return env
+
+
+def run_cli(args: list, log: Path, cwd: Path | None = None) -> float:
     """Wall seconds of one ``mitsuface`` command line (stderr to ``log``); raises if it fails."""
     t0 = time.perf_counter()
     with open(log, "a") as f:
         r = subprocess.run([sys.executable, "-m", "mitsuface.cli", *map(str, args)], stdout=subprocess.DEVNULL,
-                           stderr=f)
+                           stderr=f, cwd=cwd, env=_env())
     if r.returncode != 0:
         raise SystemExit(f"mitsuface {' '.join(map(str, args))} failed ({r.returncode}); see {log}")
     return time.perf_counter() - t0
+
+
+class DaskCluster:
+    """``dask scheduler`` and ``dask worker --nworkers W`` as processes of their own in ``folder``."""
+
+    def __init__(self, folder: Path, workers: int) -> None:
+        import distributed
+
+        dask = Path(sys.executable).parent / "dask"
+        dask = str(dask) if dask.is_file() else shutil.which("dask")
+        if not dask:
+            raise SystemExit("--dask needs the dask console script (the mitsuface[dask] extra)")
+        folder.mkdir(parents=True, exist_ok=True)
+        info, self.procs = folder / "scheduler.json", []
+        info.unlink(missing_ok=True)
+        self._start([dask, "scheduler", "--host", "127.0.0.1", "--port", "0", "--no-dashboard", "--scheduler-file",
+                     str(info)], folder, "scheduler")
+        t0 = time.monotonic()
+        while not info.is_file() or "address" not in info.read_text():
+            if time.monotonic() - t0 > 60 or self.procs[0].poll() is not None:
+                self.close()
+                raise SystemExit(f"dask scheduler did not start; see {folder / 'scheduler.log'}")
+            time.sleep(0.1)
+        time.sleep(0.2)
+        self.address = json.loads(info.read_text())["address"]
+        self._start([dask, "worker", self.address, "--nworkers", str(workers), "--nthreads", "1", "--no-dashboard",
+                     "--death-timeout", "60"], folder, "worker")
+        with distributed.Client(self.address, timeout="30s") as client:
+            client.wait_for_workers(workers, timeout=120)
+
+    def _start(self, cmd: list[str], folder: Path, name: str) -> None:
+        with open(folder / f"{name}.log", "w") as log:
+            self.procs.append(subprocess.Popen(cmd, cwd=folder, env=_env(), stdout=log, stderr=subprocess.STDOUT,
+                                               start_new_session=True))
+
+    def close(self) -> None:
+        for p in reversed(self.procs):
+            if p.poll() is None:
+                os.killpg(p.pid, signal.SIGTERM)
+                try:
+                    p.wait(30)
+                except subprocess.TimeoutExpired:
+                    os.killpg(p.pid, signal.SIGKILL)
+                    p.wait(10)
+        self.procs = []
+
+
+def _batch_figures(d: Path, wall: float, n: int, load0: float) -> dict:
+    res = json.loads((d / "results.json").read_text())
+    done = [r for r in res["jobs"] if r["status"] == "done"]
+    job_wall = [r["wall_s"] for r in done]
+    return {"wall_s": round(wall, 2), "done": len(done), "fits_per_hour": round(3600 * len(done) / wall, 1),
+            "wall_s_per_job": round(wall / n, 2), "job_wall_s_mean": round(float(np.mean(job_wall)), 2),
+            "job_fit_s_mean": round(float(np.mean([r["seconds"] for r in done])), 2),
+            "setup_s": res.get("worker_setup_s"), "load": [load0, _load()], "executor": res.get("executor"),
+            "bytes_per_job": int(np.mean([_folder_bytes(d / r["job"]) for r in done]))}
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=12, help="jobs (photos), at least 12 for the issue's figures")
     ap.add_argument("--workers", default="1,2", help="comma-separated worker counts")
+    ap.add_argument("--dask", default="", help="comma-separated worker counts of real Dask clusters on this "
+                                               "machine (default: none; needs the dask extra)")
+    ap.add_argument("--skip-per-photo", action="store_true", help="leave out the one-process-per-photo runs")
     ap.add_argument("--renderer", default="pbr", choices=("pbr", "phong"))
     ap.add_argument("--schedule", default=None, help="schedule TOML (default: the default schedule)")
     ap.add_argument("--iterations-scale", type=float, default=1.0)
@@ -120,6 +194,7 @@ def main(argv=None) -> int:
     ap.add_argument("--keep", default=None, help="work in this folder and keep it (default: a temporary one)")
     args = ap.parse_args(argv)
     workers = [int(w) for w in args.workers.split(",")]
+    dask_workers = [int(w) for w in args.dask.split(",") if w.strip()]
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="bench_batch_"))
     work.mkdir(parents=True, exist_ok=True)
     photos, log = work / "photos", work / "log.txt"
@@ -139,17 +214,19 @@ def main(argv=None) -> int:
         print(f"{args.n} synthetic photos in {photos} ({out['photos_s']} s)", flush=True)
 
         # 1. one process per photo
-        per, load0 = [], _load()
-        for i in range(args.n):
-            per.append(run_cli(["fit", photos / f"face_{i:02d}.png", "--landmarks", photos / f"face_{i:02d}.pts",
-                                "--out", work / "single" / f"face_{i:02d}", *fit_flags], log))
-            print(f"  mitsuface fit face_{i:02d}: {per[-1]:.1f} s", flush=True)
-        total = sum(per)
-        out["process_per_photo"] = {"wall_s": round(total, 2), "per_photo_s": [round(x, 2) for x in per],
-                                    "mean_s": round(total / args.n, 2),
-                                    "fits_per_hour": round(3600 * args.n / total, 1),
-                                    "load": [load0, _load()]}
-        print(f"one process per photo: {total:.1f} s, {3600 * args.n / total:.1f} fits/h", flush=True)
+        if not args.skip_per_photo:
+            per, load0 = [], _load()
+            for i in range(args.n):
+                per.append(run_cli(["fit", photos / f"face_{i:02d}.png", "--landmarks",
+                                    photos / f"face_{i:02d}.pts", "--out", work / "single" / f"face_{i:02d}",
+                                    *fit_flags], log))
+                print(f"  mitsuface fit face_{i:02d}: {per[-1]:.1f} s", flush=True)
+            total = sum(per)
+            out["process_per_photo"] = {"wall_s": round(total, 2), "per_photo_s": [round(x, 2) for x in per],
+                                        "mean_s": round(total / args.n, 2),
+                                        "fits_per_hour": round(3600 * args.n / total, 1),
+                                        "load": [load0, _load()]}
+            print(f"one process per photo: {total:.1f} s, {3600 * args.n / total:.1f} fits/h", flush=True)
 
         # 2. fit-batch with W warm workers
         out["batch"] = {}
@@ -158,19 +235,27 @@ def main(argv=None) -> int:
             shutil.rmtree(d, ignore_errors=True)
             load0 = _load()
             wall = run_cli(["fit-batch", photos, "--out", d, "--workers", w, *fit_flags], log)
-            res = json.loads((d / "results.json").read_text())
-            done = [r for r in res["jobs"] if r["status"] == "done"]
-            job_wall = [r["wall_s"] for r in done]
-            out["batch"][str(w)] = {
-                "wall_s": round(wall, 2), "done": len(done), "fits_per_hour": round(3600 * len(done) / wall, 1),
-                "wall_s_per_job": round(wall / args.n, 2), "job_wall_s_mean": round(float(np.mean(job_wall)), 2),
-                "job_fit_s_mean": round(float(np.mean([r["seconds"] for r in done])), 2),
-                "setup_s": res.get("worker_setup_s"), "load": [load0, _load()],
-                "bytes_per_job": int(np.mean([_folder_bytes(d / r["job"]) for r in done]))}
-            print(f"fit-batch --workers {w}: {wall:.1f} s, {3600 * len(done) / wall:.1f} fits/h "
-                  f"(in-worker wall per job {np.mean(job_wall):.1f} s)", flush=True)
+            b = out["batch"][str(w)] = _batch_figures(d, wall, args.n, load0)
+            print(f"fit-batch --workers {w}: {wall:.1f} s, {b['fits_per_hour']:.1f} fits/h "
+                  f"(in-worker wall per job {b['job_wall_s_mean']:.1f} s)", flush=True)
 
-        # 3. resume: everything complete, all skipped
+        # 3. fit-batch on a real Dask cluster of W workers (relative paths, from the work folder)
+        out["dask"] = {}
+        for w in dask_workers:
+            d = work / f"dask_w{w}"
+            shutil.rmtree(d, ignore_errors=True)
+            cluster = DaskCluster(work / f"cluster_w{w}", w)
+            try:
+                load0 = _load()
+                wall = run_cli(["fit-batch", "photos", "--out", d.name, "--scheduler", cluster.address, *fit_flags],
+                               log, cwd=work)
+            finally:
+                cluster.close()
+            b = out["dask"][str(w)] = _batch_figures(d, wall, args.n, load0)
+            print(f"fit-batch --scheduler (a Dask cluster of {w} workers): {wall:.1f} s, {b['fits_per_hour']:.1f} "
+                  f"fits/h (in-worker wall per job {b['job_wall_s_mean']:.1f} s)", flush=True)
+
+        # 4. resume: everything complete, all skipped
         w = workers[-1]
         d = work / f"batch_w{w}"
         wall = run_cli(["fit-batch", photos, "--out", d, "--workers", w, *fit_flags], log)
@@ -178,15 +263,18 @@ def main(argv=None) -> int:
         out["resume"] = {"wall_s": round(wall, 2), "skipped": skipped, "s_per_job": round(wall / args.n, 3)}
         print(f"rerun on the complete folder: {wall:.1f} s, {skipped} skipped", flush=True)
 
-        b1 = out["batch"][str(workers[0])]
-        out["overhead_saved_per_photo_s"] = round(out["process_per_photo"]["mean_s"] - b1["wall_s_per_job"], 2)
-        out["overhead_saved_per_photo_s_steady"] = round(out["process_per_photo"]["mean_s"] - b1["job_wall_s_mean"],
-                                                         2)
-        out["speedup"] = {k: round(v["fits_per_hour"] / out["process_per_photo"]["fits_per_hour"], 2)
-                          for k, v in out["batch"].items()}
-        print(f"per-photo overhead saved by warm workers (1 worker): {out['overhead_saved_per_photo_s']:.2f} s "
-              f"end to end, {out['overhead_saved_per_photo_s_steady']:.2f} s per job once warm; "
-              f"speed-up against one process per photo: {out['speedup']}")
+        if "process_per_photo" in out:
+            b1 = out["batch"][str(workers[0])]
+            mean = out["process_per_photo"]["mean_s"]
+            out["overhead_saved_per_photo_s"] = round(mean - b1["wall_s_per_job"], 2)
+            out["overhead_saved_per_photo_s_steady"] = round(mean - b1["job_wall_s_mean"], 2)
+            ref = out["process_per_photo"]["fits_per_hour"]
+            out["speedup"] = {**{k: round(v["fits_per_hour"] / ref, 2) for k, v in out["batch"].items()},
+                              **{f"dask {k}": round(v["fits_per_hour"] / ref, 2) for k, v in out["dask"].items()}}
+            print(f"per-photo overhead saved by warm workers ({workers[0]} worker(s)): "
+                  f"{out['overhead_saved_per_photo_s']:.2f} s end to end, "
+                  f"{out['overhead_saved_per_photo_s_steady']:.2f} s per job once warm; "
+                  f"speed-up against one process per photo: {out['speedup']}")
     finally:
         if not args.keep:
             shutil.rmtree(work, ignore_errors=True)
