@@ -604,7 +604,9 @@ def cmd_demo(args) -> int:
 
 
 def cmd_fit_batch(args) -> int:
-    """Exit status 0 when every job is done (or was complete already), 1 when some failed."""
+    """Exit status 0 when every job is done (or was complete already), 1 when some failed; a bad
+    input or a refused worker (another mitsuface, or one that cannot see the files) raises before
+    any job, which :func:`main` turns into one line and exit status 2."""
     from .batch.coordinator import fit_batch
     from .batch.manifest import read_manifest
     from .results.run import FitOptions
