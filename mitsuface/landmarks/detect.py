@@ -616,8 +616,9 @@ def detect_face(image: np.ndarray, detector: LandmarkDetector | None = None, *,
 LANDMARK_MATCH_IOD = 0.5
 """Given landmarks belong to a photo when the detector finds a face whose inner 51 landmarks
 lie within this many inter-ocular distances of them (mean).  Measured on the real photos with
-annotated landmarks: astronaut's (dlib) 0.05 and einstein's (ground truth) 0.11 from
-MediaPipe's detection; each photo's landmarks on the other photo 6.2 and 8.3."""
+annotated landmarks (``scripts/bench_landmark_check.py``): astronaut's (dlib) 0.04 and
+einstein's (ground truth) 0.07 from MediaPipe's detection; each photo's landmarks on the other
+photo 6.25 and 8.36."""
 
 
 def landmark_disagreement(image: np.ndarray, landmarks: np.ndarray,
