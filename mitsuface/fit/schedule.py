@@ -28,7 +28,7 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -267,6 +267,46 @@ class Schedule:
             out.append(d)
         return {"stage": out}
 
+    def with_overrides(self, sets: Sequence[str] = (), drops: Sequence[str] = ()) -> "Schedule":
+        """A copy with stages removed and fields changed by command-line style edits.
+
+        Args:
+            sets: ``"STAGE.KEY=VALUE"`` edits, applied in order.  STAGE is a stage's name or
+                ``*`` (every stage).  KEY is a :class:`Stage` field (``iterations``,
+                ``n_shape``, ``free``, ...), ``weights.FIELD`` (an :class:`EnergyWeights`
+                field), ``weights.sigma_rho.VAR``, ``lr.VAR`` (a learning rate), or
+                ``free+`` / ``free-`` (variables added to / removed from ``free``).  VALUE
+                is read as ``true`` / ``false``, ``none``, an integer, a number, a list of
+                names (``shape,color`` or ``[shape, color]``), or else a string; it must
+                have the field's type (an integer where a number is expected is kept as
+                it is; learning rates and ``sigma_rho`` entries become floats).
+            drops: names of stages to remove, before the ``sets`` are applied.  (A single
+                string is one edit or one name.)
+        Returns:
+            The edited schedule (this one is unchanged).
+        Raises:
+            ValueError: naming the edit and the culprit: a drop or STAGE that names no
+                stage (the stages are listed), an unknown KEY or variable (the known ones
+                are listed), a VALUE of the wrong type, or a stage the edit makes invalid.
+
+        Example::
+
+            default_schedule(256).with_overrides(["fine.iterations=0", "*.lr.shape=0.02",
+                                                  "medium.free-=expression"], drops=["segments"])
+        """
+        sets, drops = ([x] if isinstance(x, str) else list(x) for x in (sets, drops))
+        names = [s.name for s in self.stages]
+        unknown = [d for d in drops if d not in names]
+        if unknown:
+            raise ValueError(f"schedule override: cannot drop {', '.join(map(repr, unknown))}: no such stage "
+                             f"(stages: {', '.join(names)})")
+        stages = [s for s in self.stages if s.name not in set(drops)]
+        if not stages:
+            raise ValueError(f"schedule override: dropping {', '.join(map(repr, drops))} leaves no stage")
+        for item in sets:
+            stages = _apply_override(stages, item)
+        return Schedule(tuple(stages))
+
 
 _RHO = ("ambient", "directed", "light", "offsets")
 """Rendering variables the default schedules free.  Gains and contrast are left fixed
@@ -458,3 +498,104 @@ def load_schedule(path) -> Schedule:
     if not isinstance(stages, list) or not stages:
         raise InputFileError(path, "one or more [[stage]] tables", f"keys {sorted(data)}")
     return Schedule(tuple(_stage_from_dict(s, str(path), i) for i, s in enumerate(stages)))
+
+
+# ------------------------------------------------------------------ command-line edits
+_OVERRIDE_TYPE_WORDS = {"int": "an integer", "float": "a number", "bool": "true or false", "str": "a string",
+                        "None": "none", "tuple[str, ...]": "a comma-separated list of names"}
+
+
+def _parse_override_value(text: str) -> Any:
+    """An override's VALUE: true/false, none/null, an int, a float, a list of names, else the string."""
+    low = text.lower()
+    if low in ("true", "false"):
+        return low == "true"
+    if low in ("none", "null"):
+        return None
+    for conv in (int, float):
+        try:
+            return conv(text)
+        except ValueError:
+            pass
+    if "," in text or text.startswith("["):
+        return tuple(x.strip() for x in text.strip("[]").split(",") if x.strip())
+    return text
+
+
+def _override_accepts(type_name: str, v: Any) -> bool:
+    """Whether ``v`` has the type a dataclass field is annotated with (``"int | None"``, ...)."""
+    for t in (x.strip() for x in type_name.split("|")):
+        if (t == "None" and v is None) or (t == "bool" and isinstance(v, bool)) or (t == "str" and isinstance(v, str)):
+            return True
+        if isinstance(v, bool):
+            continue
+        if (t == "int" and isinstance(v, int)) or (t == "float" and isinstance(v, (int, float)) and math.isfinite(v)):
+            return True
+        if t.startswith("tuple") and isinstance(v, tuple) and all(isinstance(x, str) for x in v):
+            return True
+    return False
+
+
+def _override_check(key: str, type_name: str, v: Any) -> None:
+    if not _override_accepts(type_name, v):
+        words = " or ".join(_OVERRIDE_TYPE_WORDS.get(t.strip(), t.strip()) for t in type_name.split("|"))
+        raise ValueError(f"{key} must be {words}, found {v!r}")
+
+
+def _override_variable(key: str, var: str) -> None:
+    if var not in FREE_KEYS:
+        raise ValueError(f"{key}: unknown variable {var!r}; known: {', '.join(FREE_KEYS)}")
+
+
+def _override_weights(w: EnergyWeights, key: str, value: Any) -> EnergyWeights:
+    """``w`` with ``weights.FIELD`` or ``weights.sigma_rho.VAR`` (``key``) set to ``value``."""
+    name = key[len("weights."):]
+    if name.startswith("sigma_rho."):
+        _override_variable(key, name[len("sigma_rho."):])
+        _override_check(key, "float", value)
+        return dataclasses.replace(w, sigma_rho={**w.sigma_rho, name[len("sigma_rho."):]: float(value)})
+    types = _field_types(EnergyWeights)
+    if name not in types or name == "sigma_rho":
+        known = [k for k in types if k != "sigma_rho"] + ["sigma_rho.VAR"]
+        raise ValueError(f"unknown key {key!r}; weights keys: {', '.join(known)}")
+    _override_check(key, types[name], value)
+    return dataclasses.replace(w, **{name: value})
+
+
+def _override_stage(st: Stage, key: str, value: Any) -> Stage:
+    """``st`` with one KEY of an override set to ``value`` (see :meth:`Schedule.with_overrides`)."""
+    if key.startswith("lr."):
+        _override_variable(key, key[3:])
+        _override_check(key, "float", value)
+        return dataclasses.replace(st, learning_rates={**st.learning_rates, key[3:]: float(value)})
+    if key.startswith("weights."):
+        return dataclasses.replace(st, weights=_override_weights(st.weights, key, value))
+    if key in ("free", "free+", "free-"):
+        names = value if isinstance(value, tuple) else (value,)
+        _override_check(key, "tuple[str, ...]", names)
+        free = {"free": names, "free+": st.free + names,
+                "free-": tuple(k for k in st.free if k not in names)}[key]
+        return dataclasses.replace(st, free=free)
+    types = _field_types(Stage)
+    if key not in types or key in _TABLE_KEYS:
+        known = [k for k in types if k not in _TABLE_KEYS] + ["free+", "free-", "lr.VAR", "weights.FIELD",
+                                                              "weights.sigma_rho.VAR"]
+        raise ValueError(f"unknown key {key!r}; keys: {', '.join(known)}")
+    _override_check(key, types[key], value)
+    return dataclasses.replace(st, **{key: value})
+
+
+def _apply_override(stages: list[Stage], item: str) -> list[Stage]:
+    """``stages`` with the edit ``item`` (``"STAGE.KEY=VALUE"``) applied to every stage it names."""
+    lhs, eq, rhs = item.partition("=")
+    name, dot, key = lhs.partition(".")
+    if not eq or not rhs or not dot or not name or not key:
+        raise ValueError(f"schedule override {item!r}: expected STAGE.KEY=VALUE")
+    if name != "*" and name not in [s.name for s in stages]:
+        raise ValueError(f"schedule override {item!r}: no stage named {name!r} "
+                         f"(stages: {', '.join(s.name for s in stages)})")
+    value = _parse_override_value(rhs)
+    try:
+        return [_override_stage(s, key, value) if name in ("*", s.name) else s for s in stages]
+    except ValueError as e:
+        raise ValueError(f"schedule override {item!r}: {e}") from None
