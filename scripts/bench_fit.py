@@ -39,11 +39,13 @@ Usage::
     .venv/bin/python scripts/bench_fit.py --quick --renderer pbr --set fine.iterations=0
     .venv/bin/python scripts/bench_fit.py --quick --schedule my.toml --per-stage
 
+The schedule options are the benches' own (``benchkit.add_schedule_args``): ``--schedule
+FILE.toml``, ``--schedule-scale F`` (alias ``--scale``; ``--quick`` alone scales by 0.3),
 ``--set STAGE.KEY=VALUE`` changes one field of the schedule (STAGE a stage name or ``*``;
 KEY a :class:`~mitsuface.fit.schedule.Stage` field, ``weights.FIELD``,
 ``weights.sigma_rho.VAR``, ``lr.VAR``, or ``free+`` / ``free-`` with comma-separated
-variables to add to / remove from ``free``; several ``--set`` allowed).  ``--drop STAGE``
-removes a stage.  ``--per-stage`` reports the errors after every stage (from the fit's
+variables to add to / remove from ``free``; several ``--set`` allowed) and ``--drop STAGE``
+removes a stage (:meth:`~mitsuface.fit.schedule.Schedule.with_overrides`).  ``--per-stage`` reports the errors after every stage (from the fit's
 ``on_stage_end`` callback).  Every face also records each stage's start and best energy
 and how often its guarded step backtracked (``stage_energy``); the summary counts the
 stages whose energy rose more than 10 % above their start anywhere.
@@ -52,18 +54,17 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import math
 import os
-import platform
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+import benchkit
+from mitsuface.params import project_landmarks
 
 IMAGE_SIZE = 256
 TARGET_SPP = 64
@@ -100,13 +101,6 @@ def sample_truth(model, seed: int):
     return truth, noise
 
 
-def project_landmarks(model, p) -> np.ndarray:
-    from mitsuface.params import project_points
-
-    V = model.vertices(p.coefficients)[model.ibug68]
-    return project_points(p.pose.transform(V), p.camera)
-
-
 class Renders:
     """Path-traced (and Phong) final renders at the benchmark size, built once."""
 
@@ -136,19 +130,17 @@ class Renders:
         return r.render_numpy(p, seed=seed, spp=spp)
 
 
-def psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
-    mse = float(np.mean((a[mask] - b[mask]) ** 2))
-    return float("inf") if mse == 0 else 10.0 * math.log10(1.0 / mse)
-
-
 _FACE_VERTICES = {}
 
 
 def face_vertices(model) -> np.ndarray:
     """Vertices of the face proper (bool, n): on the mean face, inside the polygon of the jaw
-    landmarks closed over the brows raised by 25 % of the face height (seen from the front,
-    the region ``face_region_mask`` lets into E_I), and in front of the jaw-line
-    landmarks (no ears, scalp, neck or back)."""
+    landmarks closed over the brows raised by 25 % of the face height (seen from the front),
+    and in front of the jaw-line landmarks (no ears, scalp, neck or back).
+
+    This is not the region E_I sees: :func:`mitsuface.imaging.face_region_mask` is the
+    landmarks' convex hull, with no raised brows.  The polygon is kept so that
+    ``shape_*_mm["face_mean"]`` stays comparable with the earlier results."""
     if model.id not in _FACE_VERTICES:
         V = model.shape.mean.reshape(-1, 3).astype(np.float64)
         lm = V[model.ibug68]
@@ -167,168 +159,152 @@ def vertex_errors(model, coeffs, truth_V) -> np.ndarray:
     return np.linalg.norm(model.vertices(coeffs).astype(np.float64) - truth_V, axis=1)
 
 
-# ---------------------------------------------------------------------------- schedule
-def _parse_value(s: str):
-    low = s.lower()
-    if low in ("true", "false"):
-        return low == "true"
-    if low in ("none", "null"):
-        return None
-    for conv in (int, float):
-        try:
-            return conv(s)
-        except ValueError:
-            pass
-    if "," in s or s.startswith("["):
-        return tuple(x.strip() for x in s.strip("[]").split(",") if x.strip())
-    return s
-
-
-def apply_overrides(schedule, sets: list[str], drops: list[str]):
-    """``--set STAGE.KEY=VALUE`` / ``--drop STAGE`` edits of a schedule (see the module doc)."""
-    from mitsuface.fit.schedule import Schedule
-
-    stages = [s for s in schedule.stages if s.name not in set(drops)]
-    for item in sets:
-        lhs, _, rhs = item.partition("=")
-        if not rhs:
-            raise SystemExit(f"--set {item!r}: expected STAGE.KEY=VALUE")
-        name, _, key = lhs.partition(".")
-        value = _parse_value(rhs)
-        hit = False
-        for i, st in enumerate(stages):
-            if name not in ("*", st.name):
-                continue
-            hit = True
-            if key.startswith("lr."):
-                lr = dict(st.learning_rates)
-                lr[key[3:]] = float(value)
-                stages[i] = dataclasses.replace(st, learning_rates=lr)
-            elif key.startswith("weights.sigma_rho."):
-                sr = dict(st.weights.sigma_rho)
-                sr[key.split(".", 2)[2]] = float(value)
-                stages[i] = dataclasses.replace(st, weights=dataclasses.replace(st.weights, sigma_rho=sr))
-            elif key.startswith("weights."):
-                stages[i] = dataclasses.replace(st, weights=dataclasses.replace(st.weights, **{key[8:]: value}))
-            elif key == "free+":
-                extra = value if isinstance(value, tuple) else (value,)
-                stages[i] = dataclasses.replace(st, free=tuple(st.free) + tuple(extra))
-            elif key == "free-":
-                drop = value if isinstance(value, tuple) else (value,)
-                stages[i] = dataclasses.replace(st, free=tuple(k for k in st.free if k not in drop))
-            else:
-                if key == "free" and not isinstance(value, tuple):
-                    value = (value,)
-                stages[i] = dataclasses.replace(st, **{key: value})
-        if not hit:
-            raise SystemExit(f"--set {item!r}: no stage named {name!r} "
-                             f"(stages: {', '.join(s.name for s in stages)})")
-    return Schedule(tuple(stages))
-
-
-def make_schedule(args):
-    from mitsuface.fit.schedule import default_schedule, load_schedule
-
-    schedule = load_schedule(args.schedule) if args.schedule else default_schedule(IMAGE_SIZE)
-    if args.scale is not None:
-        schedule = schedule.scaled(args.scale)
-    elif args.quick and not args.schedule:
-        schedule = schedule.scaled(0.3)
-    return apply_overrides(schedule, args.set or [], args.drop or [])
-
-
 # ------------------------------------------------------------------------------- fit
-def run_face(model, renders: Renders, index: int, face_seed: int, renderer: str, schedule, per_stage: bool,
-             dump: Path | None = None, final_spp: int | None = None):
-    from mitsuface.fit.photos import Photo, fit_photos
+@dataclass(frozen=True)
+class Face:
+    """One benchmark face: its truth and the photo made of it.
 
+    ``image`` is the clipped (H, W, 3) linear path-traced target, ``alpha`` its coverage,
+    ``lm_true`` the noise-free (68, 2) px landmarks (``noise`` is added for the fit),
+    ``truth_V`` / ``truth_C`` the (n, 3) float64 true vertices (mm) and albedo."""
+
+    index: int
+    seed: int
+    truth: object
+    noise: np.ndarray
+    image: np.ndarray
+    alpha: np.ndarray
+    clipped: float
+    lm_true: np.ndarray
+    truth_V: np.ndarray
+    truth_C: np.ndarray
+
+
+def make_face(model, renders: Renders, index: int, face_seed: int) -> Face:
     truth, noise = sample_truth(model, face_seed)
     target, alpha = renders.render(truth, seed=1_000_003 + face_seed)
     clipped = float(np.mean(target[alpha >= 1.0] > 1.0))
     image = np.clip(target, 0.0, 1.0).astype(np.float32)
-    lm_true = project_landmarks(model, truth)
-    photo = Photo(image, lm_true + noise, f"face{index:03d}")
-    truth_V = model.vertices(truth.coefficients).astype(np.float64)
-    truth_C = model.colors(truth.coefficients).astype(np.float64)
+    return Face(index, face_seed, truth, noise, image, alpha, clipped, project_landmarks(model, truth),
+                model.vertices(truth.coefficients).astype(np.float64),
+                model.colors(truth.coefficients).astype(np.float64))
 
-    stage_shape = {}
-    stage_energy = {}
 
-    def on_stage(end):
-        stage_energy[end.stage.name] = {"start": end.start_energy, "best": end.best_energy,
-                                        "backtracks": end.backtracks}
-        if not per_stage:
+class StageRecorder:
+    """The fit's ``on_stage_end`` callback: each stage's start and best energy and backtracks,
+    and with ``per_stage`` the shape, landmark and colour errors after it (``shape``).
+
+    ``lm_frame``: the noise-free landmarks in the pipeline's frame (its face crop), where
+    the stage's parameters live."""
+
+    def __init__(self, model, face: Face, lm_frame: np.ndarray, per_stage: bool):
+        self.model, self.face, self.lm_frame, self.per_stage = model, face, lm_frame, per_stage
+        self.energy: dict[str, dict] = {}
+        self.shape: dict[str, dict] = {}
+
+    def __call__(self, end) -> None:
+        self.energy[end.stage.name] = {"start": end.start_energy, "best": end.best_energy,
+                                       "backtracks": end.backtracks}
+        if not self.per_stage:
             return
-        p = end.params[0]
-        e = vertex_errors(model, p.coefficients, truth_V)
-        # p is in the pipeline's frame (its face crop): compare with the noise-free
-        # landmarks in that frame
-        x0, y0 = crop_offset
-        lm_frame = lm_true - np.array([x0, y0], np.float64)
-        stage_shape[end.stage.name] = {
+        model, p = self.model, end.params[0]
+        e = vertex_errors(model, p.coefficients, self.face.truth_V)
+        self.shape[end.stage.name] = {
             "shape_mm": float(e.mean()), "shape_face_mm": float(e[face_vertices(model)].mean()),
-            "landmarks_px": float(np.linalg.norm(project_landmarks(model, p) - lm_frame, axis=1).mean()),
-            "color": float(np.mean(np.abs(model.colors(p.coefficients).astype(np.float64) - truth_C)))}
+            "landmarks_px": float(np.linalg.norm(project_landmarks(model, p) - self.lm_frame, axis=1).mean()),
+            "color": float(np.mean(np.abs(model.colors(p.coefficients).astype(np.float64) - self.face.truth_C)))}
 
-    from mitsuface.imaging import face_crop
+    def stage_energy(self, history) -> dict:
+        """The recorded energies with each stage's highest (``max``), ``rose_10pct`` (above its
+        start by more than 10 % anywhere) and ``ended_higher`` (best above its start)."""
+        for ev in history:
+            d = self.energy.setdefault(ev.stage, {})
+            d["max"] = max(d.get("max", -math.inf), ev.energy)
+        for d in self.energy.values():
+            d["rose_10pct"] = bool(d["max"] > 1.1 * d["start"])
+            d["ended_higher"] = bool(d["best"] > d["start"])
+        return self.energy
 
-    crop_offset = face_crop(photo.landmarks, image.shape[1], image.shape[0])[:2]
-    t0 = time.perf_counter()
-    pf = fit_photos(model, [photo], renderer=renderer, schedule=schedule, seed=face_seed, on_stage_end=on_stage)
-    t_fit = time.perf_counter() - t0
 
-    init, fitted = pf.initial[0], pf.result.params[0]
+def shape_colour_errors(model, face: Face, coefficients: dict) -> dict:
+    """``shape_{name}_mm`` (mean, median, p90, face_mean), ``color_{name}`` and
+    ``color_{name}_scaled`` for each named set of coefficients."""
     fv = face_vertices(model)
-    mean_c = model.mean_coefficients()
+    rec = {}
+    for name, c in coefficients.items():
+        e = vertex_errors(model, c, face.truth_V)
+        rec[f"shape_{name}_mm"] = {"mean": float(e.mean()), "median": float(np.median(e)),
+                                   "p90": float(np.percentile(e, 90)), "face_mean": float(e[fv].mean())}
+        C = model.colors(c).astype(np.float64)
+        rec[f"color_{name}"] = float(np.mean(np.abs(C - face.truth_C)))
+        # up to one gain per channel (albedo x light is ambiguous): least-squares scale first
+        g = np.sum(C * face.truth_C, axis=0) / np.maximum(np.sum(C * C, axis=0), 1e-12)
+        rec[f"color_{name}_scaled"] = float(np.mean(np.abs(C * g - face.truth_C)))
+    return rec
+
+
+def dump_strip(path: Path, renders: Renders, face: Face, init, rgb_fit) -> None:
+    """target | landmark-only | fitted | 4x |error| as an sRGB PNG."""
+    from PIL import Image
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    rgb_init, _ = renders.render(init, seed=2_000_003 + face.seed)
+    strip = np.concatenate([face.image, rgb_init, rgb_fit, np.abs(rgb_fit - face.image) * 4], axis=1)
+    Image.fromarray((np.clip(strip, 0, 1) ** (1 / 2.2) * 255).astype(np.uint8)).save(path)
+
+
+def image_scores(renders: Renders, face: Face, init, fitted, renderer: str, final_spp: int | None,
+                 dump: Path | None) -> dict:
+    """PSNR of the fit's final render and of the truth re-rendered (the ceiling), over the
+    face (true alpha == 1) and inside the landmark face mask as well (see the module doc)."""
+    from mitsuface.imaging import face_region_mask
+
+    image, seed = face.image, face.seed
+    covered = face.alpha >= 1.0
+    rgb_fit, _ = renders.render(fitted, seed=2_000_003 + seed, spp=final_spp)
+    rgb_true2, _ = renders.render(face.truth, seed=3_000_017 + seed, spp=final_spp)
+    if dump is not None:
+        dump_strip(dump / f"{renderer}_face{face.index:03d}.png", renders, face, init, rgb_fit)
+    inner = covered & (face_region_mask(face.lm_true, IMAGE_SIZE, IMAGE_SIZE) > 0.5)
+    rec = {"psnr": benchkit.psnr(rgb_fit, image, covered), "psnr_ceiling": benchkit.psnr(rgb_true2, image, covered),
+           "psnr_facemask": benchkit.psnr(rgb_fit, image, inner),
+           "psnr_facemask_ceiling": benchkit.psnr(rgb_true2, image, inner)}
+    if renderer != "pbr":  # also the fitted parameters through the fit's own renderer
+        rgb_own, _ = renders.render(fitted, seed=2_000_003 + seed, renderer=renderer, spp=final_spp)
+        rec["psnr_own_renderer"] = benchkit.psnr(rgb_own, image, covered)
+    return rec
+
+
+def run_face(model, renders: Renders, index: int, face_seed: int, renderer: str, schedule, per_stage: bool,
+             dump: Path | None = None, final_spp: int | None = None):
     import resource
 
+    from mitsuface.fit.photos import Photo, fit_photos
+    from mitsuface.imaging import face_crop
+
+    face = make_face(model, renders, index, face_seed)
+    photo = Photo(face.image, face.lm_true + face.noise, f"face{index:03d}")
+    x0, y0 = face_crop(photo.landmarks, face.image.shape[1], face.image.shape[0])[:2]
+    recorder = StageRecorder(model, face, face.lm_true - np.array([x0, y0], np.float64), per_stage)
+    t0 = time.perf_counter()
+    pf = fit_photos(model, [photo], renderer=renderer, schedule=schedule, seed=face_seed, on_stage_end=recorder)
+    t_fit = time.perf_counter() - t0
+
+    init, fitted, truth = pf.initial[0], pf.result.params[0], face.truth
     rec = {"index": index, "seed": face_seed, "renderer": renderer, "time_s": t_fit,
            "traces": int(getattr(pf.result, "traces", -1)),
            "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
            "yaw_deg": math.degrees(truth.pose.azimuth_rad),
-           "target_clipped_fraction": clipped}
-    for name, c in (("mean", mean_c), ("init", init.coefficients), ("fit", fitted.coefficients)):
-        e = vertex_errors(model, c, truth_V)
-        rec[f"shape_{name}_mm"] = {"mean": float(e.mean()), "median": float(np.median(e)),
-                                   "p90": float(np.percentile(e, 90)), "face_mean": float(e[fv].mean())}
-        C = model.colors(c).astype(np.float64)
-        rec[f"color_{name}"] = float(np.mean(np.abs(C - truth_C)))
-        # up to one gain per channel (albedo x light is ambiguous): least-squares scale first
-        g = np.sum(C * truth_C, axis=0) / np.maximum(np.sum(C * C, axis=0), 1e-12)
-        rec[f"color_{name}_scaled"] = float(np.mean(np.abs(C * g - truth_C)))
-    if stage_shape:
-        rec["shape_after_stage_mm"] = stage_shape
-    for ev in pf.result.history:
-        d = stage_energy.setdefault(ev.stage, {})
-        d["max"] = max(d.get("max", -math.inf), ev.energy)
-    for d in stage_energy.values():
-        d["rose_10pct"] = bool(d["max"] > 1.1 * d["start"])
-        d["ended_higher"] = bool(d["best"] > d["start"])
-    rec["stage_energy"] = stage_energy
-    rec["landmarks_init_px"] = float(np.linalg.norm(project_landmarks(model, init) - lm_true, axis=1).mean())
-    rec["landmarks_fit_px"] = float(np.linalg.norm(project_landmarks(model, fitted) - lm_true, axis=1).mean())
-    rec["landmarks_input_noise_px"] = float(np.linalg.norm(noise, axis=1).mean())
-    face = alpha >= 1.0
-    rgb_fit, _ = renders.render(fitted, seed=2_000_003 + face_seed, spp=final_spp)
-    rgb_true2, _ = renders.render(truth, seed=3_000_017 + face_seed, spp=final_spp)
-    if dump is not None:
-        from PIL import Image
-
-        dump.mkdir(parents=True, exist_ok=True)
-        rgb_init, _ = renders.render(init, seed=2_000_003 + face_seed)
-        strip = np.concatenate([image, rgb_init, rgb_fit, np.abs(rgb_fit - image) * 4], axis=1)
-        Image.fromarray((np.clip(strip, 0, 1) ** (1 / 2.2) * 255).astype(np.uint8)).save(
-            dump / f"{renderer}_face{index:03d}.png")
-    rec["psnr"] = psnr(rgb_fit, image, face)
-    rec["psnr_ceiling"] = psnr(rgb_true2, image, face)
-    from mitsuface.imaging import face_region_mask
-
-    inner = face & (face_region_mask(lm_true, IMAGE_SIZE, IMAGE_SIZE) > 0.5)
-    rec["psnr_facemask"] = psnr(rgb_fit, image, inner)
-    rec["psnr_facemask_ceiling"] = psnr(rgb_true2, image, inner)
-    if renderer != "pbr":  # also the fitted parameters through the fit's own renderer
-        rgb_own, _ = renders.render(fitted, seed=2_000_003 + face_seed, renderer=renderer, spp=final_spp)
-        rec["psnr_own_renderer"] = psnr(rgb_own, image, face)
+           "target_clipped_fraction": face.clipped}
+    rec.update(shape_colour_errors(model, face, {"mean": model.mean_coefficients(), "init": init.coefficients,
+                                                 "fit": fitted.coefficients}))
+    if recorder.shape:
+        rec["shape_after_stage_mm"] = recorder.shape
+    rec["stage_energy"] = recorder.stage_energy(pf.result.history)
+    for name, p in (("init", init), ("fit", fitted)):
+        rec[f"landmarks_{name}_px"] = float(np.linalg.norm(project_landmarks(model, p) - face.lm_true, axis=1).mean())
+    rec["landmarks_input_noise_px"] = float(np.linalg.norm(face.noise, axis=1).mean())
+    rec.update(image_scores(renders, face, init, fitted, renderer, final_spp, dump))
     rec["focal_fit_over_true"] = fitted.camera.focal_px / truth.camera.focal_px
     rec["depth_init_err_mm"] = init.pose.translation_mm[2] - truth.pose.translation_mm[2]
     rec["yaw_init_err_deg"] = math.degrees(init.pose.azimuth_rad - truth.pose.azimuth_rad)
@@ -427,7 +403,10 @@ def print_summary(renderer: str, s: dict) -> None:
 
 
 def schedule_dict(schedule) -> list[dict]:
-    """The schedule as plain data (``Schedule.to_dict`` fails on its MappingProxy fields)."""
+    """The schedule as plain data for the result's ``config``: every field of every stage
+    (``None`` ones included) and the learning rate of each free variable in effect
+    (defaults included), unlike :meth:`~mitsuface.fit.schedule.Schedule.to_dict`, which
+    gives the TOML layout (overrides only, no ``None``)."""
     out = []
     for st in schedule.stages:
         d = {f.name: getattr(st, f.name) for f in dataclasses.fields(st)}
@@ -440,62 +419,61 @@ def schedule_dict(schedule) -> list[dict]:
     return out
 
 
-def write_json(path: Path, payload: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(payload, indent=1))
-    os.replace(tmp, path)
-
-
 # ------------------------------------------------------------------------------ main
-def main(argv=None) -> int:
+def parse_args(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter, epilog=__doc__)
     ap.add_argument("--renderer", choices=("pbr", "phong", "both"), default="both")
     ap.add_argument("--n", type=int, default=None, help="faces (default 20, 3 with --quick)")
     ap.add_argument("--seed", type=int, default=0, help="face i uses seed 1000 * seed + i")
     ap.add_argument("--first", type=int, default=0, help="index of the first face")
-    ap.add_argument("--quick", action="store_true", help="3 faces and the default schedule scaled by 0.3")
-    ap.add_argument("--scale", type=float, default=None, help="scale every stage's iterations")
-    ap.add_argument("--schedule", default=None, help="schedule TOML (mitsuface.fit.schedule.load_schedule)")
-    ap.add_argument("--set", action="append", metavar="STAGE.KEY=VALUE", help="edit the schedule (repeatable)")
-    ap.add_argument("--drop", action="append", metavar="STAGE", help="remove a stage (repeatable)")
+    ap.add_argument("--quick", action="store_true",
+                    help="3 faces and (without --schedule or --schedule-scale) the schedule scaled by 0.3")
     ap.add_argument("--per-stage", action="store_true", help="run stage by stage, report shape error per stage")
     ap.add_argument("--spp", type=int, default=TARGET_SPP, help="samples per pixel of target and final renders")
     ap.add_argument("--dump", type=Path, default=None,
                     help="write per-face PNGs (target | landmark-only | fitted | 4x |error|) here")
     ap.add_argument("--final-spp", type=int, default=None,
                     help="samples per pixel of the final renders for the PSNR (default: --spp)")
-    ap.add_argument("--json", type=Path, default=ROOT / "out" / "bench_fit.json")
+    ap.add_argument("--json", type=Path, default=benchkit.OUT / "bench_fit.json")
     ap.add_argument("--model", default=None, help="model file (default: mitsuface.data.load_default_model())")
     ap.add_argument("--variant", default="llvm", help="Mitsuba variant preference for choose_variant")
-    args = ap.parse_args(argv)
+    benchkit.add_schedule_args(ap)
+    return ap.parse_args(argv)
+
+
+def open_model(path):
+    if path:
+        from mitsuface.io.model_file import load_model
+
+        return load_model(path)
+    from mitsuface.data import load_default_model
+
+    return load_default_model()
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
     n = args.n if args.n is not None else (3 if args.quick else 20)
 
     from mitsuface.render.variant import choose_variant
 
     variant = choose_variant(args.variant)
-    if args.model:
-        from mitsuface.io.model_file import load_model
-
-        model = load_model(args.model)
-    else:
-        from mitsuface.data import load_default_model
-
-        model = load_default_model()
-    schedule = make_schedule(args)
+    model = open_model(args.model)
+    schedule = benchkit.schedule_from_args(args, IMAGE_SIZE, quick_scale=0.3 if args.quick else None)
     renderers = ["pbr", "phong"] if args.renderer == "both" else [args.renderer]
     renders = Renders(model, args.spp)
     print(f"bench_fit: {n} faces x {renderers}, variant {variant}, model {model.id}, "
           f"{os.cpu_count()} CPUs, schedule {[(s.name, s.iterations, s.resolution, s.spp) for s in schedule.stages]}",
           flush=True)
+    run = benchkit.run_header()
     payload = {"config": {"n": n, "seed": args.seed, "first": args.first, "renderers": renderers,
                           "quick": args.quick, "spp": args.spp, "final_spp": args.final_spp or args.spp,
                           "image_size": IMAGE_SIZE,
                           "landmark_noise_px": LANDMARK_NOISE_PX, "variant": variant, "model": model.id,
-                          "cpus": os.cpu_count(), "host": platform.node(), "argv": sys.argv[1:],
+                          "cpus": run["cpus"], "host": run["host"], "argv": run["argv"],
                           "schedule": schedule_dict(schedule)},
-               "faces": {}, "summary": {}}
+               "run": run, "faces": {}, "summary": {}}
     for renderer in renderers:
         recs = []
         payload["faces"][renderer] = recs
@@ -512,10 +490,10 @@ def main(argv=None) -> int:
             recs.append(rec)
             print(face_line(rec), flush=True)
             payload["summary"][renderer] = summarise(recs)
-            write_json(args.json, payload)
+            benchkit.write_result(args.json, payload)
         if recs:
             print_summary(renderer, payload["summary"][renderer])
-    write_json(args.json, payload)
+    benchkit.write_result(args.json, payload)
     print(f"wrote {args.json}", flush=True)
     return 0
 
