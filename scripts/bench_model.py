@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
 import sys
 import time
@@ -52,9 +51,7 @@ if _BLAS_THREADS != "0":  # must happen before numpy is imported
 
 import numpy as np  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
+import benchkit  # noqa: E402
 from mitsuface.data import default_model_path  # noqa: E402
 from mitsuface.io.model_file import load_model  # noqa: E402
 from mitsuface.model import FaceCoefficients, pca_from_data  # noqa: E402
@@ -98,7 +95,7 @@ def pca_rebuild_check(model, n_samples: int, rng: np.random.Generator, top: int 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description="benchmark the default model")
-    ap.add_argument("--json", type=Path, default=ROOT / "out" / "bench_model.json")
+    ap.add_argument("--json", type=Path, default=benchkit.OUT / "bench_model.json")
     ap.add_argument("--model", type=Path, default=None, help="model file (default: the shipped one)")
     ap.add_argument("--repeats", type=int, default=300)
     ap.add_argument("--rebuild-samples", type=int, default=1000,
@@ -133,6 +130,7 @@ def main(argv=None) -> int:
 
         seg_ms, seg_p90 = _median_ms(seg_instance, args.repeats)
     rebuild = pca_rebuild_check(model, args.rebuild_samples, np.random.default_rng(1))
+    run = benchkit.run_header()
     result = {
         "model": str(path),
         "model_id": model.id,
@@ -154,14 +152,11 @@ def main(argv=None) -> int:
         "repeats": args.repeats,
         "blas_threads": (os.environ.get("OPENBLAS_NUM_THREADS", "default") if args.blas_threads == "0"
                          else args.blas_threads),
-        "machine": {"python": platform.python_version(), "numpy": np.__version__,
-                    "processor": platform.processor() or platform.machine(),
-                    "cpus": os.cpu_count(),
-                    "load_average": [round(x, 2) for x in os.getloadavg()] if hasattr(os, "getloadavg") else None},
+        "machine": {k: run[k] for k in ("python", "numpy", "processor", "cpus", "load_average")},
+        "run": run,
     }
     print(json.dumps(result, indent=2))
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(result, indent=2) + "\n")
+    benchkit.write_result(args.json, result, indent=2)
     return 0 if rebuild["std_within_tolerance"] else 1
 
 
