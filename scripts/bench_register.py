@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 import time
 import warnings
@@ -31,15 +30,13 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from mitsuface.data import load_default_model  # noqa: E402
-from mitsuface.model.morphable import FaceCoefficients  # noqa: E402
+import benchkit
+from mitsuface.data import load_default_model
+from mitsuface.model.morphable import FaceCoefficients
 from mitsuface.scans.bootstrap import bootstrap_model
 from mitsuface.scans.register import FitSettings, RegistrationSettings, face_region
 
-JAMES = ROOT.parent / "shared" / "data" / "scans" / "james"
+JAMES = benchkit.JAMES_DIR
 
 
 def bench_james(model, methods, out: Path) -> dict:
@@ -131,10 +128,13 @@ def main(argv=None) -> int:
     ap.add_argument("--from-mean", action="store_true",
                     help="bootstrap from the mean face alone (no components) instead of the full default model")
     args = ap.parse_args(argv)
+    if not args.skip_synthetic and args.k > args.n - 1:
+        ap.error(f"--k {args.k} needs --n of at least {args.k + 1}: a model rebuilt from n scans has at most "
+                 f"n - 1 components (found --n {args.n})")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     model = load_default_model()
-    result = {"model_id": model.id}
+    result = {"model_id": model.id, "run": benchkit.run_header()}
     if not args.skip_james:
         if not JAMES.is_dir():
             print(f"skipping james: {JAMES} is absent")
@@ -143,9 +143,7 @@ def main(argv=None) -> int:
     if not args.skip_synthetic:
         result["bootstrap"] = bench_bootstrap(model, args.n, args.k, args.rounds, args.method, args.seed,
                                              args.from_mean)
-    path = out / "bench_register.json"
-    path.write_text(json.dumps(result, indent=1))
-    print(path)
+    print(benchkit.write_result(out / "bench_register.json", result))
     return 0
 
 
