@@ -4,7 +4,8 @@
 #   bash scripts/bench_speed.sh BEFORE_CHECKOUT [N_FACES] [OUT_DIR]
 #
 # BEFORE_CHECKOUT is a second work tree of the code to compare with (e.g.
-# `git worktree add /tmp/before <commit>`); both run with this checkout's .venv.  Prints
+# `git worktree add /tmp/before <commit>`); both run with this checkout's .venv, each with
+# PYTHONPATH set to its own checkout (the scripts import the package from the environment).  Prints
 # and writes (OUT_DIR, default out/speed):
 #   floor_{64,256}_*.txt         ../shared/bench/mitsuba_floor.py, before and after each part
 #   render_{before,after}.json   scripts/bench_render.py (after: with --loop, the real iteration)
@@ -25,23 +26,23 @@ floor() {  # floor LABEL
 }
 echo "== load $(cut -d' ' -f1-3 /proc/loadavg)"; floor start
 echo "== bench_render, before"
-(cd "$BEFORE" && "$PY" scripts/bench_render.py --res 64 256 --spp 2 4 --integrators direct --json "$OUT/render_before.json" | tail -8)
+(cd "$BEFORE" && PYTHONPATH="$BEFORE" "$PY" scripts/bench_render.py --res 64 256 --spp 2 4 --integrators direct --json "$OUT/render_before.json" | tail -8)
 echo "== bench_render, after"
-(cd "$ROOT" && "$PY" scripts/bench_render.py --res 64 256 --spp 2 4 --integrators direct --loop --json "$OUT/render_after.json" | tail -14)
+(cd "$ROOT" && PYTHONPATH="$ROOT" "$PY" scripts/bench_render.py --res 64 256 --spp 2 4 --integrators direct --loop --json "$OUT/render_after.json" | tail -14)
 floor render
 echo "== bench_fit, after ($N faces)"
-(cd "$ROOT" && "$PY" scripts/bench_fit.py --renderer pbr --n "$N" --json "$OUT/fit_after.json" | tail -12)
+(cd "$ROOT" && PYTHONPATH="$ROOT" "$PY" scripts/bench_fit.py --renderer pbr --n "$N" --json "$OUT/fit_after.json" | tail -12)
 floor fit_after
 echo "== bench_fit, before ($N faces)"
-(cd "$BEFORE" && "$PY" scripts/bench_fit.py --renderer pbr --n "$N" --json "$OUT/fit_before.json" | tail -12)
+(cd "$BEFORE" && PYTHONPATH="$BEFORE" "$PY" scripts/bench_fit.py --renderer pbr --n "$N" --json "$OUT/fit_before.json" | tail -12)
 floor fit_before
 for side in after before; do
   dir=$ROOT; [ "$side" = before ] && dir=$BEFORE
   echo "== bench_real, $side"
-  (cd "$dir" && "$PY" scripts/bench_real.py --json "$OUT/real_$side.json" | tail -25)
+  (cd "$dir" && PYTHONPATH="$dir" "$PY" scripts/bench_real.py --json "$OUT/real_$side.json" | tail -25)
   echo "== peak RSS of one mitsuface fit, $side"
   rm -rf "$OUT/rss_fit_$side"
-  (cd "$dir" && /usr/bin/time -v "$PY" -m mitsuface.cli fit mitsuface/data/astronaut.png \
+  (cd "$dir" && PYTHONPATH="$dir" /usr/bin/time -v "$PY" -m mitsuface.cli fit mitsuface/data/astronaut.png \
      --landmarks mitsuface/data/astronaut.pts --out "$OUT/rss_fit_$side" 2>&1 | grep -E "Maximum resident|Elapsed")
 done
 floor real
