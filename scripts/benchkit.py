@@ -231,8 +231,8 @@ def james_scan(model, align: str, *, fragments: bool = False, folder: Path = JAM
 
 # ------------------------------------------------------------------ schedule arguments
 SCHEDULE_HELP = """\
-schedule: --schedule FILE.toml (default: the default schedule), then --schedule-scale F
-(every stage's iterations), then the edits: --set STAGE.KEY=VALUE (STAGE a stage name or *;
+--schedule FILE.toml (default: the default schedule), then --schedule-scale F (every
+stage's iterations), then the edits: --set STAGE.KEY=VALUE (STAGE a stage name or *;
 KEY a Stage field, weights.FIELD, weights.sigma_rho.VAR, lr.VAR, or free+ / free- with
 comma-separated variables; repeatable) and --drop STAGE (repeatable), as
 mitsuface.fit.schedule.Schedule.with_overrides reads them."""
