@@ -56,26 +56,28 @@ rendered by the path tracer, fitted, textured, and the scan and the reconstructi
 relit under the same new lights and poses (PSNR in the face region, model albedo against
 the extracted texture).
 
+The fits' schedule: ``default_schedule(--fit-res)``, or the benches' own schedule options
+(``benchkit.add_schedule_args``: ``--schedule FILE.toml``, ``--schedule-scale F`` -- 0.3 with
+``--quick`` --, ``--set STAGE.KEY=VALUE``, ``--drop STAGE``).
+
 Usage::
 
     nice -n 5 .venv/bin/python scripts/bench_texture.py --n 16 --json out/bench_texture.json
     .venv/bin/python scripts/bench_texture.py --n 2 --quick        # smoke test
+    .venv/bin/python scripts/bench_texture.py --n 2 --quick --set fine.iterations=0 --extraction tone_reach=0
 """
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+import benchkit
+from benchkit import psnr, ssim_lum
 
 METHODS = ("model", "naive", "divide", "full", "detail", "refined", "truth")
 DETAIL_RADIUS = 1.0 / 64
@@ -184,32 +186,13 @@ def photo_of(model, p, tex, noise, spp, seed):
     return Photo(np.clip(img, 0, None).astype(np.float32), lm, f"face_{seed}")
 
 
-# --------------------------------------------------------------------------- metrics
-def ssim_lum(a, b, mask, r=3):
-    from mitsuface.imaging import box_blur
-
-    L = np.array([0.2126, 0.7152, 0.0722])
-    x, y = a @ L, b @ L
-    C1, C2 = 0.01 ** 2, 0.03 ** 2
-    mx, my = box_blur(x, r), box_blur(y, r)
-    sxx = box_blur(x * x, r) - mx * mx
-    syy = box_blur(y * y, r) - my * my
-    sxy = box_blur(x * y, r) - mx * my
-    s = ((2 * mx * my + C1) * (2 * sxy + C2)) / ((mx * mx + my * my + C1) * (sxx + syy + C2))
-    return float(s[mask].mean())
-
-
-def psnr(a, b, mask):
-    mse = float(np.mean((a[mask] - b[mask]) ** 2))
-    return 10 * math.log10(1.0 / max(mse, 1e-12))
-
-
+# --------------------------------------------------------------------------- new lights and poses
 def conditions(p, d2r=math.pi / 180, scale: float = 1.0):
     """The new lights and poses; ``scale`` multiplies every light (and the environment map)."""
     from mitsuface.params import Pose
     from mitsuface.render.relight import Light
 
-    env = str(ROOT / "scenes" / "sky_envmap.exr")
+    env = str(benchkit.ROOT / "scenes" / "sky_envmap.exr")
     ps = p.pose
 
     def posed(dyaw, pitch):
@@ -324,19 +307,15 @@ def albedo_errors(textures, full, truth_tex, model, R):
             for m, t in textures.items()}
 
 
-def fit_one(model, photos, renderer, args, seed):
+def fit_one(model, photos, renderer, schedule, seed):
     from mitsuface.fit.photos import fit_photos
-    from mitsuface.fit.schedule import default_schedule
 
-    sched = default_schedule(args.fit_res)
-    if args.schedule_scale != 1.0:
-        sched = sched.scaled(args.schedule_scale)
     t0 = time.perf_counter()
-    pf = fit_photos(model, photos, renderer=renderer, schedule=sched, seed=seed)
+    pf = fit_photos(model, photos, renderer=renderer, schedule=schedule, seed=seed)
     return pf, time.perf_counter() - t0
 
 
-def run_face(model, i, args, renderer, two_photo=False):
+def run_face(model, i, args, renderer, schedule, two_photo=False):
     seed = 1000 * args.seed + i
     truth, second, truth_tex, tone, noise = sample_case(model, seed, i, args.n, args)
     photos = [photo_of(model, truth, truth_tex, noise[0], args.spp, seed)]
@@ -345,7 +324,7 @@ def run_face(model, i, args, renderer, two_photo=False):
     if args.oracle:  # the true parameters as the "fit": the method's ceiling, free of fit errors
         fitted, t_fit = (truth, second)[:len(photos)], 0.0
     else:
-        pf, t_fit = fit_one(model, photos, renderer, args, seed)
+        pf, t_fit = fit_one(model, photos, renderer, schedule, seed)
         fitted = pf.result.params
     textures, full, t_ex = method_textures(model, photos, fitted, renderer, args)
     textures["truth"] = truth_at_fit_scale(truth_tex, full, args.tex_size)
@@ -431,21 +410,15 @@ def time_extraction(model, args):
 
 
 # --------------------------------------------------------------------------- the real scan
-def scan_in_model_frame(model, scan_dir):
+def scan_in_model_frame(model):
     """The james scan moved into the model frame (mm) by the similarity that maps its 68
-    landmarks onto the model's mean landmarks; its (T, 2) UVs, triangles split per UV."""
-    from mitsuface.io.scan import load_scan, load_scan_landmarks
-    from mitsuface.model.rigid import umeyama
-
-    scan = load_scan(Path(scan_dir) / "james.obj")
-    L = load_scan_landmarks(Path(scan_dir) / "james.ljson")
-    target = model.shape.mean.reshape(-1, 3)[model.ibug68]
-    sim = umeyama(L, target)
-    V = sim.apply(scan.vertices)
+    landmarks onto the model's mean landmarks (``benchkit.james_scan(model, "similarity_68")``:
+    the scan reader's main component); its (T, 2) UVs, triangles split per UV."""
+    scan = benchkit.james_scan(model, "similarity_68")
     T, FT = np.asarray(scan.triangles, np.int64), np.asarray(scan.face_texcoords, np.int64)
     pairs, inv = np.unique(np.stack([T.reshape(-1), FT.reshape(-1)], 1), axis=0, return_inverse=True)
-    return {"V": V[pairs[:, 0]], "UV": scan.texcoords[pairs[:, 1]], "T": inv.reshape(-1, 3),
-            "texture": scan.texture, "landmarks": sim.apply(L)}
+    return {"V": scan.vertices[pairs[:, 0]], "UV": scan.texcoords[pairs[:, 1]], "T": inv.reshape(-1, 3),
+            "texture": scan.texture, "landmarks": scan.landmarks}
 
 
 def render_scan(sc, pose, cam, il, ct_gains, spp, seed, *, lights=None, envmap=None):
@@ -497,7 +470,7 @@ def props_with_bsdf(bsdf):
     return props
 
 
-def run_scan(model, args):
+def run_scan(model, args, schedule):
     """The real scan: rendered, fitted, textured; relit PSNR of model albedo vs extracted."""
     from mitsuface.fit.landmark_fit import default_camera_for_image
     from mitsuface.fit.photos import Photo
@@ -505,7 +478,7 @@ def run_scan(model, args):
     from mitsuface.params import Illumination, Pose, project_points
     from mitsuface.render.relight import render_textured
 
-    sc = scan_in_model_frame(model, ROOT.parent / "shared" / "data" / "scans" / "james")
+    sc = scan_in_model_frame(model)
     cam = default_camera_for_image(args.size, args.size)
     d2r = math.pi / 180
     pose = Pose(0.25, 0.05, 0.0, (0.0, 0.0, -460.0))
@@ -515,7 +488,7 @@ def run_scan(model, args):
     img = rgb * alpha[..., None] + 0.2 * (1 - alpha[..., None])
     lm = project_points(pose.transform(sc["landmarks"]), cam)
     ph = Photo(img.astype(np.float32), lm, "james")
-    pf, t_fit = fit_one(model, [ph], "pbr", args, 5)
+    pf, t_fit = fit_one(model, [ph], "pbr", schedule, 5)
     fitted = pf.result.params[0]
     textures, full, t_ex = method_textures(model, [ph], [fitted], "pbr", args)
     ecam = cam.scaled(args.eval_size)
@@ -582,7 +555,7 @@ def parse_extraction(ap, items: list[str]) -> dict:
     return out
 
 
-def main(argv=None):
+def parse_args(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=16)
     ap.add_argument("--seed", type=int, default=0)
@@ -590,14 +563,13 @@ def main(argv=None):
     ap.add_argument("--spp", type=int, default=64, help="path-tracer samples of the photos")
     ap.add_argument("--truth-size", type=int, default=1024)
     ap.add_argument("--tex-size", type=int, default=512)
-    ap.add_argument("--fit-res", type=int, default=256)
-    ap.add_argument("--schedule-scale", type=float, default=1.0)
+    ap.add_argument("--fit-res", type=int, default=256, help="the default schedule's final resolution")
     ap.add_argument("--eval-size", type=int, default=160)
     ap.add_argument("--eval-spp", type=int, default=48)
     ap.add_argument("--ambient-spp", type=int, default=32)
     ap.add_argument("--renderers", nargs="+", default=["pbr", "phong"])
     ap.add_argument("--two-photo", type=int, default=4, help="faces also fitted from two photos (PBR)")
-    ap.add_argument("--quick", action="store_true", help="small sizes (smoke test)")
+    ap.add_argument("--quick", action="store_true", help="small sizes and the schedule scaled by 0.3 (smoke test)")
     ap.add_argument("--scan", action="store_true", help="also the real scan ../shared/data/scans/james")
     ap.add_argument("--no-timing", action="store_true")
     ap.add_argument("--oracle", action="store_true",
@@ -606,26 +578,22 @@ def main(argv=None):
                     help="an ExtractionSettings field for every method (repeatable), e.g. tone_reach=0")
     ap.add_argument("--json", default=None)
     ap.add_argument("--save-dir", default=None, help="write texture strips of the first faces here")
+    benchkit.add_schedule_args(ap)
     args = ap.parse_args(argv)
     args.extraction = parse_extraction(ap, args.extraction)
     if args.quick:
         args.size, args.truth_size, args.tex_size, args.fit_res = 128, 512, 256, 128
         args.schedule_scale, args.eval_size, args.eval_spp, args.spp = 0.3, 96, 16, 16
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    from mitsuface.data import load_default_model
-    from mitsuface.render.variant import choose_variant
+    return args
 
-    choose_variant()
-    model = load_default_model()
-    commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
-                            text=True).stdout.strip()
-    report = {"commit": commit, "args": vars(args), "tables": {}}
-    t_start = time.perf_counter()
+
+def run_synthetic(model, args, schedule, report: dict, t_start: float) -> dict:
+    """The synthetic faces, one photo per renderer, then two photos: their rows (tables in ``report``)."""
     rows = {}
     for ren in (args.renderers if args.n > 0 else []):
         rows[ren] = []
         for i in range(args.n):
-            r = run_face(model, i, args, ren)
+            r = run_face(model, i, args, ren, schedule)
             rows[ren].append(r)
             print(f"[{time.perf_counter() - t_start:7.1f}s] {ren} face {i} tone {r['tone']:.2f} fit {r['fit_s']}s "
                   f"full {np.mean([r['relit']['full'][k]['psnr'] for k in CONDITIONS]):.2f} dB "
@@ -635,15 +603,32 @@ def main(argv=None):
     if args.two_photo > 0 and "pbr" in rows and rows["pbr"]:
         two = []
         for i in range(min(args.two_photo, args.n)):
-            two.append(run_face(model, i, args, "pbr", two_photo=True))
+            two.append(run_face(model, i, args, "pbr", schedule, two_photo=True))
             print(f"[{time.perf_counter() - t_start:7.1f}s] two-photo face {i}", flush=True)
         report["tables"]["pbr_two_photo"] = summarise(two)
         report["tables"]["pbr_one_photo_same_faces"] = summarise(rows["pbr"][:len(two)])
         print_table(f"pbr, two photos ({len(two)} faces)", report["tables"]["pbr_two_photo"])
         print_table(f"pbr, one photo, the same {len(two)} faces", report["tables"]["pbr_one_photo_same_faces"])
         rows["pbr_two"] = two
+    return rows
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from mitsuface.data import load_default_model
+    from mitsuface.render.variant import choose_variant
+
+    choose_variant()
+    model = load_default_model()
+    schedule = benchkit.schedule_from_args(args, args.fit_res)
+    run = benchkit.run_header()
+    report = {"commit": run["commit"], "args": vars(args), "tables": {}, "run": run,
+              "schedule": schedule.to_dict()}
+    t_start = time.perf_counter()
+    rows = run_synthetic(model, args, schedule, report, t_start)
     if args.scan:
-        report["scan"] = run_scan(model, args)
+        report["scan"] = run_scan(model, args, schedule)
     if not args.no_timing:
         report["timing"] = time_extraction(model, args)
         print(f"\nextraction at 1024^2: {report['timing']['extract_1024_s_median']:.2f} s median "
@@ -651,8 +636,7 @@ def main(argv=None):
     report["rows"] = rows
     report["seconds"] = round(time.perf_counter() - t_start, 1)
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(report, indent=1, default=float))
+        benchkit.write_result(args.json, report)
     return report
 
 
