@@ -65,6 +65,11 @@ Usage::
     .venv/bin/python scripts/bench_real.py --views frontal --pairs --no-einstein  # one view, no pairs
     .venv/bin/python scripts/bench_real.py --views --no-einstein --pairs yaw+30,yaw-45  # one pair
     .venv/bin/python scripts/bench_real.py --schedule my.toml --renderer phong
+    .venv/bin/python scripts/bench_real.py --views frontal --pairs --set fine.n_shape=30 --drop segments
+
+The schedule options (``--schedule``, ``--schedule-scale``, ``--set STAGE.KEY=VALUE``,
+``--drop STAGE``) are the benches' own (``benchkit.add_schedule_args``); the default is
+``default_schedule(256)``.
 
 Renders of the scan are cached in ``out/bench_real/cache`` (keyed by the view); the
 pictures ``out/bench_real/<view>.png`` show target | landmark-only | fit | textured fit |
@@ -76,9 +81,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import json
 import math
-import platform
 import sys
 import time
 from dataclasses import dataclass
@@ -86,10 +89,11 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-SHARED = ROOT.parent / "shared" / "data"
-SCAN_DIR = SHARED / "scans" / "james"
+import benchkit
+from benchkit import psnr
+
+SHARED = benchkit.SHARED_DATA
+SCAN_DIR = benchkit.JAMES_DIR
 SFM_DIR = SHARED / "sfm"
 EINSTEIN = SHARED / "images" / "einstein.jpg"
 
@@ -183,26 +187,21 @@ def stats(d: np.ndarray) -> dict:
 
 # ------------------------------------------------------------------ the scan
 class Scan:
-    """The james scan rigidly aligned to the default model's frame (no scaling)."""
+    """The james scan rigidly aligned to the default model's frame (no scaling: the 51 inner
+    landmarks onto the mean face's, every piece of the OBJ; ``benchkit.james_scan(model,
+    "rigid_inner", fragments=True)``), its triangles wound outwards, the points within
+    :data:`CROP_RADIUS_MM` of its nose tip (``crop``) and their regions."""
 
     def __init__(self, model):
-        from mitsuface.io.image import read_image
-        from mitsuface.io.mesh import load_mesh, orient_outward
+        from mitsuface.io.mesh import orient_outward
 
-        mesh = load_mesh(SCAN_DIR / "james.obj")
-        from mitsuface.io.scan import load_scan_landmarks
-
-        lm = np.asarray(load_scan_landmarks(SCAN_DIR / "james.ljson"), np.float64)  # reordered to iBUG
-        model_lm = model.vertices(model.mean_coefficients())[model.ibug68]
-        inner = np.arange(17, 68)
-        _, R, t = umeyama(lm[inner], model_lm[inner], scale=False)
-        self.vertices = np.asarray(mesh.vertices, np.float64) @ R.T + t
-        self.landmarks = lm @ R.T + t
-        self.triangles, _ = orient_outward(self.vertices, mesh.triangles)
-        flip = not np.array_equal(self.triangles, mesh.triangles)
-        ft = mesh.face_texcoords[:, [0, 2, 1]] if flip else mesh.face_texcoords
-        self.texcoords, self.face_texcoords = mesh.texcoords, ft
-        self.texture = read_image(SCAN_DIR / "james.jpg")
+        scan = benchkit.james_scan(model, "rigid_inner", fragments=True)
+        self.vertices, self.landmarks = scan.vertices, scan.landmarks
+        self.triangles, _ = orient_outward(self.vertices, scan.triangles)
+        flip = not np.array_equal(self.triangles, scan.triangles)
+        ft = scan.face_texcoords[:, [0, 2, 1]] if flip else scan.face_texcoords
+        self.texcoords, self.face_texcoords = scan.texcoords, ft
+        self.texture = scan.texture
         nose = self.landmarks[30]
         self.crop = self.vertices[np.linalg.norm(self.vertices - nose, axis=1) < CROP_RADIUS_MM]
         self.regions = scan_regions(self.crop, self.landmarks)
@@ -321,14 +320,6 @@ def stage_report(history) -> dict:
                      "ended_higher": bool(e.min() > e[0] * (1 + 1e-9)),
                      "max_rise": float(e.max() / e[0] - 1.0)}
     return out
-
-
-def psnr(a, b, mask) -> float:
-    m = mask > 0.5
-    if m.sum() == 0:
-        return float("nan")
-    mse = float(np.mean((a[m] - b[m]) ** 2))
-    return 10.0 * math.log10(1.0 / max(mse, 1e-12))
 
 
 def render_fit(model, p, renderer: str, spp: int = FIT_SPP):
@@ -559,12 +550,12 @@ def main(argv=None) -> int:
     ap.add_argument("--no-einstein", action="store_true")
     ap.add_argument("--no-eos", action="store_true")
     ap.add_argument("--renderer", default="pbr", choices=("pbr", "phong"))
-    ap.add_argument("--schedule", default=None, help="schedule TOML (default: the default schedule)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--uniform-albedo", action="store_true",
                     help="control: render the scan with one uniform albedo instead of its texture")
-    ap.add_argument("--out", default=str(ROOT / "out" / "bench_real"))
+    ap.add_argument("--out", default=str(benchkit.OUT / "bench_real"))
     ap.add_argument("--json", default=None)
+    benchkit.add_schedule_args(ap)
     args = ap.parse_args(argv)
     known = {v.name for v in VIEWS}
     for pair in args.pairs:
@@ -575,11 +566,10 @@ def main(argv=None) -> int:
         print(f"bench_real: {SCAN_DIR} is absent: this benchmark needs ../shared/data", file=sys.stderr)
         return 2
     from mitsuface.data import load_default_model
-    from mitsuface.fit.schedule import default_schedule, load_schedule
     from mitsuface.render import choose_variant
 
     choose_variant()
-    args.schedule_obj = load_schedule(args.schedule) if args.schedule else default_schedule(256)
+    args.schedule_obj = benchkit.schedule_from_args(args, 256)
     model = load_default_model()
     eos_fit = None
     if not args.no_eos:
@@ -605,12 +595,12 @@ def main(argv=None) -> int:
     einstein = None if args.no_einstein else run_einstein(model, args, eos_fit, out_dir)
     print_table(rows, einstein, pairs)
     if args.json:
+        run = benchkit.run_header()
         payload = {"views": rows, "pairs": pairs, "einstein": einstein, "renderer": args.renderer,
                    "uniform_albedo": bool(args.uniform_albedo),
                    "schedule": args.schedule_obj.to_dict(), "model_id": model.id,
-                   "machine": platform.platform(), "time": time.strftime("%Y-%m-%d %H:%M:%S")}
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(payload, indent=1, default=float))
+                   "machine": run["platform"], "time": run["time"], "run": run}
+        benchkit.write_result(args.json, payload)
     return 0
 
 
