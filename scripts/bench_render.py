@@ -36,7 +36,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import resource
 import statistics
 import subprocess
@@ -46,8 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+import benchkit
 
 RESOLUTIONS = (128, 256, 512)
 SPPS = (1, 4, 16)
@@ -64,10 +62,13 @@ def load_model(kind: str):
         if default_model_path().is_file():
             return load_default_model(), "default"
         kind = "tiny"
-    sys.path.insert(0, str(ROOT / "tests"))
-    from conftest import make_grid_face
+    import importlib.util
 
-    return make_grid_face(), "tiny (default model missing)" if kind != "tiny-forced" else "tiny"
+    # the tests' tiny model (tests/ is no package: its conftest is loaded by its path)
+    spec = importlib.util.spec_from_file_location("bench_render_conftest", benchkit.ROOT / "tests" / "conftest.py")
+    conftest = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(conftest)
+    return conftest.make_grid_face(), "tiny (default model missing)" if kind != "tiny-forced" else "tiny"
 
 
 def _sync():
@@ -85,12 +86,77 @@ def _cpu():
     return time.process_time()
 
 
+def time_forward(r, opt, keys, n: int) -> tuple[list, list]:
+    """Wall and CPU seconds of ``n`` forward renders (no gradients, image evaluated)."""
+    import drjit as dr
+
+    fwd, fwd_cpu = [], []
+    for it in range(n):
+        c0 = _cpu()
+        t0 = _sync()
+        with dr.suspend_grad():
+            img = r.render({k: opt[k] for k in keys}, seed=it + 1)
+            dr.eval(img.rgb)
+        fwd.append(_sync() - t0)
+        fwd_cpu.append(_cpu() - c0)
+    return fwd, fwd_cpu
+
+
+def time_fwd_bwd(r, opt, keys, T, n: int):
+    """Wall and CPU seconds, kernels compiled and launched of ``n`` fitting iterations
+    (render, E_I, backward, Adam step), and the last loss."""
+    import drjit as dr
+
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    both, both_cpu, compiled, launched = [], [], [], []
+    for it in range(n):
+        dr.kernel_history()  # clear
+        c0 = _cpu()
+        t0 = _sync()
+        img = r.render({k: opt[k] for k in keys}, seed=it + 100)
+        loss = dr.mean(dr.squared_norm(img.rgb - T))
+        dr.backward(loss)
+        opt.step()
+        dr.eval([opt[k] for k in keys])
+        both.append(_sync() - t0)
+        both_cpu.append(_cpu() - c0)
+        hist = [h for h in dr.kernel_history() if h.get("type") == dr.KernelType.JIT]
+        compiled.append(sum(1 for h in hist if not h.get("cache_hit") or h.get("cache_disk")))
+        launched.append(len(hist))
+    dr.set_flag(dr.JitFlag.KernelHistory, False)
+    return both, both_cpu, compiled, launched, loss
+
+
+def time_update(r, opt, keys, n: int) -> tuple[list, list]:
+    """Seconds of ``n`` scene updates (model evaluation + ``params.update()``) and of ``n``
+    ``params.update()`` alone after new vertex positions."""
+    import drjit as dr
+    import mitsuba as mi
+
+    upd, bvh = [], []
+    with dr.suspend_grad():
+        v = {k: dr.detach(opt[k]) for k in keys}
+        for it in range(n):
+            t0 = _sync()
+            r.update(v)
+            upd.append(_sync() - t0)
+        pos_key = "face.vertex_positions"
+        P = mi.Float(r.params[pos_key])
+        zero = dr.opaque(mi.Float, 0.0)  # (P + 0.0 would be folded into P by Dr.Jit)
+        for it in range(n):
+            r.params[pos_key] = P + zero  # a new array: marks the positions changed -> BVH rebuild
+            dr.eval(r.params[pos_key])
+            t0 = _sync()
+            r.params.update()
+            bvh.append(_sync() - t0)
+    return upd, bvh
+
+
 def run_one(cfg: dict) -> dict:
     """Measure one configuration in this process; returns a result dict."""
     from mitsuface.render import choose_variant
 
     variant = choose_variant("llvm")
-    import drjit as dr
     import mitsuba as mi
 
     from mitsuface.params import Camera, Illumination, Pose, RenderParameters
@@ -112,55 +178,9 @@ def run_one(cfg: dict) -> dict:
     opt = mi.ad.Adam(lr=1e-3, params=r.variables(p))
     keys = list(opt.keys())
     n_warm, n_it = cfg["warmup"], cfg["iterations"]
-
-    # forward
-    fwd, fwd_cpu = [], []
-    for it in range(n_warm + n_it):
-        c0 = _cpu()
-        t0 = _sync()
-        with dr.suspend_grad():
-            img = r.render({k: opt[k] for k in keys}, seed=it + 1)
-            dr.eval(img.rgb)
-        fwd.append(_sync() - t0)
-        fwd_cpu.append(_cpu() - c0)
-    first_fwd = fwd[0]
-
-    # forward + backward (+ Adam step)
-    dr.set_flag(dr.JitFlag.KernelHistory, True)
-    both, both_cpu, compiled, launched = [], [], [], []
-    for it in range(n_warm + n_it):
-        dr.kernel_history()  # clear
-        c0 = _cpu()
-        t0 = _sync()
-        img = r.render({k: opt[k] for k in keys}, seed=it + 100)
-        loss = dr.mean(dr.squared_norm(img.rgb - T))
-        dr.backward(loss)
-        opt.step()
-        dr.eval([opt[k] for k in keys])
-        both.append(_sync() - t0)
-        both_cpu.append(_cpu() - c0)
-        hist = [h for h in dr.kernel_history() if h.get("type") == dr.KernelType.JIT]
-        compiled.append(sum(1 for h in hist if not h.get("cache_hit") or h.get("cache_disk")))
-        launched.append(len(hist))
-    dr.set_flag(dr.JitFlag.KernelHistory, False)
-
-    # scene update: model evaluation + params.update(), and params.update() alone
-    upd, bvh = [], []
-    with dr.suspend_grad():
-        v = {k: dr.detach(opt[k]) for k in keys}
-        for it in range(n_warm + n_it):
-            t0 = _sync()
-            r.update(v)
-            upd.append(_sync() - t0)
-        pos_key = "face.vertex_positions"
-        P = mi.Float(r.params[pos_key])
-        zero = dr.opaque(mi.Float, 0.0)  # (P + 0.0 would be folded into P by Dr.Jit)
-        for it in range(n_warm + n_it):
-            r.params[pos_key] = P + zero  # a new array: marks the positions changed -> BVH rebuild
-            dr.eval(r.params[pos_key])
-            t0 = _sync()
-            r.params.update()
-            bvh.append(_sync() - t0)
+    fwd, fwd_cpu = time_forward(r, opt, keys, n_warm + n_it)
+    both, both_cpu, compiled, launched, loss = time_fwd_bwd(r, opt, keys, T, n_warm + n_it)
+    upd, bvh = time_update(r, opt, keys, n_warm + n_it)
 
     def med(xs):
         return 1e3 * statistics.median(xs[n_warm:])
@@ -170,7 +190,7 @@ def run_one(cfg: dict) -> dict:
     return {
         "model": model_name, "n_vertices": int(model.n_vertices), "variant": variant,
         "integrator": integ, "res": res, "spp": spp,
-        "fwd_ms": med(fwd), "fwd_bwd_ms": med(both), "fwd_cpu_ms": med(fwd_cpu), "fwd_bwd_cpu_ms": med(both_cpu), "first_fwd_s": first_fwd, "first_fwd_bwd_s": both[0],
+        "fwd_ms": med(fwd), "fwd_bwd_ms": med(both), "fwd_cpu_ms": med(fwd_cpu), "fwd_bwd_cpu_ms": med(both_cpu), "first_fwd_s": fwd[0], "first_fwd_bwd_s": both[0],
         "update_ms": med(upd), "params_update_ms": med(bvh),
         "kernels_compiled_per_iter": max(compiled[n_warm:]), "kernels_compiled_first": compiled[0],
         "kernels_compiled_iter1": compiled[1] if len(compiled) > 1 else None,
@@ -268,7 +288,7 @@ def main(argv=None) -> int:
     ap.add_argument("--iterations", type=int, default=5, help="timed iterations (after the warm-up)")
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--timeout", type=float, default=600.0, help="seconds per configuration")
-    ap.add_argument("--json", default=str(ROOT / "out" / "bench_render.json"))
+    ap.add_argument("--json", default=str(benchkit.OUT / "bench_render.json"))
     ap.add_argument("--loop", action="store_true",
                     help="also time the real (frozen) fitting iteration, see measure_loop()")
     ap.add_argument("--loop-iterations", type=int, default=30)
@@ -312,14 +332,11 @@ def main(argv=None) -> int:
         print(f"\ngoal: fwd+bwd at 256^2, 4 spp, direct <= {TARGET_MS:.0f} ms: {g['fwd_bwd_ms']:.1f} ms "
               f"({'met' if g['fwd_bwd_ms'] <= TARGET_MS else 'missed'}); of which update (model + BVH) "
               f"{g['update_ms']:.1f} ms, params.update() alone {g['params_update_ms']:.1f} ms")
-    out = Path(a.json)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
-                                           "python": platform.python_version(),
-                                           "load_average_before": load_before,
-                                           "load_average_after": list(os.getloadavg())},
-                               "settings": {"iterations": a.iterations, "warmup": a.warmup},
-                               "results": rows}, indent=1))
+    run = benchkit.run_header()
+    out = benchkit.write_result(a.json, {
+        "machine": {"platform": run["platform"], "cpus": run["cpus"], "python": run["python"],
+                    "load_average_before": load_before, "load_average_after": list(os.getloadavg())},
+        "settings": {"iterations": a.iterations, "warmup": a.warmup}, "results": rows, "run": run})
     print(f"wrote {out}")
     return 0 if ok else 1
 
