@@ -39,7 +39,6 @@ import argparse
 import json
 import math
 import os
-import platform
 import shutil
 import subprocess
 import sys
@@ -49,8 +48,7 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+import benchkit
 
 IMAGE_SIZE = 256
 TARGET_SPP = 32
@@ -108,6 +106,58 @@ def run_cli(args: list, log: Path) -> float:
     return time.perf_counter() - t0
 
 
+def run_per_photo(photos: Path, work: Path, n: int, fit_flags: list, log: Path) -> dict:
+    """1. ``mitsuface fit`` once per photo, one process each."""
+    per, load0 = [], _load()
+    for i in range(n):
+        per.append(run_cli(["fit", photos / f"face_{i:02d}.png", "--landmarks", photos / f"face_{i:02d}.pts",
+                            "--out", work / "single" / f"face_{i:02d}", *fit_flags], log))
+        print(f"  mitsuface fit face_{i:02d}: {per[-1]:.1f} s", flush=True)
+    total = sum(per)
+    print(f"one process per photo: {total:.1f} s, {3600 * n / total:.1f} fits/h", flush=True)
+    return {"wall_s": round(total, 2), "per_photo_s": [round(x, 2) for x in per], "mean_s": round(total / n, 2),
+            "fits_per_hour": round(3600 * n / total, 1), "load": [load0, _load()]}
+
+
+def run_batch(photos: Path, work: Path, n: int, w: int, fit_flags: list, log: Path) -> dict:
+    """2. ``mitsuface fit-batch`` with ``w`` warm workers into a fresh folder."""
+    d = work / f"batch_w{w}"
+    shutil.rmtree(d, ignore_errors=True)
+    load0 = _load()
+    wall = run_cli(["fit-batch", photos, "--out", d, "--workers", w, *fit_flags], log)
+    res = json.loads((d / "results.json").read_text())
+    done = [r for r in res["jobs"] if r["status"] == "done"]
+    job_wall = [r["wall_s"] for r in done]
+    print(f"fit-batch --workers {w}: {wall:.1f} s, {3600 * len(done) / wall:.1f} fits/h "
+          f"(in-worker wall per job {np.mean(job_wall):.1f} s)", flush=True)
+    return {"wall_s": round(wall, 2), "done": len(done), "fits_per_hour": round(3600 * len(done) / wall, 1),
+            "wall_s_per_job": round(wall / n, 2), "job_wall_s_mean": round(float(np.mean(job_wall)), 2),
+            "job_fit_s_mean": round(float(np.mean([r["seconds"] for r in done])), 2),
+            "setup_s": res.get("worker_setup_s"), "load": [load0, _load()],
+            "bytes_per_job": int(np.mean([_folder_bytes(d / r["job"]) for r in done]))}
+
+
+def run_resume(photos: Path, work: Path, n: int, w: int, fit_flags: list, log: Path) -> dict:
+    """3. the last batch again on its complete folder: every job skipped."""
+    d = work / f"batch_w{w}"
+    wall = run_cli(["fit-batch", photos, "--out", d, "--workers", w, *fit_flags], log)
+    skipped = sum(r["status"] == "skipped" for r in json.loads((d / "results.json").read_text())["jobs"])
+    print(f"rerun on the complete folder: {wall:.1f} s, {skipped} skipped", flush=True)
+    return {"wall_s": round(wall, 2), "skipped": skipped, "s_per_job": round(wall / n, 3)}
+
+
+def savings(out: dict, first_workers: int) -> None:
+    """The per-photo overhead the warm workers save and the speed-ups, into ``out``."""
+    b1 = out["batch"][str(first_workers)]
+    out["overhead_saved_per_photo_s"] = round(out["process_per_photo"]["mean_s"] - b1["wall_s_per_job"], 2)
+    out["overhead_saved_per_photo_s_steady"] = round(out["process_per_photo"]["mean_s"] - b1["job_wall_s_mean"], 2)
+    out["speedup"] = {k: round(v["fits_per_hour"] / out["process_per_photo"]["fits_per_hour"], 2)
+                      for k, v in out["batch"].items()}
+    print(f"per-photo overhead saved by warm workers (1 worker): {out['overhead_saved_per_photo_s']:.2f} s "
+          f"end to end, {out['overhead_saved_per_photo_s_steady']:.2f} s per job once warm; "
+          f"speed-up against one process per photo: {out['speedup']}")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=12, help="jobs (photos), at least 12 for the issue's figures")
@@ -126,9 +176,10 @@ def main(argv=None) -> int:
     fit_flags = ["--renderer", args.renderer, "--iterations-scale", args.iterations_scale, "--quiet"]
     if args.schedule:
         fit_flags += ["--schedule", args.schedule]
+    run = benchkit.run_header()
     out: dict = {"n": args.n, "renderer": args.renderer, "schedule": args.schedule or "default",
-                 "iterations_scale": args.iterations_scale, "cpu_count": os.cpu_count(),
-                 "machine": platform.platform(), "python": platform.python_version()}
+                 "iterations_scale": args.iterations_scale, "cpu_count": run["cpus"],
+                 "machine": run["platform"], "python": run["python"], "run": run}
     try:
         t0 = time.perf_counter()
         if not photos.exists() or len(list(photos.glob("*.png"))) != args.n:
@@ -137,63 +188,15 @@ def main(argv=None) -> int:
             make_photos(photos, args.n, args.seed)
         out["photos_s"] = round(time.perf_counter() - t0, 1)
         print(f"{args.n} synthetic photos in {photos} ({out['photos_s']} s)", flush=True)
-
-        # 1. one process per photo
-        per, load0 = [], _load()
-        for i in range(args.n):
-            per.append(run_cli(["fit", photos / f"face_{i:02d}.png", "--landmarks", photos / f"face_{i:02d}.pts",
-                                "--out", work / "single" / f"face_{i:02d}", *fit_flags], log))
-            print(f"  mitsuface fit face_{i:02d}: {per[-1]:.1f} s", flush=True)
-        total = sum(per)
-        out["process_per_photo"] = {"wall_s": round(total, 2), "per_photo_s": [round(x, 2) for x in per],
-                                    "mean_s": round(total / args.n, 2),
-                                    "fits_per_hour": round(3600 * args.n / total, 1),
-                                    "load": [load0, _load()]}
-        print(f"one process per photo: {total:.1f} s, {3600 * args.n / total:.1f} fits/h", flush=True)
-
-        # 2. fit-batch with W warm workers
-        out["batch"] = {}
-        for w in workers:
-            d = work / f"batch_w{w}"
-            shutil.rmtree(d, ignore_errors=True)
-            load0 = _load()
-            wall = run_cli(["fit-batch", photos, "--out", d, "--workers", w, *fit_flags], log)
-            res = json.loads((d / "results.json").read_text())
-            done = [r for r in res["jobs"] if r["status"] == "done"]
-            job_wall = [r["wall_s"] for r in done]
-            out["batch"][str(w)] = {
-                "wall_s": round(wall, 2), "done": len(done), "fits_per_hour": round(3600 * len(done) / wall, 1),
-                "wall_s_per_job": round(wall / args.n, 2), "job_wall_s_mean": round(float(np.mean(job_wall)), 2),
-                "job_fit_s_mean": round(float(np.mean([r["seconds"] for r in done])), 2),
-                "setup_s": res.get("worker_setup_s"), "load": [load0, _load()],
-                "bytes_per_job": int(np.mean([_folder_bytes(d / r["job"]) for r in done]))}
-            print(f"fit-batch --workers {w}: {wall:.1f} s, {3600 * len(done) / wall:.1f} fits/h "
-                  f"(in-worker wall per job {np.mean(job_wall):.1f} s)", flush=True)
-
-        # 3. resume: everything complete, all skipped
-        w = workers[-1]
-        d = work / f"batch_w{w}"
-        wall = run_cli(["fit-batch", photos, "--out", d, "--workers", w, *fit_flags], log)
-        skipped = sum(r["status"] == "skipped" for r in json.loads((d / "results.json").read_text())["jobs"])
-        out["resume"] = {"wall_s": round(wall, 2), "skipped": skipped, "s_per_job": round(wall / args.n, 3)}
-        print(f"rerun on the complete folder: {wall:.1f} s, {skipped} skipped", flush=True)
-
-        b1 = out["batch"][str(workers[0])]
-        out["overhead_saved_per_photo_s"] = round(out["process_per_photo"]["mean_s"] - b1["wall_s_per_job"], 2)
-        out["overhead_saved_per_photo_s_steady"] = round(out["process_per_photo"]["mean_s"] - b1["job_wall_s_mean"],
-                                                         2)
-        out["speedup"] = {k: round(v["fits_per_hour"] / out["process_per_photo"]["fits_per_hour"], 2)
-                          for k, v in out["batch"].items()}
-        print(f"per-photo overhead saved by warm workers (1 worker): {out['overhead_saved_per_photo_s']:.2f} s "
-              f"end to end, {out['overhead_saved_per_photo_s_steady']:.2f} s per job once warm; "
-              f"speed-up against one process per photo: {out['speedup']}")
+        out["process_per_photo"] = run_per_photo(photos, work, args.n, fit_flags, log)
+        out["batch"] = {str(w): run_batch(photos, work, args.n, w, fit_flags, log) for w in workers}
+        out["resume"] = run_resume(photos, work, args.n, workers[-1], fit_flags, log)
+        savings(out, workers[0])
     finally:
         if not args.keep:
             shutil.rmtree(work, ignore_errors=True)
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(out, indent=1))
-        print(f"wrote {args.json}")
+        print(f"wrote {benchkit.write_result(args.json, out)}")
     return 0
 
 
