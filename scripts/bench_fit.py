@@ -221,6 +221,7 @@ class StageRecorder:
             d = self.energy.setdefault(ev.stage, {})
             d["max"] = max(d.get("max", -math.inf), ev.energy)
         for d in self.energy.values():
+            d.setdefault("max", d["start"])  # a stage of 0 iterations has no events (its start is NaN)
             d["rose_10pct"] = bool(d["max"] > 1.1 * d["start"])
             d["ended_higher"] = bool(d["best"] > d["start"])
         return self.energy
