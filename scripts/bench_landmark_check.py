@@ -8,7 +8,6 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-import numpy as np
 
 from mitsuface.data import data_path
 from mitsuface.io.image import read_image
