@@ -352,3 +352,20 @@ def test_exr_with_nan_pixels_is_refused(tmp_path):
     p = write_exr(tmp_path / "inf.exr", img)
     with pytest.raises(InputFileError, match="inf.exr.*NaN or infinity"):
         read_image(p)
+
+
+def test_srgb_curve_is_colour_sciences_to_the_bit():
+    """srgb_encode/srgb_decode compute the curve as colour-science does (without importing it)."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        import colour
+    rng = np.random.default_rng(0)
+    x = np.concatenate([np.linspace(-0.5, 1.5, 200_001), rng.random(100_000), np.arange(256) / 255.0,
+                        [0.0031308, 0.04045, 0.040449936, np.nan, np.inf, -np.inf, 0.0, -0.0]])
+    want_enc = np.asarray(colour.cctf_encoding(x, "sRGB"), np.float32)
+    want_dec = np.asarray(colour.cctf_decoding(x, "sRGB"), np.float32)
+    assert np.array_equal(srgb_encode(x), want_enc, equal_nan=True)
+    assert np.array_equal(srgb_decode(x), want_dec, equal_nan=True)
+    assert srgb_encode(x.reshape(-1, 1)).shape == (x.size, 1) and srgb_decode(x).dtype == np.float32

@@ -2,8 +2,9 @@
 
 Inside the program an image is always *linear* float32 RGB, shape (H, W, 3), row 0 at
 the top.  sRGB exists only at the file boundary: :func:`read_image` decodes 8-bit sRGB
-with colour-science's ``cctf_decoding(x, 'sRGB')`` and :func:`write_png` encodes with
-``cctf_encoding``.  EXR files are already linear and are read/written as float32.
+and :func:`write_png` encodes it, with the curve of IEC 61966-2-1 computed as
+colour-science's ``cctf_decoding(x, 'sRGB')`` and ``cctf_encoding`` compute it (the same
+bits, without importing colour-science).  EXR files are already linear and are read/written as float32.
 
 EXR layout written by :func:`write_exr`: the main image in channels ``R``, ``G``, ``B``;
 each extra 3-channel layer ``name`` (H, W, 3) in ``name.R/.G/.B`` (``name.X/.Y/.Z``
@@ -17,7 +18,6 @@ good file.
 """
 from __future__ import annotations
 
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -35,28 +35,37 @@ MAX_IMAGE_SIDE = 8192
 
 
 # ---------------------------------------------------------------- helpers
-def _colour():
-    """colour-science, imported lazily (it is slow to import and warns about matplotlib)."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        import colour
-    return colour
+SRGB_LINEAR_KNEE = 0.0031308
+"""Linear value below which the sRGB curve (IEC 61966-2-1:1999) is a straight line."""
 
 
-def srgb_decode(encoded) -> np.ndarray:
-    """sRGB-encoded values in [0, 1] -> linear values (colour-science ``cctf_decoding``).
-
-    Returns float32 of the input's shape.
-    """
-    return np.asarray(_colour().cctf_decoding(np.asarray(encoded, np.float64), "sRGB"), np.float32)
+def _spow(a: np.ndarray, p: float) -> np.ndarray:
+    """sign(a) |a|^p (colour-science's ``spow``: no NaN for negative values)."""
+    return np.sign(a) * np.abs(a) ** p
 
 
 def srgb_encode(linear) -> np.ndarray:
-    """Linear values -> sRGB-encoded values (colour-science ``cctf_encoding``), not clipped.
+    """Linear values -> sRGB-encoded values (IEC 61966-2-1:1999), not clipped.
 
-    Returns float32 of the input's shape.
+    Computed in float64 exactly as colour-science's ``cctf_encoding(x, 'sRGB')``
+    (``eotf_inverse_sRGB``) does, which gives the same bits (``tests/test_io_mesh_image.py``
+    compares them); importing colour-science itself took 1-2.4 s of every command's start-up
+    (it imports matplotlib and scipy.interpolate).  Returns float32 of the input's shape.
     """
-    return np.asarray(_colour().cctf_encoding(np.asarray(linear, np.float64), "sRGB"), np.float32)
+    L = np.asarray(linear, np.float64)
+    return np.asarray(np.where(L <= SRGB_LINEAR_KNEE, L * 12.92, 1.055 * _spow(L, 1 / 2.4) - 0.055), np.float32)
+
+
+_SRGB_ENCODED_KNEE = SRGB_LINEAR_KNEE * 12.92
+"""The encoded value of the knee (colour-science's ``eotf_inverse_sRGB(0.0031308)``)."""
+
+
+def srgb_decode(encoded) -> np.ndarray:
+    """sRGB-encoded values in [0, 1] -> linear values (IEC 61966-2-1:1999), as
+    colour-science's ``cctf_decoding(x, 'sRGB')`` (``eotf_sRGB``) computes them (see
+    :func:`srgb_encode`).  Returns float32 of the input's shape."""
+    V = np.asarray(encoded, np.float64)
+    return np.asarray(np.where(_SRGB_ENCODED_KNEE >= V, V / 12.92, _spow((V + 0.055) / 1.055, 2.4)), np.float32)
 
 
 def to_srgb8(linear) -> np.ndarray:
@@ -223,7 +232,7 @@ def _check_rgb(rgb, what: str = "image") -> np.ndarray:
 
 
 def write_png(path, linear_rgb) -> Path:
-    """Write linear RGB as an 8-bit sRGB PNG (clipped to [0, 1], encoded with colour-science).
+    """Write linear RGB as an 8-bit sRGB PNG (clipped to [0, 1], encoded by :func:`to_srgb8`).
 
     Args:
         linear_rgb: (H, W, 3) linear float RGB, or (H, W) grey.
