@@ -14,9 +14,12 @@ import json
 import os
 import signal
 import sys
+import time
 from pathlib import Path
 
-import numpy as np
+_IMPORTED = time.perf_counter()
+
+import numpy as np  # noqa: E402
 
 __all__ = ["main"]
 
@@ -86,6 +89,17 @@ def _named_values(specs, flag: str) -> dict[str, float]:
         except ValueError:
             raise ValueError(f"{flag} {spec!r}: expected NAME=NUMBER") from None
     return out
+
+
+def _seconds_since_start() -> float:
+    """How long this process has run (Linux: from its start time; elsewhere from the import
+    of this module, which leaves out the interpreter's own start)."""
+    try:
+        fields = Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()
+        uptime = float(Path("/proc/uptime").read_text().split()[0])
+        return max(0.0, uptime - int(fields[19]) / os.sysconf("SC_CLK_TCK"))
+    except (OSError, ValueError, IndexError):
+        return time.perf_counter() - _IMPORTED
 
 
 def _reconstruction_spp(args) -> int:
@@ -610,7 +624,7 @@ def _run_fit(args, images, landmarks, out) -> int:
     _variant(args)
     log = PhaseLog(enabled=not args.quiet)
     files, summary = fit_and_write(m, photos, images, out, options, schedule, callback=log.fit_event,
-                                   on_phase=log.phase)
+                                   on_phase=log.phase, startup_s=_seconds_since_start())
     log.close()
     for name in sorted(files):
         print(files[name])

@@ -80,7 +80,8 @@ def load_photos(images: Sequence, landmarks: Sequence[str], options: FitOptions)
 
 def fit_and_write(model, photos, images: Sequence, out, options: FitOptions, schedule, *,
                   callback: Callable | None = None, on_phase: Callable[[str, float], None] | None = None,
-                  extra_files: Mapping[str, Callable[[Path, dict], object]] | None = None) -> tuple[dict, dict]:
+                  extra_files: Mapping[str, Callable[[Path, dict], object]] | None = None,
+                  startup_s: float | None = None) -> tuple[dict, dict]:
     """Fit ``photos`` (one person) and write the result folder ``out`` as a set.
 
     Args:
@@ -90,6 +91,9 @@ def fit_and_write(model, photos, images: Sequence, out, options: FitOptions, sch
             its outputs (the times also go into ``summary.json``'s ``phase_seconds``).
         extra_files: name -> writer(path, summary) of more files written inside the same
             atomic step (a batch job's ``job.json``).
+        startup_s: the caller's time before the fit (the command's start-up: imports, reading
+            the photos and checking their landmarks, the model, the Mitsuba variant), reported
+            first as the phase ``start-up``.
     Returns:
         (name -> path of every file written, the summary).
     """
@@ -102,6 +106,9 @@ def fit_and_write(model, photos, images: Sequence, out, options: FitOptions, sch
         phases[name] = round(phases.get(name, 0.0) + seconds, 2)
         if on_phase is not None:
             on_phase(name, seconds)
+
+    if startup_s is not None:
+        phase("start-up", startup_s)
 
     t0 = time.perf_counter()
     pf = fit_photos(model, photos, renderer=options.renderer, schedule=schedule, seed=options.seed,
