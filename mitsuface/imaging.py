@@ -11,7 +11,11 @@ import numpy as np
 from .model.geometry import convex_hull_2d
 
 __all__ = ["resize_image", "crop_square", "paste_square", "face_crop", "face_region_mask", "box_blur", "soft_border",
-           "composite"]
+           "composite", "denoise", "denoiser_available", "gaussian_blur", "FILM_GAUSSIAN_SIGMA_PX"]
+
+FILM_GAUSSIAN_SIGMA_PX = 0.5
+"""The standard deviation (px) of Mitsuba's ``gaussian`` reconstruction filter: a denoised
+render (box-filtered, see :func:`denoise`) is blurred by it to look like the others."""
 
 
 def resize_image(image: np.ndarray, width: int, height: int, *, method: str = "area") -> np.ndarray:
@@ -130,3 +134,52 @@ def composite(photo: np.ndarray, render: np.ndarray, mask: np.ndarray) -> np.nda
     """Soft-mask blend: ``mask * render + (1 - mask) * photo``, (H, W, 3) linear."""
     m = np.asarray(mask, np.float32)[..., None]
     return (m * np.asarray(render, np.float32) + (1 - m) * np.asarray(photo, np.float32)).astype(np.float32)
+
+
+def denoiser_available() -> bool:
+    """Whether Intel Open Image Denoise (the ``pyoidn`` package) can be loaded."""
+    try:
+        import pyoidn  # noqa: F401
+    except (ImportError, OSError):
+        return False
+    return True
+
+
+def denoise(rgb: np.ndarray, albedo: np.ndarray | None = None, normals: np.ndarray | None = None, *,
+            blur_sigma_px: float = FILM_GAUSSIAN_SIGMA_PX) -> np.ndarray:
+    """A Monte Carlo render denoised by Intel Open Image Denoise (``pyoidn``, on the CPU), then
+    blurred by a Gaussian of ``blur_sigma_px`` (0: not blurred).
+
+    The denoiser wants noise that is independent from pixel to pixel: render with the ``box``
+    pixel filter (Mitsuba's ``gaussian`` one spreads each sample over 5 x 5 pixels, and OIDN
+    then left most of the noise: on the demo's novel views at 16 spp, SSIM against 1024 spp
+    0.856 with ``gaussian``, 0.984 with ``box``, 0.987 with ``box`` and this blur);
+    the blur afterwards stands in for the ``gaussian`` filter of the other renders.
+
+    Args:
+        rgb: (H, W, 3) linear HDR radiance.
+        albedo, normals: (H, W, 3) auxiliary images of the same render (the first hit's
+            albedo in [0, 1] and shading normal in [-1, 1]), which keep the texture's
+            detail and the edges; noisy ones are fine (OIDN prefilters them).
+    Returns:
+        (H, W, 3) float32.
+    """
+    import pyoidn
+
+    def prep(a):
+        return None if a is None else np.ascontiguousarray(a, np.float32)
+
+    out = pyoidn.denoise(prep(np.maximum(rgb, 0.0)), prep(None if albedo is None else np.clip(albedo, 0.0, 1.0)),
+                         prep(None if normals is None else np.clip(normals, -1.0, 1.0)), hdr=True)
+    return gaussian_blur(out, blur_sigma_px)
+
+
+def gaussian_blur(img: np.ndarray, sigma_px: float) -> np.ndarray:
+    """(H, W[, C]) blurred over the image axes by a Gaussian of ``sigma_px`` (4 sigma wide;
+    the borders repeat the edge), float32; ``sigma_px`` 0 returns it as it is."""
+    a = np.asarray(img, np.float32)
+    if sigma_px <= 0:
+        return a
+    from scipy.ndimage import gaussian_filter
+
+    return gaussian_filter(a, (sigma_px, sigma_px) + (0,) * (a.ndim - 2), mode="nearest", truncate=4.0)

@@ -181,7 +181,8 @@ def quality(fit_dir: Path, spp: int = 1024) -> dict:
     lm = read_pts(fit_dir / "input_landmarks.pts", expected=68)
     box = face_crop(lm * cam.width_px / w, cam.width_px, cam.height_px)
     t0 = time.perf_counter()
-    recon, views = textured_views(model, p, cam, box, fd.texture, fd.extra_colors, spp=spp, seed=12345)
+    recon, views = textured_views(model, p, cam, box, fd.texture, fd.extra_colors, spp=spp, seed=12345,
+                                  reference=True)
     ref_s = time.perf_counter() - t0
     T = rep.REPORT_TILE
     shown = np.asarray(read_image(fit_dir / "novel_views.png"))

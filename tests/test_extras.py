@@ -135,3 +135,24 @@ def test_relit_render_carries_the_extras_colours(model, case):
     assert np.mean(d[~eyes] > 0.05) < 0.02
     with pytest.raises(ValueError, match="extra_colors"):
         render_textured(model, p, tex, spp=1, extra_colors=defaults[:10])
+
+
+def test_denoised_render_matches_many_samples(model, case):
+    """The novel views' denoised render (4 low-discrepancy samples, OIDN with albedo and
+    normals) is closer to 1024 samples than 128 independent ones are, and keeps the coverage."""
+    from mitsuface.imaging import denoiser_available
+    from mitsuface.render.relight import render_textured
+    from mitsuface.texture.extract import model_albedo_texture
+
+    if not denoiser_available():
+        pytest.skip("pyoidn is not installed")
+    p, truth, defaults, part, ex, ex0 = case
+    tex = model_albedo_texture(model, p.coefficients, 128)
+    ref, ref_a = render_textured(model, p, tex, spp=1024, seed=9, extra_colors=defaults)
+    den, den_a = render_textured(model, p, tex, spp=4, seed=1, extra_colors=defaults, denoised=True)
+    noisy, _ = render_textured(model, p, tex, spp=128, seed=1, extra_colors=defaults)
+    assert den.shape == ref.shape and den_a.shape == ref_a.shape and den.dtype == np.float32
+    face = ref_a > 0.99
+    err_den, err_noisy = (np.abs(x - ref)[face].mean() for x in (den, noisy))
+    assert err_den < err_noisy, (err_den, err_noisy)
+    assert np.abs(den_a - ref_a).mean() < 0.01

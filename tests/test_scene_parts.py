@@ -67,3 +67,30 @@ def test_parameter_files_with_the_old_envmap_fields_still_load():
     assert "envmap" not in d["illumination"]
     d["illumination"].update(envmap=None, envmap_scale=1.0)  # as files written before
     assert RenderParameters.from_dict(d).illumination == p.illumination
+
+
+def test_bounds_fix_the_scene_box_and_are_never_hit(variant):
+    """The bounds triangle (render/scene_parts.bounds) sets the scene's bounding box, whatever
+    the face's pose, and no ray hits it, not even one aimed at its diagonal."""
+    import mitsuba as mi
+
+    from mitsuface.render.scene_parts import BOUNDS_M, bounds, mesh
+
+    quad = mesh("q", np.array([[-0.1, -0.1, -1.0], [0.1, -0.1, -1.0], [0.1, 0.1, -1.0], [-0.1, 0.1, -1.0]]),
+                np.array([[0, 1, 2], [0, 2, 3]]))
+    scene = mi.load_dict({"type": "scene", "q": quad, "bounds": bounds()})
+    np.testing.assert_allclose(np.array(scene.bbox().min), BOUNDS_M[0])
+    np.testing.assert_allclose(np.array(scene.bbox().max), BOUNDS_M[1])
+    only = mi.load_dict({"type": "scene", "bounds": bounds()})
+    rng = np.random.default_rng(1)
+    n = 200_000
+    lo, hi = (np.asarray(c) for c in BOUNDS_M)
+    t = rng.random(n)
+    on_diagonal = lo + t[:, None] * (hi - lo)  # points of the degenerate triangle
+    o = rng.uniform(lo, hi, (n, 3))
+    d = on_diagonal - o
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    ray = mi.Ray3f(mi.Point3f(*(mi.Float(o[:, k].astype(np.float32)) for k in range(3))),
+                   mi.Vector3f(*(mi.Float(d[:, k].astype(np.float32)) for k in range(3))))
+    assert not only.ray_test(ray).numpy().any()
+    assert not only.ray_intersect(ray).is_valid().numpy().any()

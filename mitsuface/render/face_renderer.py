@@ -36,7 +36,7 @@ from ..model.morphable import MorphableModel
 from ..params import LUMINANCE_WEIGHTS, Camera, Material, RenderParameters
 from .albedo_source import AlbedoSource, VertexAlbedo, gather3
 from .drmodel import DrMorphableModel, rotation_dr
-from .scene_parts import principal_point_offsets, sensor
+from .scene_parts import bounds, principal_point_offsets, sensor
 from .shading import PBR_INTEGRATORS, RENDERERS, Shading, shading_for
 from .variables import SCENE_KEYS, VARIABLES, from_variables, to_variables
 
@@ -208,10 +208,11 @@ class FaceRenderer:
 
     def _scene_dict(self) -> dict:
         s = self.settings
+        face = self._mesh()
         return {"type": "scene", "integrator": self.shading.integrator(s),
                 "sensor": sensor(self.camera, s.spp, crop=s.crop, pixel_filter=s.pixel_filter,
                                  sample_border=s.integrator == "direct_projective"),
-                "face": self._mesh(), **self.shading.emitters()}
+                "face": face, "bounds": bounds(face.bsdf()), **self.shading.emitters()}
 
     def _parameter_keys(self) -> dict[str, str]:
         keys = dict(self.shading.light_keys)

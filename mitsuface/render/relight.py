@@ -22,16 +22,17 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from ..imaging import FILM_GAUSSIAN_SIGMA_PX
 from ..model.geometry import vertex_normals
 from ..model.morphable import MorphableModel
 from ..model.uv import UVLayout
 from ..params import Camera, RenderParameters, light_direction
 from .scene_file import FACE_ID, _rotation_y, head_extras, load_face_scene, write_face_ply
-from .scene_parts import CAVITY_MATERIAL, EXTRAS_MATERIAL, bitmap, integrator, mesh, principled, sensor
+from .scene_parts import CAVITY_MATERIAL, EXTRAS_MATERIAL, bitmap, bounds, integrator, mesh, principled, sensor
 from .scene_parts import lights as light_emitters
 
-__all__ = ["Light", "textured_head", "render_textured", "render_textured_in_scene", "EXTRAS_MATERIAL",
-           "CAVITY_MATERIAL"]
+__all__ = ["Light", "textured_head", "render_textured", "render_textured_in_scene", "denoised_render",
+           "DENOISER_AOVS", "EXTRAS_MATERIAL", "CAVITY_MATERIAL"]
 
 MM = 1.0e-3
 # EXTRAS_MATERIAL (eyeballs and teeth) and CAVITY_MATERIAL (the mouth cavity): the named
@@ -146,8 +147,8 @@ def _bsdf(texture: np.ndarray, material) -> mi.BSDF:
 def render_textured(model: MorphableModel, params: RenderParameters, texture: np.ndarray, *,
                     lights: list[Light] | None = None, envmap: str | None = None, envmap_scale: float = 1.0,
                     ambient: bool = True, camera: Camera | None = None, spp: int = 64, seed: int = 0,
-                    max_depth: int = 4, extras: bool = True,
-                    extra_colors: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                    max_depth: int = 4, extras: bool = True, extra_colors: np.ndarray | None = None,
+                    denoised: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Path-trace the textured reconstruction at ``params``' pose and camera.
 
     Args:
@@ -157,6 +158,10 @@ def render_textured(model: MorphableModel, params: RenderParameters, texture: np
         camera: the image (None: ``params.camera``).
         extras, extra_colors: eyeballs, mouth cavity and teeth, and their colours
             (:func:`textured_head`).
+        denoised: few samples, denoised (:func:`denoised_render`): ``spp`` rounded up to a
+            power of 4, low-discrepancy samples, the first hit's albedo and normal rendered
+            along, Intel Open Image Denoise.  Otherwise independent samples and Mitsuba's
+            ``gaussian`` pixel filter.
     Returns:
         (H, W, 3) linear RGB (the colour transform's gains applied, as the fit saw the
         photo) and (H, W) coverage.
@@ -170,14 +175,44 @@ def render_textured(model: MorphableModel, params: RenderParameters, texture: np
     if lights is None:
         lights = [Light(math.degrees(il.light_azimuth_rad), math.degrees(il.light_elevation_rad), il.directed_rgb)]
     directed = [(L.direction, il.directed_rgb if L.irradiance_rgb is None else L.irradiance_rgb) for L in lights]
+    bsdf = _bsdf(head.texture, params.material)
+    spp = _power_of_4(spp) if denoised else int(spp)
+    integ = integrator("path", max_depth)
     scene = mi.load_dict({
-        "type": "scene", "integrator": integrator("path", max_depth),
-        "sensor": sensor(cam, spp, pixel_filter="gaussian"),
-        **_head_shapes(head, lambda V: (V @ R.T + t) * MM, lambda N: N @ R.T, _bsdf(head.texture, params.material)),
+        "type": "scene", "integrator": {"type": "aov", "aovs": DENOISER_AOVS, "integrator": integ} if denoised else integ,
+        "sensor": sensor(cam, spp, pixel_filter="box" if denoised else "gaussian",
+                         sampler="ldsampler" if denoised else "independent"), "bounds": bounds(bsdf),
+        **_head_shapes(head, lambda V: (V @ R.T + t) * MM, lambda N: N @ R.T, bsdf),
         **light_emitters(il, g, directed=directed, ambient=ambient, envmap_file=envmap, envmap_scale=envmap_scale)})
     with dr.suspend_grad():
-        img = np.asarray(mi.render(scene, spp=int(spp), seed=int(seed)).numpy(), np.float32)
+        img = np.asarray(mi.render(scene, spp=spp, seed=int(seed)).numpy(), np.float32)
+    if denoised:
+        return denoised_render(img)
     return np.ascontiguousarray(img[..., :3]), np.ascontiguousarray(img[..., 3])
+
+
+DENOISER_AOVS = "alb:albedo,nn:sh_normal"
+"""The auxiliary images a denoised render is made with (Mitsuba's ``aov`` integrator around
+the path tracer): the first hit's albedo and shading normal, channels 4-6 and 7-9 after
+R, G, B, A."""
+
+
+def _power_of_4(spp: int) -> int:
+    """The smallest power of 4 >= ``spp`` (Mitsuba's ``ldsampler`` wants a square power of 2)."""
+    n = 1
+    while n < int(spp):
+        n *= 4
+    return n
+
+
+def denoised_render(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(rgb, alpha) of a render with the :data:`DENOISER_AOVS` (H, W, 10): the radiance
+    denoised with the albedo and normals (:func:`mitsuface.imaging.denoise`, which also
+    blurs it by the ``gaussian`` pixel filter's width), the coverage blurred alike."""
+    from ..imaging import denoise, gaussian_blur
+
+    rgb = denoise(img[..., :3], img[..., 4:7], img[..., 7:10])
+    return rgb, np.clip(gaussian_blur(img[..., 3], FILM_GAUSSIAN_SIGMA_PX), 0.0, 1.0)
 
 
 def render_textured_in_scene(model: MorphableModel, coefficients, texture: np.ndarray, scene_path, *, material,

@@ -31,7 +31,8 @@ from ..params import Camera, Illumination, Material
 
 __all__ = ["sensor", "principal_point_offsets", "crop_props", "lights", "directional", "constant", "envmap",
            "principled", "diffuse", "bitmap", "mesh", "integrator", "split_uv_seams", "MM", "LOOK_AT",
-           "NEAR_CLIP_M", "FAR_CLIP_M", "EXTRAS_MATERIAL", "CAVITY_MATERIAL", "SCAN_MATERIAL"]
+           "NEAR_CLIP_M", "FAR_CLIP_M", "EXTRAS_MATERIAL", "CAVITY_MATERIAL", "SCAN_MATERIAL", "bounds",
+           "BOUNDS_M"]
 
 MM = 1.0e-3
 """Metres per millimetre (mitsuface's geometry is in mm, Mitsuba's scenes in m)."""
@@ -65,7 +66,8 @@ def crop_props(crop) -> dict:
     return {"crop_offset_x": x0, "crop_offset_y": y0, "crop_width": w, "crop_height": h}
 
 
-def sensor(camera: Camera, spp: int, *, crop=None, pixel_filter: str = "box", sample_border: bool = False) -> dict:
+def sensor(camera: Camera, spp: int, *, crop=None, pixel_filter: str = "box", sample_border: bool = False,
+           sampler: str = "independent") -> dict:
     """The perspective sensor of ``camera`` (placed by :data:`LOOK_AT`), with an RGBA
     ``hdrfilm`` of the camera's size (alpha: coverage) and an ``independent`` sampler.
 
@@ -74,6 +76,8 @@ def sensor(camera: Camera, spp: int, *, crop=None, pixel_filter: str = "box", sa
         crop: (x0, y0, width, height) px: render only this window of the image.
         pixel_filter: the film's reconstruction filter (``box`` or ``gaussian``).
         sample_border: the film samples outside the image border (projective integrators).
+        sampler: Mitsuba's sampler (``independent``; ``ldsampler``, low discrepancy, for
+            renders that are denoised: it wants a power of 4 samples).
     """
     ppx, ppy = principal_point_offsets(camera)
     film = {"type": "hdrfilm", "width": camera.width_px, "height": camera.height_px, "pixel_format": "rgba",
@@ -82,7 +86,7 @@ def sensor(camera: Camera, spp: int, *, crop=None, pixel_filter: str = "box", sa
             "principal_point_offset_x": ppx, "principal_point_offset_y": ppy,
             "near_clip": NEAR_CLIP_M, "far_clip": FAR_CLIP_M,
             "to_world": mi.ScalarTransform4f().look_at(**LOOK_AT),
-            "film": film, "sampler": {"type": "independent", "sample_count": int(spp)}}
+            "film": film, "sampler": {"type": sampler, "sample_count": int(spp)}}
 
 
 # ------------------------------------------------------------------ lights
@@ -184,6 +188,36 @@ def mesh(name: str, positions_m: np.ndarray, triangles: np.ndarray, *, bsdf=None
         p["vertex_texcoords"] = mi.Float(np.asarray(uv).astype(np.float32).reshape(-1))
     if normals is not None:
         p["vertex_normals"] = mi.Float(np.asarray(normals).astype(np.float32).reshape(-1))
+    p.update()
+    return m
+
+
+BOUNDS_M = ((-5.0, -5.0, -20.0), (5.0, 5.0, 5.0))
+"""The box (min, max corners, metres, camera frame) that :func:`bounds` gives every face
+scene: 20 m in front of the camera, 5 m to each side."""
+
+
+def bounds(bsdf: mi.BSDF | None = None) -> mi.Mesh:
+    """An invisible mesh that fixes the scene's bounding box to :data:`BOUNDS_M`: one
+    degenerate (zero-area, never hit) triangle along the box's diagonal.
+
+    Mitsuba's ``constant`` and ``directional`` emitters bake the scene's bounding sphere
+    into every kernel that samples them (as literals: the length of their shadow rays), so
+    without it each pose of the face -- each novel view, each fit's starting shape --
+    compiled its own copy of the path tracer and of the fit's render kernels (1-2 s of LLVM
+    each), which Dr.Jit's kernel cache could not reuse.  With it, a scene's kernels depend
+    only on its camera, film and integrator.  A face outside the box only makes the box
+    larger again (renders stay right, kernels are compiled anew)."""
+    lo, hi = (np.asarray(c, np.float64) for c in BOUNDS_M)
+    if bsdf is None:
+        m = mi.Mesh("bounds", 3, 1, has_vertex_normals=False)
+    else:
+        props = mi.Properties()
+        props["bsdf"] = bsdf
+        m = mi.Mesh("bounds", 3, 1, props, has_vertex_normals=False)
+    p = mi.traverse(m)
+    p["vertex_positions"] = mi.Float(np.stack([lo, hi, lo]).astype(np.float32).reshape(-1))
+    p["faces"] = mi.UInt32(np.array([0, 1, 2], np.uint32))
     p.update()
     return m
 

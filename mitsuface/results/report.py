@@ -16,19 +16,34 @@ from ..model.morphable import MorphableModel
 from ..params import Camera, Pose, RenderParameters
 
 __all__ = ["report_image", "label_tile", "novel_view", "view_camera", "novel_views", "NOVEL_VIEW_AZIMUTHS_RAD",
-           "REPORT_TILE", "NOVEL_VIEW_SPP_FACTOR", "BACKGROUND"]
+           "REPORT_TILE", "NOVEL_VIEW_SPP_FACTOR", "DENOISED_VIEW_SPP_DIVISOR", "BACKGROUND", "view_sampling"]
 
 BACKGROUND = 0.18
 """Linear grey behind the novel views."""
 NOVEL_VIEW_SPP_FACTOR = 4
-"""The novel views (three report tiles) and the report's picture of the reconstruction are
-path-traced at this many times the outputs' ``spp``: at the default 32 the fitted ambient
-light left visible grain on the skin of the textured reconstruction (a sandpaper look); at
-128 it is gone for +1.3 s per tile on 2 cores (0.56 s -> 1.86 s, measured on the demo's fit)."""
+"""Without a denoiser (:func:`mitsuface.imaging.denoiser_available`) the novel views (three
+report tiles) and the report's picture of the reconstruction are path-traced at this many
+times the outputs' ``spp``: at the default 32 the fitted ambient light left visible grain on
+the skin of the textured reconstruction (a sandpaper look); at 128 it is gone for +1.3 s per
+tile on 2 cores (0.56 s -> 1.86 s, measured on the demo's fit)."""
+DENOISED_VIEW_SPP_DIVISOR = 8
+"""With the denoiser they are rendered at the outputs' ``spp`` / this, rounded up to a power
+of 4 (4 at the default 32), and denoised (:func:`mitsuface.render.relight.render_textured`'s
+``denoised``).  Measured on the demo's fit (SSIM against 1024 spp of the three views and the
+reconstruction tile, scripts/bench_wall.py): 128 spp as before 0.961; denoised 4 spp 0.991,
+16 spp 0.993; 2.6 s instead of 23 s for the four pictures on the loaded 2-core machine."""
 REPORT_TILE = 256
 """Side of the report's tiles and of the novel views (px)."""
 NOVEL_VIEW_AZIMUTHS_RAD = (-math.pi / 4, 0.0, math.pi / 4)
 """The novel views' azimuths."""
+
+
+def view_sampling(output_spp: int, *, denoiser: bool) -> tuple[int, bool]:
+    """(samples per pixel, denoised) of the novel views and the reconstruction's picture for
+    the outputs' ``output_spp`` (see :data:`DENOISED_VIEW_SPP_DIVISOR`)."""
+    if denoiser:
+        return max(1, -(-int(output_spp) // DENOISED_VIEW_SPP_DIVISOR)), True
+    return int(output_spp) * NOVEL_VIEW_SPP_FACTOR, False
 
 
 def novel_view(p: RenderParameters, azimuth_rad: float) -> RenderParameters:

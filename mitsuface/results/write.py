@@ -31,7 +31,8 @@ from ..texture.extras import ExtrasAlbedo
 from ..texture.multi import extract_from_fit, extras_from_fit, refine_from_fit
 from .compose import as_photo
 from .folder import SUMMARY_FILE, TEXTURE_FILES, TEXTURE_FORMAT, TEXTURE_VERSION, image_file, read_fit_folder
-from .report import NOVEL_VIEW_SPP_FACTOR, REPORT_TILE, novel_views, refresh_report, report_image, view_camera
+from .report import (NOVEL_VIEW_SPP_FACTOR, REPORT_TILE, novel_views, refresh_report, report_image, view_camera,
+                     view_sampling)
 
 __all__ = ["write_fit_folder", "write_texture_files", "fit_texture", "redo_fit_texture", "OUTPUT_RESOLUTION"]
 
@@ -116,7 +117,7 @@ def _photo_files(model: MorphableModel, photo, p: RenderParameters, i: int, hist
     resid = np.abs(rgb - photo_small) * alpha[..., None]
     t_views = time.perf_counter()
     if textured is not None:  # the reconstruction: extracted texture, eyes, mouth and teeth, path traced
-        recon, views = textured_views(model, p, cam, box, *textured, spp=spp * NOVEL_VIEW_SPP_FACTOR, seed=i)
+        recon, views = textured_views(model, p, cam, box, *textured, spp=spp, seed=i)
     else:
         vcam = view_camera(model, p)
         view_spp = spp * NOVEL_VIEW_SPP_FACTOR
@@ -141,21 +142,30 @@ def _photo_files(model: MorphableModel, photo, p: RenderParameters, i: int, hist
 
 
 def textured_views(model: MorphableModel, p: RenderParameters, cam, box, tex: np.ndarray, extra, *, spp: int,
-                   seed: int):
-    """The textured reconstruction (extracted texture, eyes, mouth and teeth), path traced at
-    ``spp``: (its picture in the report's tile, the face box's view in ``cam`` at
+                   seed: int, reference: bool = False):
+    """The textured reconstruction (extracted texture, eyes, mouth and teeth), path traced:
+    (its picture in the report's tile, the face box's view in ``cam`` at
     :data:`~mitsuface.results.report.REPORT_TILE` px, as (rgb, alpha); the novel views).
-    Both show the camera's offsets and contrast (a grey photo gives grey views)."""
+    Both show the camera's offsets and contrast (a grey photo gives grey views).
+
+    ``spp`` is the outputs' (:func:`~mitsuface.results.report.view_sampling` says how many
+    the pictures get, and whether they are denoised); ``reference``: path traced at ``spp``
+    itself, not denoised (the benchmark's reference)."""
+    from ..imaging import denoiser_available
     from ..render.relight import render_textured
 
+    vspp, denoised = (spp, False) if reference else view_sampling(spp, denoiser=denoiser_available())
     vcam = view_camera(model, p)
 
+    def render(q, camera):
+        return render_textured(model, q, tex, camera=camera, spp=vspp, seed=seed, extra_colors=extra,
+                               denoised=denoised)
+
     def view(q):
-        v_rgb, v_alpha = render_textured(model, q, tex, camera=vcam, spp=spp, seed=seed, extra_colors=extra)
+        v_rgb, v_alpha = render(q, vcam)
         return as_photo(v_rgb, p), v_alpha
 
-    tcam = cam.window(box[0], box[1], box[2], box[2]).scaled(REPORT_TILE)
-    r_rgb, r_alpha = render_textured(model, p, tex, camera=tcam, spp=spp, seed=seed, extra_colors=extra)
+    r_rgb, r_alpha = render(p, cam.window(box[0], box[1], box[2], box[2]).scaled(REPORT_TILE))
     return (as_photo(r_rgb, p), r_alpha), novel_views(view, p, vcam)
 
 
@@ -296,7 +306,7 @@ def _refresh_pictures(model: MorphableModel, fd, folder: Path, tex: np.ndarray, 
         summary = json.loads((Path(fd.path) / SUMMARY_FILE).read_text())
     except (OSError, ValueError):
         summary = {}
-    spp = int(summary.get("output_spp", 32)) * NOVEL_VIEW_SPP_FACTOR
+    spp = int(summary.get("output_spp", 32))
     for i, (photo, p) in enumerate(zip(fd.photos, fd.params)):
         report_path = folder / image_file("report.png", i)
         if photo is None or not report_path.is_file():
