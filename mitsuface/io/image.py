@@ -231,6 +231,12 @@ def _check_rgb(rgb, what: str = "image") -> np.ndarray:
     return a
 
 
+PNG_COMPRESS_LEVEL = 3
+"""zlib level of the PNGs written (Pillow's default is 6): measured on a fit folder's
+1024^2 albedo 0.093 s and 421 KB against 0.275 s and 345 KB (lit.png 0.10 s / 578 KB
+against 0.26 s / 499 KB; level 1: 0.07 s / 464 KB); the pixels are the same."""
+
+
 def write_png(path, linear_rgb) -> Path:
     """Write linear RGB as an 8-bit sRGB PNG (clipped to [0, 1], encoded by :func:`to_srgb8`).
 
@@ -250,7 +256,7 @@ def write_png(path, linear_rgb) -> Path:
     data = to_srgb8(a)
     path = Path(path)
     with atomic_output(path, ".png") as tmp:
-        Image.fromarray(data, "RGB").save(tmp, format="PNG")
+        Image.fromarray(data, "RGB").save(tmp, format="PNG", compress_level=PNG_COMPRESS_LEVEL)
     return path
 
 
