@@ -49,7 +49,7 @@ from .maps import bake_vertex_data, fill_empty_texels, texel_map
 from .symmetry import mirror_texels
 
 __all__ = ["ExtractionSettings", "TextureExtraction", "extract_texture", "blend_extractions",
-           "sample_bilinear", "model_albedo_texture"]
+           "sample_bilinear", "BilinearTaps", "model_albedo_texture"]
 
 LUM = np.asarray(LUMINANCE_WEIGHTS, np.float64)
 
@@ -165,19 +165,35 @@ class TextureExtraction:
     seconds: float
 
 
+class BilinearTaps:
+    """The four taps and weights of bilinear samples at continuous pixel coordinates (pixel
+    (i, j) has its centre at (j + 0.5, i + 0.5); clamped at the borders) of images of size
+    ``(H, W)``, computed once for several images (the extraction samples four at the
+    ambient render's positions of its texels)."""
+
+    def __init__(self, size: tuple[int, int], x: np.ndarray, y: np.ndarray):
+        H, W = size
+        self.size = (int(H), int(W))
+        fx = np.clip(np.asarray(x, np.float64) - 0.5, 0, W - 1)
+        fy = np.clip(np.asarray(y, np.float64) - 0.5, 0, H - 1)
+        self.x0, self.y0 = np.floor(fx).astype(np.int64), np.floor(fy).astype(np.int64)
+        self.x1, self.y1 = np.minimum(self.x0 + 1, W - 1), np.minimum(self.y0 + 1, H - 1)
+        self.ax, self.ay = fx - self.x0, fy - self.y0
+
+    def __call__(self, img: np.ndarray) -> np.ndarray:
+        """The samples of (H, W[, C]) ``img``: (N[, C])."""
+        I = np.asarray(img)
+        if I.shape[:2] != self.size:
+            raise ValueError(f"an image of {I.shape[:2]} for taps of {self.size}")
+        ax, ay = (self.ax[:, None], self.ay[:, None]) if I.ndim == 3 else (self.ax, self.ay)
+        x0, y0, x1, y1 = self.x0, self.y0, self.x1, self.y1
+        return ((I[y0, x0] * (1 - ax) + I[y0, x1] * ax) * (1 - ay) + (I[y1, x0] * (1 - ax) + I[y1, x1] * ax) * ay)
+
+
 def sample_bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Bilinear samples of (H, W[, C]) at continuous pixel coordinates (pixel (i, j) has
     its centre at (j + 0.5, i + 0.5)); clamped at the borders."""
-    H, W = img.shape[:2]
-    fx = np.clip(np.asarray(x, np.float64) - 0.5, 0, W - 1)
-    fy = np.clip(np.asarray(y, np.float64) - 0.5, 0, H - 1)
-    x0, y0 = np.floor(fx).astype(np.int64), np.floor(fy).astype(np.int64)
-    x1, y1 = np.minimum(x0 + 1, W - 1), np.minimum(y0 + 1, H - 1)
-    ax, ay = fx - x0, fy - y0
-    if img.ndim == 3:
-        ax, ay = ax[:, None], ay[:, None]
-    I = np.asarray(img)
-    return ((I[y0, x0] * (1 - ax) + I[y0, x1] * ax) * (1 - ay) + (I[y1, x0] * (1 - ax) + I[y1, x1] * ax) * ay)
+    return BilinearTaps(np.asarray(img).shape[:2], x, y)(img)
 
 
 def model_albedo_texture(model: MorphableModel, coefficients, resolution: int = 1024) -> np.ndarray:
@@ -224,7 +240,7 @@ def extract_texture(model: MorphableModel, image: np.ndarray, params: RenderPara
     R, ids = tm.resolution, tm.ids
     c = params.coefficients
     P, N, seen, lit, xy, photo = _texel_geometry(model, params, tm, img)
-    S, B, alpha, acam, axy = _texel_shading(model, params, P, N, lit, xy, (W, H), renderer, s, seed)
+    S, B, alpha, acam, taps = _texel_shading(model, params, P, N, lit, xy, (W, H), renderer, s, seed)
     M = np.clip(tm.interpolate(np.clip(model.colors(c), 0, 1), ids), 0, 1)
     # undo the colour transform
     ct = params.color_transform
@@ -236,7 +252,7 @@ def extract_texture(model: MorphableModel, image: np.ndarray, params: RenderPara
         rho = M * (num / den)[:, None]
     else:
         rho = (_undo_contrast(y, ct.contrast) - B) / np.maximum(S, 1e-6)
-    conf = _texel_confidence(P, N, seen, S, alpha, acam, axy, landmarks, W, s)
+    conf = _texel_confidence(P, N, seen, S, alpha, acam, taps, landmarks, W, s)
     conf *= ~_clipped(img, xy, s.clip_low, s.clip_high)
     bad = ~np.all(np.isfinite(rho), axis=1)
     rho = np.where(bad[:, None], M, rho)
@@ -283,7 +299,7 @@ def _texel_geometry(model: MorphableModel, params: RenderParameters, tm, img: np
 def _texel_shading(model, params, P, N, lit, xy, size, renderer: str, s: ExtractionSettings, seed: int):
     """(S, B): the shading and the specular term per texel (the directed light per texel, the
     ambient in image space), the coverage of the ambient render, its camera and the texels'
-    positions in it."""
+    bilinear taps in it (:class:`BilinearTaps`)."""
     from ..render.texture_queries import ambient_shading_images, directed_shading
 
     W, H = size
@@ -293,24 +309,24 @@ def _texel_shading(model, params, P, N, lit, xy, size, renderer: str, s: Extract
     acam = params.camera.scaled(max(1, int(round(W * scale))), max(1, int(round(H * scale))))
     S_amb_img, B_amb_img, alpha = ambient_shading_images(model, params, acam, renderer=renderer,
                                                          spp=s.ambient_spp, seed=seed)
-    ax, ay = xy[:, 0] * acam.width_px / W, xy[:, 1] * acam.height_px / H
-    S = S_dir + sample_bilinear(S_amb_img, ax, ay)
-    B = B_dir + sample_bilinear(B_amb_img, ax, ay)
-    return S, B, alpha, acam, (ax, ay)
+    taps = BilinearTaps(alpha.shape, xy[:, 0] * acam.width_px / W, xy[:, 1] * acam.height_px / H)
+    S = S_dir + taps(S_amb_img)
+    B = B_dir + taps(B_amb_img)
+    return S, B, alpha, acam, taps
 
 
-def _texel_confidence(P, N, seen, S, alpha, acam, axy, landmarks, W: int, s: ExtractionSettings) -> np.ndarray:
+def _texel_confidence(P, N, seen, S, alpha, acam, taps, landmarks, W: int, s: ExtractionSettings) -> np.ndarray:
     """The confidence of each texel's division: seen, facing the camera, away from the
-    silhouette and the face region's border, and well lit."""
-    ax, ay = axy
+    silhouette and the face region's border, and well lit (``taps``: the texels' bilinear
+    taps in the ambient render, :class:`BilinearTaps`)."""
     v = -P / np.maximum(np.linalg.norm(P, axis=1, keepdims=True), 1e-9)
     conf = seen.astype(np.float64) * _ramp(np.einsum("ij,ij->i", N, v), *s.view_cos)
     face_px = _face_size_px(alpha, landmarks, acam.width_px / W)
     r_border = max(1, int(round(s.border_fraction * face_px)))
-    conf *= sample_bilinear(soft_border(alpha > 0.5, r_border), ax, ay)
+    conf *= taps(soft_border(alpha > 0.5, r_border))
     if s.use_face_region and landmarks is not None:
         region = face_region_mask(np.asarray(landmarks) * acam.width_px / W, acam.width_px, acam.height_px)
-        conf *= sample_bilinear(soft_border(region > 0.5, r_border), ax, ay)
+        conf *= taps(soft_border(region > 0.5, r_border))
     SL = S @ LUM
     med = float(np.median(SL[conf > 0])) if np.any(conf > 0) else 1.0
     return conf * _ramp(SL / max(med, 1e-9), *s.shading_fraction)
@@ -322,7 +338,7 @@ def _confident_texels(model: MorphableModel, tm, raw, conf_full, Mtex, extracted
     R, ids = tm.resolution, tm.ids
     w = _outlier_weight(raw.reshape(R, R, 3), conf_full.reshape(R, R), Mtex.reshape(R, R, 3), s).reshape(-1)
     if model.has_ibug68:  # lashes, the eyes' openings, nostrils and the mouth are dark by nature
-        w[ids] = np.maximum(w[ids], feature_exemption(model, tm.interpolate(model.shape.mean.reshape(-1, 3), ids)))
+        w[ids] = np.maximum(w[ids], _texel_feature_exemption(model, tm))
     seen_region = conf_full.reshape(R, R) > 0
     conf_full = conf_full * w
     if s.detached_fraction > 0:
@@ -409,6 +425,20 @@ FEATURE_RADIUS_MM = (4.0, 7.0)
 at the second (a hard edge at 7 mm drew dark discs on the demo's forehead where its fringe
 of hair crossed the brows' ends: hair inside the circles kept full confidence, hair
 outside it none)."""
+
+
+_EXEMPTIONS: dict[tuple[str, int], np.ndarray] = {}
+""":func:`feature_exemption` of the covered texels by (model id, resolution): it depends only
+on the model's mean shape and the UV layout (0.3-0.7 s at 1024^2; a batch worker computes it once)."""
+
+
+def _texel_feature_exemption(model: MorphableModel, tm) -> np.ndarray:
+    key = (model.id, int(tm.resolution))
+    if key not in _EXEMPTIONS:
+        if len(_EXEMPTIONS) > 3:
+            _EXEMPTIONS.clear()
+        _EXEMPTIONS[key] = feature_exemption(model, tm.interpolate(model.shape.mean.reshape(-1, 3), tm.ids))
+    return _EXEMPTIONS[key]
 
 
 def feature_exemption(model: MorphableModel, points_mm: np.ndarray) -> np.ndarray:
