@@ -11,7 +11,7 @@ import numpy as np
 from .model.geometry import convex_hull_2d
 
 __all__ = ["resize_image", "crop_square", "paste_square", "face_crop", "face_region_mask", "box_blur", "soft_border",
-           "composite", "denoise", "denoiser_available", "gaussian_blur", "FILM_GAUSSIAN_SIGMA_PX"]
+           "composite", "denoise", "denoiser_available", "gaussian_blur", "widen_to_steps", "FILM_GAUSSIAN_SIGMA_PX"]
 
 FILM_GAUSSIAN_SIGMA_PX = 0.5
 """The standard deviation (px) of Mitsuba's ``gaussian`` reconstruction filter: a denoised
@@ -183,3 +183,13 @@ def gaussian_blur(img: np.ndarray, sigma_px: float) -> np.ndarray:
     from scipy.ndimage import gaussian_filter
 
     return gaussian_filter(a, (sigma_px, sigma_px) + (0,) * (a.ndim - 2), mode="nearest", truncate=4.0)
+
+
+def widen_to_steps(a0: int, n: int, size: int, step: int) -> tuple[int, int]:
+    """The pixel interval [a0, a0 + n) of [0, size) widened to a length that is a multiple
+    of ``step`` (at most ``size``), centred on it and moved inside [0, size): (start, length).
+    Render windows are sized so: Mitsuba bakes the image size into the render kernels, and
+    windows of a few sizes share them."""
+    step = max(int(step), 1)
+    m = min(int(size), -(-int(n) // step) * step)
+    return max(0, min(int(a0) - (m - int(n)) // 2, int(size) - m)), m

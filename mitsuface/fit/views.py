@@ -24,7 +24,7 @@ from typing import Sequence
 import drjit as dr
 import numpy as np
 
-from ..imaging import resize_image
+from ..imaging import resize_image, widen_to_steps
 from ..model.morphable import MorphableModel
 from ..params import Camera, RenderParameters
 from .albedo_ratio import smooth_log_albedo_ratio
@@ -33,7 +33,7 @@ from .schedule import EnergyWeights, Stage
 from .variables import FitVariables, masked_renderer_dict
 
 __all__ = ["StageView", "prepare_views", "write_views", "counting_window", "level_of_detail", "occlusion_mask",
-           "LOD_VERTICES_PER_PIXEL", "ALBEDO_RATIO_SPP"]
+           "LOD_VERTICES_PER_PIXEL", "ALBEDO_RATIO_SPP", "WINDOW_STEP_FRACTION"]
 
 LOD_VERTICES_PER_PIXEL = 0.5
 """Vertices of the mesh a stage renders per pixel of its (square) resolution: at 64 px
@@ -92,19 +92,32 @@ def level_of_detail(model: MorphableModel, resolution: int) -> MorphableModel:
     return _LODS[key]
 
 
-def counting_window(valid: np.ndarray, margin: int = 2) -> tuple[int, int, int, int]:
+WINDOW_STEP_FRACTION = 1 / 16
+"""The counting window's sides are rounded up to multiples of this fraction of the stage's
+resolution (16 px at 256, 4 at 64; :func:`counting_window`): Mitsuba bakes the image size
+into the render kernels, so a window of every photo's own size compiled every stage's
+kernels anew for each photo (10-17 kernels, 14-18 s of LLVM per job in a warm batch worker
+on the loaded 2-core machine); with the steps the photos of a batch share a few sizes (the
+8 synthetic faces of scripts/bench_batch.py and the demo: 2 sizes per stage at 256 and 64 px,
+3 at 128), for 5 % more rendered pixels (of weight 0) at 64 and 256 px, 13 % at 128."""
+
+
+def counting_window(valid: np.ndarray, margin: int = 2, step: int = 1) -> tuple[int, int, int, int]:
     """The box ``(x0, y0, width, height)`` of the pixels that can count in E_I (``valid``
-    > 0), widened by ``margin`` px: the fit renders only this window (with the default
-    face crop about a third of the image: the rest has weight 0 and cost full rays).
-    The margin keeps the one-pixel erosion of the coverage (``interior``) exact at the
-    window's edge."""
+    > 0), widened by ``margin`` px and then to sides that are multiples of ``step`` (at most
+    the image's; centred on the box, inside the image): the fit renders only this window
+    (with the default face crop about a third of the image: the rest has weight 0 and cost
+    full rays).  The margin keeps the one-pixel erosion of the coverage (``interior``) exact
+    at the window's edge; the pixels the steps add have weight 0 too."""
     ys, xs = np.nonzero(np.asarray(valid) > 0)
     H, W = valid.shape
     if not len(xs):
         return (0, 0, W, H)
     x0, y0 = max(0, int(xs.min()) - margin), max(0, int(ys.min()) - margin)
     x1, y1 = min(W, int(xs.max()) + 1 + margin), min(H, int(ys.max()) + 1 + margin)
-    return (x0, y0, max(x1 - x0, 1), max(y1 - y0, 1))
+    x0, w = widen_to_steps(x0, max(x1 - x0, 1), W, step)
+    y0, h = widen_to_steps(y0, max(y1 - y0, 1), H, step)
+    return (x0, y0, w, h)
 
 
 def _robust_sigma(rgb: np.ndarray, target: np.ndarray, weight: np.ndarray, floor: float) -> float:
@@ -238,7 +251,7 @@ def _prepare_view(model: MorphableModel, tgt, p: RenderParameters, ti: int, stag
                   renderer_name: str) -> tuple[StageView, dict]:
     """Image ``ti``'s view of the stage and its starting variables (steps 1-8 of the module docstring)."""
     cam, img, valid = _stage_images(tgt, stage)
-    window = counting_window(valid)
+    window = counting_window(valid, step=max(1, round(WINDOW_STEP_FRACTION * max(cam.width_px, cam.height_px))))
     mesh_model = _mesh_model(model, stage)
     r = _renderer(renderers, ti, cam, stage, window, mesh_model, renderer_name)
     r.set_material(p)

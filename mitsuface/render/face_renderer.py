@@ -71,7 +71,8 @@ class RenderSettings:
         n_shape, n_color, n_expression: components carried in Dr.Jit (None = all).
         segmented: per-segment shape and colour coefficients.
         crop: ``(x0, y0, width, height)``: render only this window of the camera's image
-            (Mitsuba's film crop; the fit renders only the box of the pixels that count).
+            (as a camera of its own, :attr:`FaceRenderer.sensor_camera`; the fit renders only the
+            box of the pixels that count).
             Images in and out of the renderer then have the window's size.
     """
 
@@ -170,14 +171,19 @@ class FaceRenderer:
         self.albedo.prepare(model)
         self.dm = _device_model(model, settings)
         self.n_segments = self.dm.n_segments if settings.segmented else 0
-        self.scene = mi.load_dict(self._scene_dict())
-        self.params = mi.traverse(self.scene)
-        self._keys = self._parameter_keys()
         x0, y0, w, h = settings.crop if settings.crop is not None else (0, 0, camera.width_px, camera.height_px)
         if x0 + w > camera.width_px or y0 + h > camera.height_px:
             raise ValueError(f"crop {settings.crop} exceeds the {camera.width_px}x{camera.height_px} image")
         self.window = (x0, y0, w, h)
         """The rendered window (x0, y0, width, height) of the camera's image."""
+        self.sensor_camera = camera.window(x0, y0, w, h) if settings.crop is not None else camera
+        """The camera of the window: the sensor renders it as a whole image, not through a
+        film crop, whose offset and size Mitsuba bakes into every render kernel (each photo's
+        window then compiled its own kernels); its field of view and principal point are scene
+        parameters (opaque values, written by :meth:`update`)."""
+        self.scene = mi.load_dict(self._scene_dict())
+        self.params = mi.traverse(self.scene)
+        self._keys = self._parameter_keys()
         self._pix = dr.arange(mi.UInt32, w * h)
         ids = self.albedo.vertex_ids
         self._split_ids = None if ids is None else mi.UInt32(np.asarray(ids, np.uint32))
@@ -210,7 +216,7 @@ class FaceRenderer:
         s = self.settings
         face = self._mesh()
         return {"type": "scene", "integrator": self.shading.integrator(s),
-                "sensor": sensor(self.camera, s.spp, crop=s.crop, pixel_filter=s.pixel_filter,
+                "sensor": sensor(self.sensor_camera, s.spp, pixel_filter=s.pixel_filter,
                                  sample_border=s.integrator == "direct_projective"),
                 "face": face, "bounds": bounds(face.bsdf()), **self.shading.emitters()}
 
@@ -271,7 +277,7 @@ class FaceRenderer:
         Returns:
             The camera-frame vertex positions (mm) when the geometry was written, else None.
         """
-        k, cam = self._keys, self.camera
+        k, cam = self._keys, self.sensor_camera
         keys = VARIABLE_WRITES if keys is None else frozenset(keys)
         P = None
         if keys & GEOMETRY_KEYS:

@@ -178,17 +178,34 @@ def render_textured(model: MorphableModel, params: RenderParameters, texture: np
     bsdf = _bsdf(head.texture, params.material)
     spp = _power_of_4(spp) if denoised else int(spp)
     integ = integrator("path", max_depth)
+    if denoised:
+        integ = {"type": "aov", "aovs": DENOISER_AOVS, "integrator": integ}
     scene = mi.load_dict({
-        "type": "scene", "integrator": {"type": "aov", "aovs": DENOISER_AOVS, "integrator": integ} if denoised else integ,
+        "type": "scene", "integrator": integ,
         "sensor": sensor(cam, spp, pixel_filter="box" if denoised else "gaussian",
                          sampler="ldsampler" if denoised else "independent"), "bounds": bounds(bsdf),
         **_head_shapes(head, lambda V: (V @ R.T + t) * MM, lambda N: N @ R.T, bsdf),
         **light_emitters(il, g, directed=directed, ambient=ambient, envmap_file=envmap, envmap_scale=envmap_scale)})
+    _opaque_intrinsics(scene)
     with dr.suspend_grad():
         img = np.asarray(mi.render(scene, spp=spp, seed=int(seed)).numpy(), np.float32)
     if denoised:
         return denoised_render(img)
     return np.ascontiguousarray(img[..., :3]), np.ascontiguousarray(img[..., 3])
+
+
+SENSOR_INTRINSICS = ("sensor.x_fov", "sensor.principal_point_offset_x", "sensor.principal_point_offset_y")
+
+
+def _opaque_intrinsics(scene: mi.Scene) -> None:
+    """The sensor's field of view and principal point written again as scene parameters, so
+    that they are opaque values and not constants of the render kernel: each novel view, the
+    report's tile and the extras' window of every photo has its own, and the path tracer
+    was compiled for each (1-2 s of LLVM, every photo)."""
+    p = mi.traverse(scene)
+    for k in SENSOR_INTRINSICS:
+        p[k] = mi.Float(float(p[k][0]) if dr.width(p[k]) else float(p[k]))
+    p.update()
 
 
 DENOISER_AOVS = "alb:albedo,nn:sh_normal"

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..imaging import widen_to_steps
 from ..model.geometry import distance_to_polyline, inside_polygon, vertex_normals
 from ..model.morphable import MorphableModel
 from ..params import Camera, RenderParameters, project_landmarks, project_points
@@ -42,6 +43,10 @@ __all__ = ["ExtrasAlbedo", "extract_extras", "blend_extras", "OUTLINES"]
 OUTLINES = {0: tuple(range(36, 42)), 1: tuple(range(42, 48)), 2: tuple(range(60, 68)), 3: tuple(range(60, 68))}
 """The iBUG-68 outline in the photo that each part (right eye, left eye, mouth cavity,
 teeth) is seen through."""
+
+WINDOW_STEP_PX = 16
+"""The correction's render window has sides in multiples of this (see
+:func:`mitsuface.imaging.widen_to_steps`)."""
 
 OUTLINE_MARGIN = 0.25
 """Distance inside the outline (fraction of the opening's height: the lids' or the lips'
@@ -112,12 +117,14 @@ def _corrected(model, params: RenderParameters, texture, rho, conf, Cx, y, xy, g
     # render the photo's own colours where it sees the extras (not the blend with the
     # defaults, which would make the ratio overshoot at partial confidence)
     seen_colors = np.where((conf > 0)[:, None], rho, Cx)
-    # only the window around the seen vertices is rendered (the same camera, cropped)
+    # only the window around the seen vertices is rendered (the same camera, cropped), its
+    # sides in steps of WINDOW_STEP_PX (one render kernel for most photos)
     sel = xy[conf > 0]
     x0, y0 = (int(max(0, np.floor(v) - 4)) for v in sel.min(0))
     x1, y1 = int(min(W, np.ceil(sel[:, 0].max()) + 4)), int(min(H, np.ceil(sel[:, 1].max()) + 4))
+    (x0, w), (y0, h) = widen_to_steps(x0, x1 - x0, W, WINDOW_STEP_PX), widen_to_steps(y0, y1 - y0, H, WINDOW_STEP_PX)
     cx, cy = cam.principal_point
-    window = Camera(x1 - x0, y1 - y0, cam.focal_px, (cx - x0, cy - y0))
+    window = Camera(w, h, cam.focal_px, (cx - x0, cy - y0))
     rgb, _ = render_textured(model, params, texture, camera=window, spp=spp, seed=seed + 7, extra_colors=seen_colors)
     r = sample_bilinear(rgb, xy[:, 0] - x0, xy[:, 1] - y0) / np.asarray(ct.gains, np.float64)[None]
     if grey:
