@@ -176,17 +176,19 @@ class BilinearTaps:
         self.size = (int(H), int(W))
         fx = np.clip(np.asarray(x, np.float64) - 0.5, 0, W - 1)
         fy = np.clip(np.asarray(y, np.float64) - 0.5, 0, H - 1)
-        self.x0, self.y0 = np.floor(fx).astype(np.int64), np.floor(fy).astype(np.int64)
-        self.x1, self.y1 = np.minimum(self.x0 + 1, W - 1), np.minimum(self.y0 + 1, H - 1)
-        self.ax, self.ay = fx - self.x0, fy - self.y0
+        x0, y0 = np.floor(fx), np.floor(fy)
+        self.ax, self.ay = fx - x0, fy - y0
+        self.x0, self.y0 = x0.astype(np.int32), y0.astype(np.int32)  # (int32: the taps are kept)
 
     def __call__(self, img: np.ndarray) -> np.ndarray:
         """The samples of (H, W[, C]) ``img``: (N[, C])."""
         I = np.asarray(img)
+        H, W = self.size
         if I.shape[:2] != self.size:
             raise ValueError(f"an image of {I.shape[:2]} for taps of {self.size}")
         ax, ay = (self.ax[:, None], self.ay[:, None]) if I.ndim == 3 else (self.ax, self.ay)
-        x0, y0, x1, y1 = self.x0, self.y0, self.x1, self.y1
+        x0, y0 = self.x0, self.y0
+        x1, y1 = np.minimum(x0 + 1, W - 1), np.minimum(y0 + 1, H - 1)
         return ((I[y0, x0] * (1 - ax) + I[y0, x1] * ax) * (1 - ay) + (I[y1, x0] * (1 - ax) + I[y1, x1] * ax) * ay)
 
 
@@ -258,6 +260,7 @@ def extract_texture(model: MorphableModel, image: np.ndarray, params: RenderPara
     rho = np.where(bad[:, None], M, rho)
     conf[bad] = 0.0
     rho = np.clip(rho, 0.0, 1.0)
+    del P, N, S, B, y, xy, taps, alpha  # (N, 3) float64 each: 19 MB at 1024^2, not needed below
 
     def full(values, dtype=np.float64):
         out = np.zeros((R * R,) + values.shape[1:], dtype)

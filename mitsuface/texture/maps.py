@@ -7,7 +7,6 @@ cached per (model id, resolution) in this process.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import cached_property
 
 import numpy as np
 
@@ -42,30 +41,18 @@ class TexelMap:
         R = self.resolution
         return (self.triangle >= 0).reshape(R, R)
 
-    @cached_property
+    @property
     def ids(self) -> np.ndarray:
-        """Flat ids of the covered texels (read-only)."""
-        ids = np.nonzero(self.triangle >= 0)[0]
-        ids.flags.writeable = False
-        return ids
-
-    @cached_property
-    def _corners(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The covered texels' triangle corners (model vertex ids, 3 x (N,)) and their
-        barycentrics (N, 3) float64: :meth:`interpolate` looks them up once (an extraction
-        interpolates four per-vertex arrays)."""
-        tri = self.layout.model_triangles[self.triangle[self.ids]]
-        return tri[:, 0].copy(), tri[:, 1].copy(), tri[:, 2].copy(), self.bary[self.ids].astype(np.float64)
+        """Flat ids of the covered texels."""
+        return np.nonzero(self.triangle >= 0)[0]
 
     def interpolate(self, per_vertex: np.ndarray, ids: np.ndarray | None = None) -> np.ndarray:
         """Per model vertex (n, C) -> per texel (len(ids), C) by barycentrics."""
+        ids = self.ids if ids is None else ids
+        tri = self.layout.model_triangles[self.triangle[ids]]
+        b = self.bary[ids].astype(np.float64)
         X = np.asarray(per_vertex, np.float64)
-        if ids is None or ids is self.ids:
-            t0, t1, t2, b = self._corners
-        else:
-            tri = self.layout.model_triangles[self.triangle[ids]]
-            t0, t1, t2, b = tri[:, 0], tri[:, 1], tri[:, 2], self.bary[ids].astype(np.float64)
-        return (X[t0] * b[:, 0:1] + X[t1] * b[:, 1:2] + X[t2] * b[:, 2:3])
+        return (X[tri[:, 0]] * b[:, 0:1] + X[tri[:, 1]] * b[:, 1:2] + X[tri[:, 2]] * b[:, 2:3])
 
 
 def texel_map(model: MorphableModel, resolution: int = 1024) -> TexelMap:
