@@ -156,3 +156,14 @@ def test_denoised_render_matches_many_samples(model, case):
     err_den, err_noisy = (np.abs(x - ref)[face].mean() for x in (den, noisy))
     assert err_den < err_noisy, (err_den, err_noisy)
     assert np.abs(den_a - ref_a).mean() < 0.01
+
+
+def test_view_sampling_follows_the_outputs_spp():
+    """The novel views: --spp / 8 samples rounded up to a power of 4 and denoised, or, without
+    the denoiser, 4 x --spp path traced as before."""
+    from mitsuface.render.relight import _power_of_4
+    from mitsuface.results.report import view_sampling
+
+    assert view_sampling(32, denoiser=True) == (4, True)
+    assert view_sampling(32, denoiser=False) == (128, False)
+    assert [_power_of_4(view_sampling(s, denoiser=True)[0]) for s in (1, 8, 33, 128, 129)] == [1, 1, 16, 16, 64]
