@@ -43,9 +43,10 @@ import tempfile
 import time
 from pathlib import Path
 
+import benchkit
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = benchkit.ROOT
 FLOOR = ROOT.parent / "shared" / "bench" / "mitsuba_floor.py"
 FLOOR_TARGET_MS = 140.0
 """The issue's targets are stated at this floor; times are scaled by floor / this."""
@@ -144,32 +145,16 @@ def table(res: dict, floor: float) -> list[str]:
 
 
 # ------------------------------------------------------------------ quality
-def ssim(a: np.ndarray, b: np.ndarray) -> float:
-    """Mean SSIM of two (H, W, 3) images in [0, 1] (Gaussian window sigma 1.5, 11 taps)."""
-    from scipy.ndimage import gaussian_filter
-
-    x, y = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    c1, c2 = 0.01 ** 2, 0.03 ** 2
-
-    def f(v):
-        return gaussian_filter(v, (1.5, 1.5, 0), truncate=3.5)
-
-    mx, my = f(x), f(y)
-    sxx, syy, sxy = f(x * x) - mx * mx, f(y * y) - my * my, f(x * y) - mx * my
-    return float(np.mean(((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx * mx + my * my + c1) * (sxx + syy + c2))))
-
-
 def quality(fit_dir: Path, spp: int = 1024) -> dict:
     """SSIM of the fit folder's novel views and of its report's reconstruction tile against
     a ``spp`` path-traced reference of the same fit (this checkout's renderer)."""
-    sys.path.insert(0, str(ROOT))
     from mitsuface.data import load_default_model
     from mitsuface.imaging import face_crop
     from mitsuface.io.image import read_image, to_srgb8
     from mitsuface.io.landmarks import read_pts
-    from mitsuface.results.folder import read_fit_folder
     from mitsuface.render.variant import choose_variant
     from mitsuface.results import report as rep
+    from mitsuface.results.folder import read_fit_folder
     from mitsuface.results.write import OUTPUT_RESOLUTION, textured_views
 
     choose_variant("auto")
@@ -189,7 +174,7 @@ def quality(fit_dir: Path, spp: int = 1024) -> dict:
     report = np.asarray(read_image(fit_dir / "report.png"))
     got = [shown[:, k * T:(k + 1) * T] for k in range(len(views))] + [report[:T, T:2 * T]]
     want = views + [rep._tile(recon[0] * recon[1][..., None], T)]
-    scores = [ssim(to_srgb8(g) / 255.0, to_srgb8(r) / 255.0) for g, r in zip(got, want)]
+    scores = [benchkit.ssim_rgb(to_srgb8(g) / 255.0, to_srgb8(r) / 255.0) for g, r in zip(got, want)]
     return {"ssim_mean": float(np.mean(scores)), "ssim": [round(s, 4) for s in scores], "reference_spp": spp,
             "reference_s": round(ref_s, 1)}
 
@@ -206,7 +191,7 @@ def main(argv=None) -> int:
     trees = [Path(t).resolve() for t in (a.tree or [str(ROOT)])]
     work = Path(a.keep) if a.keep else Path(tempfile.mkdtemp(prefix="bench-wall-"))
     work.mkdir(parents=True, exist_ok=True)
-    out = {"machine_load_start": _load(), "floors_ms": [], "trees": []}
+    out = {"run": benchkit.run_header(), "machine_load_start": _load(), "floors_ms": [], "trees": []}
     try:
         out["floors_ms"].append(floor_ms())
         print(f"floor {out['floors_ms'][-1]:.1f} ms  (load {_load()})", flush=True)
@@ -233,11 +218,10 @@ def main(argv=None) -> int:
     finally:
         out["machine_load_end"] = _load()
         if a.json:
-            Path(a.json).parent.mkdir(parents=True, exist_ok=True)
             for t in out["trees"]:
                 for r in [t["cold"], *t["warm"]]:
                     r["stderr"] = r["stderr"][-2000:]
-            Path(a.json).write_text(json.dumps(out, indent=1))
+            benchkit.write_result(a.json, out)
         if not a.keep:
             shutil.rmtree(work, ignore_errors=True)
     return 0

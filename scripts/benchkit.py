@@ -7,6 +7,7 @@ editable install, or ``PYTHONPATH=CHECKOUT`` to run another checkout's package).
 * :func:`run_header` -- what ran where (commit, command line, machine, versions, load);
 * :func:`write_result` -- a JSON result written atomically (never half a file);
 * :func:`psnr`, :func:`ssim_lum` -- image scores over a mask, with one mask rule;
+  :func:`ssim_rgb` -- whole-picture SSIM of sRGB pictures (Gaussian window);
 * :func:`james_scan` -- the real scan ``../shared/data/scans/james`` in the model's frame;
 * :func:`add_schedule_args` / :func:`schedule_from_args` -- ``--schedule``,
   ``--schedule-scale``, ``--set STAGE.KEY=VALUE``, ``--drop STAGE``
@@ -153,6 +154,21 @@ def ssim_lum(a: np.ndarray, b: np.ndarray, mask, r: int = 3) -> float:
     sxy = box_blur(x * y, r) - mx * my
     s = ((2 * mx * my + C1) * (2 * sxy + C2)) / ((mx * mx + my * my + C1) * (sxx + syy + C2))
     return float(s[m].mean())
+
+
+def ssim_rgb(a: np.ndarray, b: np.ndarray) -> float:
+    """Mean SSIM of two (H, W, 3) images in [0, 1] (Gaussian window sigma 1.5, 11 taps)."""
+    from scipy.ndimage import gaussian_filter
+
+    x, y = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    c1, c2 = 0.01 ** 2, 0.03 ** 2
+
+    def f(v):
+        return gaussian_filter(v, (1.5, 1.5, 0), truncate=3.5)
+
+    mx, my = f(x), f(y)
+    sxx, syy, sxy = f(x * x) - mx * mx, f(y * y) - my * my, f(x * y) - mx * my
+    return float(np.mean(((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx * mx + my * my + c1) * (sxx + syy + c2))))
 
 
 # ------------------------------------------------------------------ the james scan
