@@ -158,7 +158,7 @@ def _check_inputs(vertices, triangles, colors, texcoords, face_texcoords, textur
 
 
 def save_mesh(path, vertices, triangles, colors=None, texcoords=None, face_texcoords=None,
-              texture=None) -> Path:
+              texture=None, vertex_scalars: dict | None = None) -> Path:
     """Write a triangle mesh as PLY (binary), OBJ or GLB, chosen by the file suffix.
 
     Args:
@@ -172,6 +172,8 @@ def save_mesh(path, vertices, triangles, colors=None, texcoords=None, face_texco
         texture: optional (H, W, 3) linear float image (row 0 at the top); written as
             ``<stem>.png`` beside the mesh (OBJ: with ``<stem>.mtl``; PLY: named in a
             ``TextureFile`` comment; GLB: embedded).
+        vertex_scalars: optional name -> (n,) float values per vertex, written as float
+            vertex properties of that name (PLY only; e.g. ``std_mm``).
     Returns:
         The path of the mesh file.
     Raises:
@@ -182,8 +184,15 @@ def save_mesh(path, vertices, triangles, colors=None, texcoords=None, face_texco
     if suffix not in MESH_SUFFIXES:
         raise ValueError(f"{path}: unknown mesh format {suffix!r}; use one of {', '.join(MESH_SUFFIXES)}")
     V, T, C, UV, FT, TEX = _check_inputs(vertices, triangles, colors, texcoords, face_texcoords, texture)
+    scalars = {}
+    for name, values in (vertex_scalars or {}).items():
+        a = np.asarray(values, np.float32).reshape(-1)
+        if suffix != ".ply" or not str(name).isidentifier() or a.shape[0] != V.shape[0] or not np.all(np.isfinite(a)):
+            raise ValueError(f"{path}: vertex scalar {name!r}: expected {V.shape[0]} finite values for a .ply, "
+                             f"got {a.shape[0]} for a {suffix}")
+        scalars[str(name)] = a
     if suffix == ".ply":
-        _write_ply(path, V, T, C, UV, FT, TEX)
+        _write_ply(path, V, T, C, UV, FT, TEX, scalars)
     elif suffix == ".obj":
         _write_obj(path, V, T, C, UV, FT, TEX)
     else:
@@ -191,14 +200,16 @@ def save_mesh(path, vertices, triangles, colors=None, texcoords=None, face_texco
     return path
 
 
-def _write_ply(path, V, T, C, UV, FT, TEX) -> None:
+def _write_ply(path, V, T, C, UV, FT, TEX, scalars=None) -> None:
     n, F = V.shape[0], T.shape[0]
+    scalars = scalars or {}
     per_vertex_uv = UV is not None and (FT is T or np.array_equal(FT, T)) and UV.shape[0] == n
     vfields = [("x", "<f4"), ("y", "<f4"), ("z", "<f4")]
     if C is not None:
         vfields += [("red", "u1"), ("green", "u1"), ("blue", "u1")]
     if per_vertex_uv:
         vfields += [("s", "<f4"), ("t", "<f4")]
+    vfields += [(name, "<f4") for name in scalars]
     vert = np.empty(n, dtype=vfields)
     vert["x"], vert["y"], vert["z"] = V[:, 0], V[:, 1], V[:, 2]
     if C is not None:
@@ -206,6 +217,8 @@ def _write_ply(path, V, T, C, UV, FT, TEX) -> None:
         vert["red"], vert["green"], vert["blue"] = c8[:, 0], c8[:, 1], c8[:, 2]
     if per_vertex_uv:
         vert["s"], vert["t"] = UV[:, 0], UV[:, 1]
+    for name, a in scalars.items():
+        vert[name] = a
     ffields = [("n", "u1"), ("v", "<i4", (3,))]
     corner_uv = UV is not None and not per_vertex_uv
     if corner_uv:
@@ -225,6 +238,7 @@ def _write_ply(path, V, T, C, UV, FT, TEX) -> None:
         lines += ["property uchar red", "property uchar green", "property uchar blue"]
     if per_vertex_uv:
         lines += ["property float s", "property float t"]
+    lines += [f"property float {name}" for name in scalars]
     lines += [f"element face {F}", "property list uchar int vertex_indices"]
     if corner_uv:
         lines.append("property list uchar float texcoord")

@@ -103,9 +103,11 @@ def label_tile(img: np.ndarray, text: str, bar_px: int = 22) -> np.ndarray:
 
 def report_image(photo: np.ndarray, fit_rgb: np.ndarray, alpha: np.ndarray, views: list[np.ndarray],
                  history, tile: int = REPORT_TILE, box: tuple[int, int, int] | None = None,
-                 recon: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+                 recon: tuple[np.ndarray, np.ndarray] | None = None,
+                 uncertainty: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """input | fit (or the reconstruction) | overlay | residual on top, novel views and energy
-    curves below.
+    curves below; with ``uncertainty`` (front and side pictures of :func:`uncertainty_tiles`)
+    a fifth column: where the shape is reliable and where it is the prior's guess.
 
     ``box`` = (x0, y0, size) crops the top row to the face (see :func:`mitsuface.imaging.face_crop`).
     ``recon`` = (rgb, alpha): the reconstruction in the photo's camera (extracted texture,
@@ -128,7 +130,38 @@ def report_image(photo: np.ndarray, fit_rgb: np.ndarray, alpha: np.ndarray, view
     while len(bottom_tiles) < 3:
         bottom_tiles.append(np.zeros((tile, tile, 3), np.float32))
     bottom = np.concatenate(bottom_tiles + [_curves(history, tile, tile)], axis=1)
+    if uncertainty is not None:
+        top = np.concatenate([top, _tile(uncertainty[0], tile)], axis=1)
+        bottom = np.concatenate([bottom, _tile(uncertainty[1], tile)], axis=1)
     return np.concatenate([top, bottom], axis=0)
+
+
+SIGMA_SCALE_MM = 4.0
+"""The colour scale of the uncertainty pictures: dark blue at 0, yellow at this σ and above."""
+
+
+def sigma_colors(std_mm: np.ndarray, scale_mm: float = SIGMA_SCALE_MM) -> np.ndarray:
+    """(n, 3) linear RGB of per-vertex standard deviations: blue (sure) -> green -> yellow (the prior's guess)."""
+    t = np.clip(np.asarray(std_mm, np.float64) / scale_mm, 0.0, 1.0)[:, None]
+    stops = np.array([[0.02, 0.03, 0.25], [0.0, 0.35, 0.35], [0.15, 0.6, 0.1], [0.9, 0.8, 0.05]])
+    x = t * (len(stops) - 1)
+    i = np.minimum(x.astype(int), len(stops) - 2)[:, 0]
+    f = x - i[:, None]
+    return (1 - f) * stops[i] + f * stops[i + 1]
+
+
+def uncertainty_tiles(model: MorphableModel, p: RenderParameters, std_mm: np.ndarray,
+                      tile: int = REPORT_TILE) -> tuple[np.ndarray, np.ndarray]:
+    """Front and side (yaw 60 degrees) pictures of the fitted face coloured by the shape's
+    posterior standard deviation per vertex, labelled with the scale."""
+    from ..model.preview import render_preview
+
+    V = model.vertices(p.coefficients)
+    col = sigma_colors(std_mm)
+    pics = [render_preview(V, model.triangles, col, size=tile, yaw_deg=yaw) for yaw in (0.0, 60.0)]
+    med = float(np.median(std_mm))
+    return (label_tile(pics[0][: tile - 22], f"shape sigma: median {med:.1f} mm")[:tile],
+            label_tile(pics[1][: tile - 22], f"blue 0 .. yellow {SIGMA_SCALE_MM:g} mm")[:tile])
 
 
 def refresh_report(report: np.ndarray, recon: tuple[np.ndarray, np.ndarray], views: list[np.ndarray],

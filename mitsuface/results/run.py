@@ -11,6 +11,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
+import numpy as np
+
 from ..checks import check_schedule_limits
 from ..fit.schedule import default_schedule, load_schedule
 from ..io.image import exif_orientation
@@ -102,7 +104,7 @@ def fit_and_write(model, photos, images: Sequence, out, options: FitOptions, sch
         (name -> path of every file written, the summary).
     """
     from ..fit.photos import fit_photos  # (Dr.Jit: not imported by a batch's coordinator)
-    from .write import write_fit_folder
+    from .write import shape_std_mm, write_fit_folder
 
     phases: dict[str, float] = {}
 
@@ -117,13 +119,15 @@ def fit_and_write(model, photos, images: Sequence, out, options: FitOptions, sch
     seconds = time.perf_counter() - t0
     phase("fit", seconds)
     summary = fit_summary(model, pf, seconds)
+    std = shape_std_mm(model, pf)
     summary.update(deterministic=bool(options.deterministic), seed=int(options.seed), output_spp=int(options.spp),
-                   phase_seconds=phases)
+                   phase_seconds=phases, shape_std_mm={"median": round(float(np.median(std)), 3),
+                                                       "p90": round(float(np.percentile(std, 90)), 3)})
     for entry, img in zip(summary["images"], images):
         entry["exif_orientation"] = exif_orientation(img)  # applied on reading (1 = none)
     writers = {SUMMARY_FILE: lambda path: path.write_text(json.dumps(summary, indent=1))}
     for name, w in (extra_files or {}).items():
         writers[name] = lambda path, w=w: w(path, summary)
     files = write_fit_folder(model, pf, out, renderer=options.renderer, spp=options.spp, extra_files=writers,
-                             on_phase=phase)
+                             on_phase=phase, std_mm=std)
     return files, summary

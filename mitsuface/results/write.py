@@ -31,9 +31,11 @@ from ..texture.extras import ExtrasAlbedo
 from ..texture.multi import extract_from_fit, extras_from_fit, refine_from_fit
 from .compose import as_photo
 from .folder import SUMMARY_FILE, TEXTURE_FILES, TEXTURE_FORMAT, TEXTURE_VERSION, image_file, read_fit_folder
-from .report import NOVEL_VIEW_SPP_FACTOR, REPORT_TILE, novel_views, refresh_report, report_image, view_camera
+from .report import (NOVEL_VIEW_SPP_FACTOR, REPORT_TILE, novel_views, refresh_report, report_image, sigma_colors,
+                     uncertainty_tiles, view_camera)
 
-__all__ = ["write_fit_folder", "write_texture_files", "fit_texture", "redo_fit_texture", "OUTPUT_RESOLUTION"]
+__all__ = ["write_fit_folder", "write_texture_files", "fit_texture", "redo_fit_texture", "shape_std_mm",
+           "OUTPUT_RESOLUTION"]
 
 OUTPUT_RESOLUTION = 512
 """Longer side of the output renders (px)."""
@@ -48,9 +50,20 @@ def _timed(on_phase, name: str):
         on_phase(name, time.perf_counter() - t0)
 
 
+def shape_std_mm(model: MorphableModel, pf) -> np.ndarray:
+    """(n,) the fitted shape's posterior standard deviation per vertex along its normal (mm;
+    :mod:`mitsuface.fit.uncertainty`: the landmarks of every photo and the prior)."""
+    from ..fit.uncertainty import shape_covariance, vertex_std_mm
+
+    p0 = pf.result.params[0]
+    cov = shape_covariance(model, pf.result.params, [lf.landmark_vertices for lf in pf.landmark_fits])
+    return vertex_std_mm(model, p0, cov)
+
+
 def write_fit_folder(model: MorphableModel, pf, out, *, renderer: str = "pbr", final_integrator: str = "path",
                      spp: int = 32, extra_files: Mapping[str, Callable[[Path], object]] | None = None,
-                     on_phase: Callable[[str, float], None] | None = None) -> dict[str, Path]:
+                     on_phase: Callable[[str, float], None] | None = None,
+                     std_mm: np.ndarray | None = None) -> dict[str, Path]:
     """Render and write all outputs of a :class:`mitsuface.fit.photos.PhotoFit` as the
     folder ``out`` (see the module docstring).
 
@@ -59,6 +72,8 @@ def write_fit_folder(model: MorphableModel, pf, out, *, renderer: str = "pbr", f
             step (the CLI's ``summary.json``), after every other file.
         on_phase: ``on_phase(name, seconds)`` after each phase (texture, renders, novel
             views, report and files).
+        std_mm: the shape's posterior standard deviation per vertex (default
+            :func:`shape_std_mm`), written as ``shape_std.ply`` and pictured in the report.
     Returns:
         name -> final path of every file written.
     """
@@ -73,6 +88,11 @@ def write_fit_folder(model: MorphableModel, pf, out, *, renderer: str = "pbr", f
             save_mesh(tmp / "face.ply", V, model.triangles, colors=C)
             save_mesh(tmp / "face.obj", V, model.triangles, colors=C, texcoords=model.texcoords,
                       face_texcoords=model.face_texcoords)  # replaced by the textured one below, if any
+        with _timed(on_phase, "shape uncertainty"):
+            std = shape_std_mm(model, pf) if std_mm is None else std_mm
+            save_mesh(tmp / "shape_std.ply", V, model.triangles, colors=sigma_colors(std),
+                      vertex_scalars={"std_mm": std})
+            sigma_pictures = uncertainty_tiles(model, p0, std)
         if model.texcoords is not None:  # albedo/confidence/lit textures, textured OBJ and GLB, scene.xml
             with _timed(on_phase, "texture extraction"):
                 ex, extras = fit_texture(model, pf, renderer=renderer)
@@ -82,7 +102,7 @@ def write_fit_folder(model: MorphableModel, pf, out, *, renderer: str = "pbr", f
         integrator = shading_for(renderer).final_integrator(final_integrator)
         for i, (photo, p) in enumerate(zip(pf.photos, pf.result.params)):
             files = _photo_files(model, photo, p, i, pf.result.history, renderer=renderer, integrator=integrator,
-                                 spp=spp, textured=textured, on_phase=on_phase)
+                                 spp=spp, textured=textured, on_phase=on_phase, uncertainty=sigma_pictures)
             with _timed(on_phase, "report and images"):
                 for name, writer in files.items():
                     writer(tmp / image_file(name, i))
@@ -93,7 +113,8 @@ def write_fit_folder(model: MorphableModel, pf, out, *, renderer: str = "pbr", f
 
 
 def _photo_files(model: MorphableModel, photo, p: RenderParameters, i: int, history, *, renderer: str,
-                 integrator: str, spp: int, textured, on_phase=None) -> dict[str, Callable[[Path], object]]:
+                 integrator: str, spp: int, textured, on_phase=None,
+                 uncertainty=None) -> dict[str, Callable[[Path], object]]:
     """Photo ``i``'s files (name for the first photo -> writer): its parameters and
     landmarks, the fit's render over the photo, its residual, the novel views and the report.
 
@@ -136,7 +157,7 @@ def _photo_files(model: MorphableModel, photo, p: RenderParameters, i: int, hist
         "residual.png": lambda path: write_png(path, np.clip(resid * 4, 0, 1)),
         "novel_views.png": lambda path: write_png(path, np.concatenate(views, axis=1)),
         "report.png": lambda path: write_png(path, report_image(photo_small, rgb, alpha, views, history, box=box,
-                                                                recon=recon)),
+                                                                recon=recon, uncertainty=uncertainty)),
     }
 
 
