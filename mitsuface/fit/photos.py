@@ -10,11 +10,15 @@
    shifted back in the result.
 5. The illumination starts as a light at the camera, scaled so that the mean brightness
    of the face matches the photo.
-6. Analysis by synthesis over the schedule (:func:`.optimize.fit`).
+6. A photo whose face region shows too little lit skin (:mod:`.skin`: a face in shadow,
+   under a mask or paint) cannot tell the shape: the fit then keeps the landmark fit's
+   shape and expression (``PhotoFit.shape_from``), warns, and fits the rest.
+7. Analysis by synthesis over the schedule (:func:`.loop.fit`).
 """
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
@@ -30,6 +34,7 @@ from ..params import ColorTransform, Illumination, RenderParameters
 from .landmark_fit import DEFAULT_N_SHAPE, LandmarkFit, default_camera_for_image, fit_landmarks
 from .loop import FitEvent, FitResult, FitTarget, StageEnd, fit
 from .schedule import Schedule, default_schedule
+from .skin import SKIN_MIN_FRACTION, skin_fraction
 
 __all__ = ["Photo", "load_photo", "initial_parameters", "PhotoFit", "fit_photos"]
 
@@ -140,6 +145,21 @@ class PhotoFit:
     photos: tuple[Photo, ...]
     landmark_fits: tuple[LandmarkFit, ...]
     initial: tuple[RenderParameters, ...]
+    skin: tuple[float, ...] = ()
+    """Per photo, the share of its face region that shows lit skin (:func:`.skin.skin_fraction`)."""
+    shape_from: str = "image"
+    """``"image"``, or ``"landmarks"`` when a photo showed too little skin and the shape and
+    expression stayed the landmark fit's."""
+
+
+GEOMETRY_VARIABLES = ("shape", "expression")
+"""What a photo without skin leaves at the landmark fit."""
+
+
+def without_geometry(schedule: Schedule) -> Schedule:
+    """The schedule with shape and expression fixed in every stage."""
+    return Schedule(tuple(dataclasses.replace(s, free=tuple(v for v in s.free if v not in GEOMETRY_VARIABLES))
+                          for s in schedule.stages))
 
 
 def fit_photos(model: MorphableModel, photos: Sequence[Photo], *, renderer: str = "pbr",
@@ -162,6 +182,14 @@ def fit_photos(model: MorphableModel, photos: Sequence[Photo], *, renderer: str 
     if len(inits) > 1:  # one identity: start from the mean of the per-image landmark fits
         shape = np.mean([p.coefficients.shape for p in inits], axis=0)
         inits = [p.replace(coefficients=p.coefficients.replace(shape=shape)) for p in inits]
+    skin = tuple(skin_fraction(ph.image, ph.landmarks, face_region_mask(ph.landmarks, ph.image.shape[1],
+                                                                           ph.image.shape[0])) for ph in photos)
+    shape_from = "image"
+    if min(skin) < SKIN_MIN_FRACTION:
+        bad = ", ".join(f"{ph.name} ({f:.0%})" for ph, f in zip(photos, skin) if f < SKIN_MIN_FRACTION)
+        warnings.warn(f"too little lit skin in the face region of {bad}; at least {SKIN_MIN_FRACTION:.0%} needed "
+                      f"(a face in shadow, a mask, paint?): the shape and expression stay the landmark fit's")
+        schedule, shape_from = without_geometry(schedule), "landmarks"
     targets, crop_inits, boxes = [], [], []
     for ph, p in zip(photos, inits):
         x0, y0, size = face_crop(ph.landmarks, ph.image.shape[1], ph.image.shape[0])
@@ -177,4 +205,4 @@ def fit_photos(model: MorphableModel, photos: Sequence[Photo], *, renderer: str 
     params = tuple(p.replace(camera=p.camera.window(-x0, -y0, ph.image.shape[1], ph.image.shape[0]))
                    for p, ph, (x0, y0) in zip(res.params, photos, boxes))
     res = dataclasses.replace(res, params=params)
-    return PhotoFit(res, tuple(photos), tuple(lfs), tuple(inits))
+    return PhotoFit(res, tuple(photos), tuple(lfs), tuple(inits), skin, shape_from)

@@ -92,13 +92,15 @@ def fit_summary(model: MorphableModel, pf, seconds: float) -> dict:
     """``summary.json`` of a :class:`mitsuface.fit.photos.PhotoFit`: stages, energies, time,
     per-photo landmark errors and the photos' absolute paths."""
     per_image = []
-    for ph, p, lf in zip(pf.photos, pf.result.params, pf.landmark_fits):
+    skin = tuple(getattr(pf, "skin", ())) or (None,) * len(pf.photos)
+    for ph, p, lf, sk in zip(pf.photos, pf.result.params, pf.landmark_fits, skin):
         lm = project_landmarks(model, p)
         per_image.append({
             "image": str(Path(ph.source).resolve()) if ph.source else ph.source, "grey": ph.grey,
             "landmark_error_px_mean": float(np.linalg.norm(lm - ph.landmarks, axis=1).mean()),
             "landmark_only_fit_rms_px": float(lf.rms_px),
             "landmark_check_iod": ph.landmark_check_iod,
+            "skin_fraction": None if sk is None else round(float(sk), 3),
         })
     last = pf.result.history[-1] if pf.result.history else None
     stages = [{"name": e.stage.name, "start_energy": e.start_energy, "best_energy": e.best_energy,
@@ -109,7 +111,8 @@ def fit_summary(model: MorphableModel, pf, seconds: float) -> dict:
             "stage_seconds": {k: round(v, 2) for k, v in pf.result.stage_times_s.items()},
             "frozen_traces": int(getattr(pf.result, "traces", 0)),
             "final_energy": None if last is None else last.energy,
-            "final_terms": None if last is None else last.terms, "images": per_image}
+            "final_terms": None if last is None else last.terms, "images": per_image,
+            "shape_from": getattr(pf, "shape_from", "image")}
 
 
 def resolve_photo(folder: Path, source: str | None) -> Path | None:
