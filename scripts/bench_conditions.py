@@ -212,7 +212,7 @@ def run_condition(model, scan: RealScan, c: Condition, args, eos_fit, cache: Pat
 
     photo, alpha, lm_true, cam, pose, il = render_condition(scan, c, cache)
     lm_in = lm_true
-    row = {"condition": asdict(c), "half": c.half}
+    row = {"condition": asdict(c), "half": c.half, "true_light_dir": [round(float(x), 5) for x in il.direction]}
     if args.landmarks == "auto":
         lm_in = detect_landmarks(photo, get_detector("auto"))
         row["detector_landmark_px"] = float(np.linalg.norm(lm_in - lm_true, axis=1).mean())
@@ -228,7 +228,16 @@ def run_condition(model, scan: RealScan, c: Condition, args, eos_fit, cache: Pat
         row[label] = {"now": stats(scan_now(model, scan, V)),
                       "light_deg": angle_deg(p.illumination.direction, il.direction),
                       "landmark_px": float(np.linalg.norm(project_landmarks(model, p) - lm_true, axis=1).mean()),
-                      "calibration": calibration(model, scan, V, vertex_std_mm(model, p, cov))}
+                      "calibration": calibration(model, scan, V, vertex_std_mm(model, p, cov)),
+                      "shape": [round(float(x), 5) for x in np.ravel(p.coefficients.shape)],
+                      "expression": [round(float(x), 5) for x in np.ravel(p.coefficients.expression)],
+                      "light_dir": [round(float(x), 5) for x in p.illumination.direction]}
+    if args.pictures:
+        tiles = [photo]
+        for q in (pf.initial[0], pf.result.params[0]):
+            rgb, cover = bench_real.render_fit(model, q, args.renderer)
+            tiles.append(rgb + (1.0 - cover[..., None]) * BACKGROUND)
+        bench_real.picture(cache.parent / f"{c.scan}_{c.seed:03d}.png", tiles)
     row["mean_face"] = {"now": stats(scan_now(model, scan, model.vertices(model.mean_coefficients())
                                               .astype(np.float64)))}
     if eos_fit is not None:
@@ -300,6 +309,7 @@ def main(argv=None) -> int:
     ap.add_argument("--renderer", choices=("pbr", "phong"), default="pbr")
     ap.add_argument("--fit-seed", type=int, default=0)
     ap.add_argument("--no-eos", action="store_true")
+    ap.add_argument("--pictures", action="store_true", help="write <out>/<scan>_<seed>.png: photo | landmark-only | fit")
     ap.add_argument("--out", default=str(ROOT / "out" / "bench_conditions"))
     ap.add_argument("--json", default=None)
     benchkit.add_schedule_args(ap)

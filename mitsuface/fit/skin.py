@@ -18,9 +18,9 @@ __all__ = ["SKIN_MIN_FRACTION", "feature_mask", "skin_mask", "skin_fraction"]
 
 SKIN_MIN_FRACTION = 0.2
 """Below this fraction of the face region left as skin the image does not move the shape.
-A bare face in any of ``scripts/bench_conditions.py``'s lights keeps 0.55-0.9 (eyes, brows,
-lips and nostrils take 0.1-0.15, the shadowed side the rest); a face fully in shadow or
-under a mask keeps well under 0.2."""
+The real scan in the 12 conditions of ``scripts/bench_conditions.py``'s choosing half keeps
+0.54-0.78 (the features take about a tenth, the side in shadow the rest); the mean face lit
+from the front-side 0.80; in shadow or under blue paint 0 (``tests/test_skin.py``)."""
 
 LUMINANCE_FLOOR = 0.004
 """Linear luminance below which a pixel shows no shading (sRGB 12 / 255)."""
