@@ -209,6 +209,7 @@ def run_condition(model, scan: RealScan, c: Condition, args, eos_fit, cache: Pat
     from mitsuface.fit.photos import Photo, fit_photos
     from mitsuface.fit.uncertainty import shape_covariance, vertex_std_mm
     from mitsuface.landmarks.detect import detect_landmarks, get_detector
+    from mitsuface.results.write import shape_std_mm
 
     photo, alpha, lm_true, cam, pose, il = render_condition(scan, c, cache)
     lm_in = lm_true
@@ -217,18 +218,21 @@ def run_condition(model, scan: RealScan, c: Condition, args, eos_fit, cache: Pat
         lm_in = detect_landmarks(photo, get_detector("auto"))
         row["detector_landmark_px"] = float(np.linalg.norm(lm_in - lm_true, axis=1).mean())
     t0 = time.perf_counter()
+    ends = []
     pf = fit_photos(model, [Photo(photo, lm_in, f"{c.scan}_{c.seed}")], renderer=args.renderer,
-                    schedule=args.schedule_obj, seed=args.fit_seed)
+                    schedule=args.schedule_obj, seed=args.fit_seed, on_stage_end=ends.append)
     row["fit_s"] = round(time.perf_counter() - t0, 2)
     from mitsuface.params import project_landmarks
 
-    for label, p in (("landmarks", pf.initial[0]), ("fit", pf.result.params[0])):
+    p0 = pf.initial[0]
+    stds = {"landmarks": vertex_std_mm(model, p0, shape_covariance(model, p0, pf.landmark_fits[0].landmark_vertices)),
+            "fit": shape_std_mm(model, pf)}
+    for label, p in (("landmarks", p0), ("fit", pf.result.params[0])):
         V = model.vertices(p.coefficients).astype(np.float64)
-        cov = shape_covariance(model, p, pf.landmark_fits[0].landmark_vertices)
         row[label] = {"now": stats(scan_now(model, scan, V)),
                       "light_deg": angle_deg(p.illumination.direction, il.direction),
                       "landmark_px": float(np.linalg.norm(project_landmarks(model, p) - lm_true, axis=1).mean()),
-                      "calibration": calibration(model, scan, V, vertex_std_mm(model, p, cov)),
+                      "calibration": calibration(model, scan, V, stds[label]),
                       "shape": [round(float(x), 5) for x in np.ravel(p.coefficients.shape)],
                       "expression": [round(float(x), 5) for x in np.ravel(p.coefficients.expression)],
                       "light_dir": [round(float(x), 5) for x in p.illumination.direction]}
@@ -238,6 +242,8 @@ def run_condition(model, scan: RealScan, c: Condition, args, eos_fit, cache: Pat
             rgb, cover = bench_real.render_fit(model, q, args.renderer)
             tiles.append(rgb + (1.0 - cover[..., None]) * BACKGROUND)
         bench_real.picture(cache.parent / f"{c.scan}_{c.seed:03d}.png", tiles)
+    row["stage_now"] = {e.stage.name: round(float(np.median(scan_now(model, scan, model.vertices(
+        e.params[0].coefficients).astype(np.float64)))), 4) for e in ends}
     row["mean_face"] = {"now": stats(scan_now(model, scan, model.vertices(model.mean_coefficients())
                                               .astype(np.float64)))}
     if eos_fit is not None:
@@ -246,6 +252,43 @@ def run_condition(model, scan: RealScan, c: Condition, args, eos_fit, cache: Pat
         row["eos"] = {"now": stats(now_error(Ve, eos_fit.triangles, lm7, scan.crop,
                                              scan.landmarks[list(NOW_LANDMARKS)]))}
     return row
+
+
+def run_pairs(model, scan: RealScan, rows: list[dict], args, cache: Path) -> list[dict]:
+    """Two photos of one person: consecutive conditions of this scan and half fitted jointly
+    (one identity), scored NoW-style beside each photo fitted alone (its row)."""
+    from mitsuface.fit.photos import Photo, fit_photos
+
+    out = []
+    for half in ("choose", "report"):
+        rs = [r for r in rows if r["half"] == half]
+        for a, b in zip(rs[0::2], rs[1::2]):
+            cs = [draw_condition(scan.name, r["condition"]["seed"]) for r in (a, b)]
+            photos = []
+            for c in cs:
+                photo, _, lm_true, *_ = render_condition(scan, c, cache)
+                photos.append(Photo(photo, lm_true, f"{c.scan}_{c.seed}"))
+            pf = fit_photos(model, photos, renderer=args.renderer, schedule=args.schedule_obj, seed=args.fit_seed)
+            V = model.vertices(pf.result.params[0].coefficients).astype(np.float64)
+            joint = float(np.median(scan_now(model, scan, V)))
+            single = [r["fit"]["now"]["median"] for r in (a, b)]
+            out.append({"scan": scan.name, "half": half, "seeds": [c.seed for c in cs], "joint_now": joint,
+                        "single_now": single, "beats_both": joint < min(single)})
+            print(f"pair {scan.name} {cs[0].seed},{cs[1].seed} ({half}): joint {joint:.3f}, alone "
+                  f"{single[0]:.3f} / {single[1]:.3f}", flush=True)
+    return out
+
+
+def summarise_pairs(pairs: list[dict]) -> dict:
+    """Per half: the share of pairs whose joint fit beats both photos fitted alone."""
+    out = {}
+    for half in ("choose", "report"):
+        ps = [p for p in pairs if p["half"] == half]
+        if ps:
+            out[half] = {"pairs": len(ps), "beats_both_fraction": float(np.mean([p["beats_both"] for p in ps])),
+                         "joint_minus_best_single_median": float(np.median([p["joint_now"] - min(p["single_now"])
+                                                                            for p in ps]))}
+    return out
 
 
 def bootstrap_median(x: np.ndarray, n: int = 4000, level: float = 0.90, seed: int = 0) -> tuple[float, float]:
@@ -309,6 +352,8 @@ def main(argv=None) -> int:
     ap.add_argument("--renderer", choices=("pbr", "phong"), default="pbr")
     ap.add_argument("--fit-seed", type=int, default=0)
     ap.add_argument("--no-eos", action="store_true")
+    ap.add_argument("--pairs", action="store_true",
+                    help="also fit consecutive conditions of one scan and half as two photos of one person")
     ap.add_argument("--pictures", action="store_true", help="write <out>/<scan>_<seed>.png: photo | landmark-only | fit")
     ap.add_argument("--out", default=str(ROOT / "out" / "bench_conditions"))
     ap.add_argument("--json", default=None)
@@ -330,7 +375,7 @@ def main(argv=None) -> int:
         except ImportError:
             print("eos-py not installed: no eos column", file=sys.stderr)
     seeds = args.seeds if args.seeds is not None else list(range(args.n))
-    rows, cache = [], Path(args.out) / "cache"
+    rows, pairs, cache = [], [], Path(args.out) / "cache"
     for name in args.scans:
         scan = RealScan(model, name)
         for seed in seeds:
@@ -339,10 +384,15 @@ def main(argv=None) -> int:
                 continue
             rows.append(run_condition(model, scan, c, args, eos_fit, cache))
             print_row(rows[-1])
+        if args.pairs:
+            pairs += run_pairs(model, scan, [r for r in rows if r["condition"]["scan"] == name], args, cache)
     summary = summarise(rows)
+    if pairs:
+        summary["pairs"] = summarise_pairs(pairs)
     print(json.dumps(summary, indent=1))
     if args.json:
-        benchkit.write_result(args.json, {"run": benchkit.run_header(), "rows": rows, "summary": summary})
+        benchkit.write_result(args.json, {"run": benchkit.run_header(), "rows": rows, "pairs": pairs,
+                                          "summary": summary})
     return 0
 
 

@@ -68,8 +68,16 @@ def test_fit_writes_all_outputs(tmp_path):
     run("fit", data_path("astronaut.png"), "--landmarks", data_path("astronaut.pts"), "--schedule", sched,
         "--spp", 2, "--renderer", "phong", "--quiet", "--out", out)
     for name in ("params.json", "landmarks.pts", "fit.png", "fit.exr", "residual.png", "novel_views.png",
-                 "report.png", "face.ply", "face.obj", "summary.json"):
+                 "report.png", "face.ply", "face.obj", "summary.json", "shape_std.ply"):
         assert (out / name).exists(), name
+    import json
+    import trimesh
+
+    header = (out / "shape_std.ply").read_bytes().split(b"end_header")[0]
+    assert b"property float std_mm" in header
+    std = trimesh.load(out / "shape_std.ply", process=False).metadata["_ply_raw"]["vertex"]["data"]["std_mm"]
+    summary = json.loads((out / "summary.json").read_text())
+    assert np.all(std > 0) and abs(float(np.median(std)) - summary["shape_std_mm"]["median"]) < 1e-3
     from mitsuface.io.image import read_exr
     from mitsuface.io.landmarks import read_pts
     from mitsuface.params import RenderParameters

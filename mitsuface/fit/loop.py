@@ -65,7 +65,8 @@ from ..params import Camera, RenderParameters
 from .energy import EnergyPlan, energy_and_backward, expression_energy
 from .runtime import freezing_enabled, mix_seed, owned, sampler_seeds
 from .schedule import Schedule, Stage
-from .step import _lr_factor, _StepConfig, _StepState, _step
+from .step import _lr_factor, _step, _StepConfig, _StepState
+from .uncertainty import gate_shape, shape_covariance
 from .variables import FitVariables, component_masks, parse_flat_name, variable_bounds
 from .views import prepare_views, write_views
 
@@ -95,6 +96,9 @@ class FitTarget:
         camera: the camera of the image at full resolution (focal is a starting value).
         valid: optional (H, W) mask of pixels that may count in E_I (e.g. not hair).
         name: for reports.
+        landmark_vertices: optional (68,) model vertex of each landmark (the landmark fit's,
+            after its contour correspondence; default the model's iBUG-68 vertices), for
+            the landmark posterior of a stage's ``shape_gate``.
     """
 
     image: np.ndarray
@@ -102,6 +106,7 @@ class FitTarget:
     camera: Camera
     valid: np.ndarray | None = None
     name: str = "image"
+    landmark_vertices: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -300,6 +305,20 @@ def _check_schedule(model: MorphableModel, schedule: Schedule) -> None:
         raise ValueError("the schedule has a segmented stage but the model has no segments")
 
 
+def gated_shape_state(model: MorphableModel, targets: Sequence[FitTarget], initial: Sequence[RenderParameters],
+                      state: Sequence[RenderParameters], image_variance: float) -> tuple[RenderParameters, ...]:
+    """``state`` with its shape combined with the landmark fit's (``initial``'s shape, its
+    posterior given every target's landmarks and the prior):
+    :func:`~mitsuface.fit.uncertainty.gate_shape`.  Targets without landmarks add nothing."""
+    with_lm = [(t, p) for t, p in zip(targets, initial) if t.landmarks is not None]
+    if not with_lm:
+        return tuple(state)
+    cov = shape_covariance(model, [p for _, p in with_lm], [t.landmark_vertices for t, _ in with_lm])
+    start = initial[0].coefficients.shape
+    return tuple(p.replace(coefficients=p.coefficients.replace(
+        shape=gate_shape(start, p.coefficients.shape, cov, image_variance))) for p in state)
+
+
 def fit(model: MorphableModel, targets: Sequence[FitTarget], initial: Sequence[RenderParameters],
         schedule: Schedule, *, renderer: str = "pbr", seed: int = 0,
         callback: Callable[[FitEvent], None] | None = None,
@@ -339,6 +358,8 @@ def fit(model: MorphableModel, targets: Sequence[FitTarget], initial: Sequence[R
     try:
         for si, stage in enumerate(schedule.stages):
             t_stage = time.perf_counter()
+            if stage.shape_gate is not None:
+                state = gated_shape_state(model, targets, initial, state, stage.shape_gate)
             views, x0 = prepare_views(model, targets, state, stage, renderers, renderer)
             x, e0, e_best, backtracks = _run_stage(model, views, x0, stage, si, seed, callback, t_start, history,
                                                    freeze=freeze)

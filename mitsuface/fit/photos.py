@@ -191,13 +191,13 @@ def fit_photos(model: MorphableModel, photos: Sequence[Photo], *, renderer: str 
                       f"(a face in shadow, a mask, paint?): the shape and expression stay the landmark fit's")
         schedule, shape_from = without_geometry(schedule), "landmarks"
     targets, crop_inits, boxes = [], [], []
-    for ph, p in zip(photos, inits):
+    for ph, p, lf in zip(photos, inits, lfs):
         x0, y0, size = face_crop(ph.landmarks, ph.image.shape[1], ph.image.shape[0])
         img, inside = crop_square(ph.image, x0, y0, size)
         lm = ph.landmarks - np.array([x0, y0], np.float64)
         valid = face_region_mask(lm, size, size) * inside
         cam = p.camera.window(x0, y0, size, size)
-        targets.append(FitTarget(img, lm, cam, valid, ph.name))
+        targets.append(FitTarget(img, lm, cam, valid, ph.name, lf.landmark_vertices))
         crop_inits.append(p.replace(camera=cam))
         boxes.append((x0, y0))
     res = fit(model, targets, crop_inits, schedule, renderer=renderer, seed=seed, callback=callback,

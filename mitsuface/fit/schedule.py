@@ -35,8 +35,8 @@ import numpy as np
 from ..io.errors import InputFileError
 from ..model.expressions import ExpressionPrior
 from ..render.variables import VARIABLE_KEYS, VARIABLES
-from .landmark_fit import (BROW_SIGMA_FACTOR, JAW_SIGMA_FACTOR, LANDMARK_SIGMA_MM, NASION_SIGMA_FACTOR,
-                           group_weights)
+from .landmark_fit import BROW_SIGMA_FACTOR, JAW_SIGMA_FACTOR, LANDMARK_SIGMA_MM, NASION_SIGMA_FACTOR, group_weights
+from .uncertainty import IMAGE_SHAPE_VARIANCE
 
 _EP = ExpressionPrior()
 
@@ -188,6 +188,12 @@ class Stage:
             the learning rates halved.  Off by default: measured on the two-view test fit
             (``tests/test_fit.py``) its halvings in Adam's noisy first iterations stalled
             the fit (shape error 1.9 mm against 1.0 mm without).
+        shape_gate: if set (g > 0), at the stage's start the shape keeps the image's move
+            only where the landmarks leave it free: the photometric fit's shape is combined
+            with the landmark fit's posterior, taking the image's estimate of each
+            coefficient to have variance g (prior units;
+            :func:`~mitsuface.fit.uncertainty.gate_shape`).  The default schedule sets it
+            on its last stage (:data:`~mitsuface.fit.uncertainty.IMAGE_SHAPE_VARIANCE`).
     """
 
     name: str
@@ -207,8 +213,12 @@ class Stage:
     warmup: int = 12
     final_lr: float = 0.3
     rise_tolerance: float | None = None
+    shape_gate: float | None = None
 
     def __post_init__(self) -> None:
+        if self.shape_gate is not None and (isinstance(self.shape_gate, bool) or not self.shape_gate > 0
+                                            or not math.isfinite(self.shape_gate)):
+            raise ValueError(f"stage {self.name!r}: shape_gate must be a number > 0, got {self.shape_gate!r}")
         if self.iterations < 0:
             raise ValueError(f"stage {self.name!r}: iterations must be >= 0")
         if self.resolution < 8:
@@ -373,6 +383,11 @@ def default_schedule(final_resolution: int = 256) -> Schedule:
     The segments stage fits each segment's colour coefficients alone (the paper fits shape
     and colour there): on the real scan its per-segment shape freedom made the NoW error
     worse in 3 of 4 views (by 0.07-0.24 mm) while the colour gains the region detail.
+    At its start the shape keeps the image's move only where the landmarks leave it free
+    (``shape_gate``): on the real scan in conditions drawn from a seed
+    (``scripts/bench_conditions.py``, the choosing half) the ungated shape ended worse than
+    the landmark fit in 5 of 12 conditions, by up to 0.45 mm; gated, in 2 by at most 0.04 mm,
+    the median 0.04 mm better.  The colour of the segments stage then fits the gated shape.
     The focal length stays fixed (at the photo's assumed or EXIF focal): from one image it
     trades off against the face's depth and size (measured on the real scan: free focal
     and depth left the face 10-16 % too small and 40-60 mm too close); free it in a
@@ -391,7 +406,7 @@ def default_schedule(final_resolution: int = 256) -> Schedule:
         Stage("fine", iterations=40, resolution=r, spp=2, spp_grad=g, free=geo + ("color",) + _RHO,
               n_shape=_N_SHAPE_FINE, weights=_SHAPE_WEIGHTS),
         Stage("segments", iterations=30, resolution=r, spp=2, spp_grad=g, free=("color",), segmented=True,
-              learning_rates={"color": 0.03}),
+              learning_rates={"color": 0.03}, shape_gate=IMAGE_SHAPE_VARIANCE),
     ))
 
 
@@ -474,7 +489,8 @@ def _stage_from_dict(d: dict[str, Any], source: str, index: int = 0) -> Stage:
         return Stage(weights=weights, **d)
     except TypeError as e:
         raise InputFileError(source, "stage tables with known keys (name, iterations, resolution, spp, spp_grad, free, "
-                                     "n_shape, n_color, n_expression, segmented, landmarks, learning_rates, weights)",
+                                     "n_shape, n_color, n_expression, segmented, landmarks, learning_rates, weights, "
+                                     "shape_gate)",
                              str(e)) from None
     except ValueError as e:
         raise InputFileError(source, "a valid stage", str(e)) from None

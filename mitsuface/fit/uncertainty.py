@@ -12,9 +12,12 @@ distance to the reconstruction measures -- plus, in quadrature, the model's own 
 ``model_floor_mm`` (what no coefficient can reach: the shape model's span; the benchmark
 chooses it, see its docs page).
 
-The image term also constrains the shape; it is left out here (conservative: the spread
-it would remove is kept), and so is the uncertainty of the pose (the fitted pose is taken
-as known).
+The image's information enters as the photometric fit's estimate of the shape taken as one
+more measurement of the coefficients with variance ``g`` each (prior units; the stage's
+``shape_gate``): :func:`gate_shape` combines it with the landmark posterior (the image moves
+the shape only where the landmarks leave it free) and :func:`combined_covariance` is the
+posterior of both.  The uncertainty of the pose is left out (the fitted pose is taken as
+known).
 """
 from __future__ import annotations
 
@@ -24,10 +27,58 @@ from ..model.morphable import MorphableModel
 from ..params import RenderParameters
 from .landmark_fit import LANDMARK_SIGMA_MM, _project_with_jacobian, definition_weights
 
-__all__ = ["shape_covariance", "vertex_std_mm", "MODEL_FLOOR_MM"]
+__all__ = ["shape_covariance", "gate_shape", "combined_covariance", "vertex_std_mm", "MODEL_FLOOR_MM",
+           "IMAGE_SHAPE_VARIANCE"]
 
 MODEL_FLOOR_MM = 0.0
 """The model's own per-vertex error floor added in quadrature (0: only the coefficients' spread)."""
+
+
+IMAGE_SHAPE_VARIANCE = 1.0
+"""``g``: the variance (in prior units, per coefficient) given to the photometric fit's own
+estimate of the shape coefficients when it is combined with the landmark posterior (the
+default schedule's ``shape_gate``).  1: the image is trusted as far as the prior's spread.
+Chosen on ``scripts/bench_conditions.py``'s choosing half (james, even seeds) among 0.05,
+0.2, 0.5, 1 and 3; see ``docs/bench_conditions.md``."""
+
+
+def gate_shape(start: np.ndarray, shape: np.ndarray, covariance: np.ndarray, image_variance: float) -> np.ndarray:
+    """The shape the image may move, given the landmarks: ``a_L + S (S + g I)^-1 (a - a_L)``.
+
+    The posterior mean of two Gaussian measurements of the coefficients: the landmark fit's
+    ``start`` (a_L) with covariance ``covariance`` (S, :func:`shape_covariance`) and the
+    photometric fit's ``shape`` (a) with variance ``image_variance`` (g) in every direction.
+    Along directions the landmarks pin down (S small against g) the landmark fit's shape is
+    kept; along those they leave to the prior (S near 1) the image's is.  Coefficients past
+    S's size keep ``shape``'s values.
+
+    Args:
+        start: (k0,) the landmark fit's coefficients (shorter ones are padded with zeros).
+        shape: (n,) or (segments, n) the photometric fit's.
+        covariance: (k, k).
+        image_variance: g > 0.
+    Returns:
+        An array shaped like ``shape``.
+    """
+    if not image_variance > 0:
+        raise ValueError(f"image_variance must be > 0, got {image_variance!r}")
+    a = np.asarray(shape, np.float64)
+    rows = a.reshape(-1, a.shape[-1]).copy()
+    k = min(covariance.shape[0], rows.shape[1])
+    a0 = np.zeros(k)
+    s0 = np.ravel(start)[:k]
+    a0[:len(s0)] = s0
+    S = covariance[:k, :k]
+    gain = S @ np.linalg.inv(S + image_variance * np.eye(k))
+    rows[:, :k] = a0 + (rows[:, :k] - a0) @ gain.T
+    return rows.reshape(a.shape).astype(np.asarray(shape).dtype)
+
+
+def combined_covariance(covariance: np.ndarray, image_variance: float) -> np.ndarray:
+    """The posterior covariance of the landmarks' (``covariance``) and the image's (``g I``)
+    estimates together: ``(S^-1 + I / g)^-1``."""
+    k = covariance.shape[0]
+    return np.linalg.inv(np.linalg.inv(covariance) + np.eye(k) / float(image_variance))
 
 
 def shape_covariance(model: MorphableModel, params, landmark_vertices=None, *, n_shape: int | None = None,
@@ -39,16 +90,16 @@ def shape_covariance(model: MorphableModel, params, landmark_vertices=None, *, n
         params: one :class:`~mitsuface.params.RenderParameters`, or one per photo of a fit
             (their landmarks' information adds up: one identity).
         landmark_vertices: (68,) the model vertex of each landmark (the landmark fit's,
-            after contour correspondence), or one such per photo; default the model's
-            iBUG-68 vertices.
+            after contour correspondence), or one such (or None) per photo; default the
+            model's iBUG-68 vertices.
         n_shape: components (default: all).
         sigma_mm: the landmarks' noise on the face (the landmark fit's).
         weights: (68,) landmark weights (default the landmark definitions').
     """
     k = model.shape.n_components if n_shape is None else min(int(n_shape), model.shape.n_components)
     ps = [params] if isinstance(params, RenderParameters) else list(params)
-    if landmark_vertices is None or np.ndim(landmark_vertices[0]) == 0:
-        landmark_vertices = [landmark_vertices] * len(ps)
+    if landmark_vertices is None or (landmark_vertices[0] is not None and np.ndim(landmark_vertices[0]) == 0):
+        landmark_vertices = [landmark_vertices] * len(ps)  # none, or one (68,) array for every photo
     H = np.eye(k)
     for p, lv in zip(ps, landmark_vertices):
         H += _landmark_information(model, p, lv, k, sigma_mm, weights)

@@ -52,11 +52,15 @@ def _timed(on_phase, name: str):
 
 def shape_std_mm(model: MorphableModel, pf) -> np.ndarray:
     """(n,) the fitted shape's posterior standard deviation per vertex along its normal (mm;
-    :mod:`mitsuface.fit.uncertainty`: the landmarks of every photo and the prior)."""
-    from ..fit.uncertainty import shape_covariance, vertex_std_mm
+    :mod:`mitsuface.fit.uncertainty`: the landmarks of every photo and the prior, and the
+    image's estimate where the schedule gated the shape with it)."""
+    from ..fit.uncertainty import combined_covariance, shape_covariance, vertex_std_mm
 
     p0 = pf.result.params[0]
     cov = shape_covariance(model, pf.result.params, [lf.landmark_vertices for lf in pf.landmark_fits])
+    gates = [s.shape_gate for s in pf.result.schedule.stages if s.shape_gate is not None]
+    if gates and getattr(pf, "shape_from", "image") == "image":
+        cov = combined_covariance(cov, gates[-1])
     return vertex_std_mm(model, p0, cov)
 
 
