@@ -8,9 +8,12 @@ One folder per fit (written as a set by :func:`mitsuface.results.write.write_fit
   ``input_landmarks.pts`` (the landmarks the fit was given or detected), ``fit.png`` (the
   render over the photo), ``fit.exr`` (linear, with albedo, normals, depth and mask
   channels), ``render.png``, ``residual.png``, ``novel_views.png``, ``report.png``;
-* ``face.ply`` / ``face.obj`` (the fitted mesh, model frame, mm) and ``summary.json``
-  (:data:`SUMMARY_FORMAT`: stages, energies, times, per-photo landmark errors, the photos'
-  paths, absolute);
+* ``face.ply`` / ``face.obj`` (the fitted mesh, model frame, mm), ``shape_std.ply`` (the
+  same mesh with a float vertex property ``std_mm``: the shape's posterior standard
+  deviation along the normal, :mod:`mitsuface.fit.uncertainty`, and colours picturing it)
+  and ``summary.json`` (:data:`SUMMARY_FORMAT`: stages, energies, times, per-photo landmark
+  errors and skin fractions, the photos' paths, absolute; ``shape_from``: ``"image"``, or
+  ``"landmarks"`` when a photo showed too little skin; ``shape_std_mm``: median and p90);
 * the texture (models with a UV layout, :data:`TEXTURE_FILES`; all on the model's UV
   layout, row 0 at the top = v 1): ``albedo.exr`` (**linear** RGB float, R, G, B only so
   that Mitsuba's ``bitmap`` reads it), ``albedo.png`` (**sRGB** 8 bit), ``confidence.png``
