@@ -254,6 +254,27 @@ def run_condition(model, scan: RealScan, c: Condition, args, eos_fit, cache: Pat
     return row
 
 
+def run_einstein_auto(model, args) -> dict:
+    """einstein.jpg with the detector's landmarks as the input and einstein.pts only for
+    scoring: mean landmark error (px, % of the inter-ocular distance) of the detector, the
+    landmark-only fit and the full fit."""
+    from mitsuface.fit.photos import fit_photos, load_photo
+    from mitsuface.io.landmarks import read_pts
+    from mitsuface.params import project_landmarks
+
+    ph = load_photo(bench_real.EINSTEIN, "auto", allow_grey=True)
+    gt = read_pts(bench_real.EINSTEIN.with_suffix(".pts"), expected=68)
+    iod = float(np.linalg.norm(gt[36] - gt[45]))
+    pf = fit_photos(model, [ph], renderer=args.renderer, schedule=args.schedule_obj, seed=args.fit_seed)
+    err = {"detector": np.linalg.norm(ph.landmarks - gt, axis=1).mean()}
+    for label, p in (("landmarks", pf.initial[0]), ("fit", pf.result.params[0])):
+        err[label] = np.linalg.norm(project_landmarks(model, p) - gt, axis=1).mean()
+    out = {k: {"px": round(float(v), 3), "iod_pct": round(float(100 * v / iod), 3)} for k, v in err.items()}
+    print("einstein, --landmarks auto: mean landmark error " + ", ".join(
+        f"{k} {v['px']:.2f} px ({v['iod_pct']:.2f} % IOD)" for k, v in out.items()), flush=True)
+    return out
+
+
 def run_pairs(model, scan: RealScan, rows: list[dict], args, cache: Path) -> list[dict]:
     """Two photos of one person: consecutive conditions of this scan and half fitted jointly
     (one identity), scored NoW-style beside each photo fitted alone (its row)."""
@@ -308,6 +329,7 @@ def summarise(rows: list[dict]) -> dict:
             continue
         fit = np.array([r["fit"]["now"]["median"] for r in rs])
         start = np.array([r["landmarks"]["now"]["median"] for r in rs])
+        ungated = np.array([r.get("stage_now", {}).get("fine", np.nan) for r in rs])
         mean = np.array([r["mean_face"]["now"]["median"] for r in rs])
         diff = fit - start
         s = {"conditions": len(rs), "fit_now_median": float(np.median(fit)),
@@ -315,6 +337,9 @@ def summarise(rows: list[dict]) -> dict:
              "fit_minus_start_median": float(np.median(diff)), "fit_minus_start_90": bootstrap_median(diff),
              "fit_no_worse_fraction": float(np.mean(diff <= 0)), "fit_worst_excess_mm": float(diff.max()),
              "fit_below_mean_face_fraction": float(np.mean(fit < mean)),
+             "ungated_minus_start_median": float(np.median(ungated - start)),
+             "ungated_no_worse_fraction": float(np.mean(ungated - start <= 0)),
+             "ungated_worst_excess_mm": float(np.max(ungated - start)),
              "light_deg_median": {k: float(np.median([r[k]["light_deg"] for r in rs])) for k in ("landmarks", "fit")},
              "within_2sigma_median": {k: float(np.median([r[k]["calibration"]["within_2sigma"] for r in rs]))
                                       for k in ("landmarks", "fit")}}
@@ -327,6 +352,24 @@ def summarise(rows: list[dict]) -> dict:
             s["fit_landmark_px_median"] = float(np.median([r["fit"]["landmark_px"] for r in rs]))
         out[half] = s
     return out
+
+
+def markdown(rows: list[dict]) -> str:
+    """The per-condition table of docs/bench_conditions.md (NoW medians in mm, light in degrees)."""
+    head = ("| scan | seed | half | yaw, pitch | light az, el | K | ambient | focal | JPEG | full fit | ungated | "
+            "landmark-only | eos-py | mean face | light error, fit | 2 sigma |")
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for r in rows:
+        c = r["condition"]
+        eos = f"{r['eos']['now']['median']:.3f}" if "eos" in r else "-"
+        ung = r.get("stage_now", {}).get("fine")
+        lines.append(f"| {c['scan']} | {c['seed']} | {r['half']} | {c['yaw_deg']:+.0f}, {c['pitch_deg']:+.0f} | "
+                     f"{c['light_az_deg']:+.0f}, {c['light_el_deg']:+.0f} | {c['cct_k']:.0f} | {c['ambient_ratio']:.2f} | "
+                     f"x{c['focal_factor']:.2f} | {c['jpeg_quality']} | {r['fit']['now']['median']:.3f} | "
+                     f"{'-' if ung is None else f'{ung:.3f}'} | {r['landmarks']['now']['median']:.3f} | {eos} | "
+                     f"{r['mean_face']['now']['median']:.3f} | {r['fit']['light_deg']:.1f} | "
+                     f"{r['fit']['calibration']['within_2sigma']:.2f} |")
+    return "\n".join(lines)
 
 
 def print_row(r: dict) -> None:
@@ -352,13 +395,24 @@ def main(argv=None) -> int:
     ap.add_argument("--renderer", choices=("pbr", "phong"), default="pbr")
     ap.add_argument("--fit-seed", type=int, default=0)
     ap.add_argument("--no-eos", action="store_true")
+    ap.add_argument("--einstein", action="store_true",
+                    help="also fit einstein.jpg from the detector's landmarks, scored against einstein.pts")
+    ap.add_argument("--pairs-of", metavar="JSON", default=None,
+                    help="fit only the pairs, of the conditions (and their single fits) an earlier run wrote")
     ap.add_argument("--pairs", action="store_true",
                     help="also fit consecutive conditions of one scan and half as two photos of one person")
     ap.add_argument("--pictures", action="store_true", help="write <out>/<scan>_<seed>.png: photo | landmark-only | fit")
     ap.add_argument("--out", default=str(ROOT / "out" / "bench_conditions"))
     ap.add_argument("--json", default=None)
+    ap.add_argument("--summarise", metavar="JSON", default=None,
+                    help="only print the summary of the rows an earlier run wrote to JSON")
+    ap.add_argument("--markdown", action="store_true", help="with --summarise: the per-condition table instead")
     benchkit.add_schedule_args(ap)
     args = ap.parse_args(argv)
+    if args.summarise:
+        rows = json.loads(Path(args.summarise).read_text())["rows"]
+        print(markdown(rows) if args.markdown else json.dumps(summarise(rows), indent=1))
+        return 0
     if not (SHARED / "scans").is_dir():
         print(f"needs {SHARED / 'scans'} (the shared data)", file=sys.stderr)
         return 2
@@ -376,17 +430,27 @@ def main(argv=None) -> int:
             print("eos-py not installed: no eos column", file=sys.stderr)
     seeds = args.seeds if args.seeds is not None else list(range(args.n))
     rows, pairs, cache = [], [], Path(args.out) / "cache"
+    earlier = json.loads(Path(args.pairs_of).read_text())["rows"] if args.pairs_of else None
     for name in args.scans:
         scan = RealScan(model, name)
+        if earlier is not None:
+            rs = [r for r in earlier if r["condition"]["scan"] == name and r["condition"]["seed"] in seeds
+                  and (args.half == "both" or r["half"] == args.half)]
+            pairs += run_pairs(model, scan, rs, args, cache)
+            continue
         for seed in seeds:
             c = draw_condition(name, seed)
             if args.half != "both" and c.half != args.half:
                 continue
             rows.append(run_condition(model, scan, c, args, eos_fit, cache))
             print_row(rows[-1])
+            if args.json:  # so far (a long run keeps what it measured)
+                benchkit.write_result(args.json, {"run": benchkit.run_header(), "rows": rows, "partial": True})
         if args.pairs:
             pairs += run_pairs(model, scan, [r for r in rows if r["condition"]["scan"] == name], args, cache)
     summary = summarise(rows)
+    if args.einstein:
+        summary["einstein_auto"] = run_einstein_auto(model, args)
     if pairs:
         summary["pairs"] = summarise_pairs(pairs)
     print(json.dumps(summary, indent=1))
