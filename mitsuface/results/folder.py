@@ -8,9 +8,12 @@ One folder per fit (written as a set by :func:`mitsuface.results.write.write_fit
   ``input_landmarks.pts`` (the landmarks the fit was given or detected), ``fit.png`` (the
   render over the photo), ``fit.exr`` (linear, with albedo, normals, depth and mask
   channels), ``render.png``, ``residual.png``, ``novel_views.png``, ``report.png``;
-* ``face.ply`` / ``face.obj`` (the fitted mesh, model frame, mm) and ``summary.json``
-  (:data:`SUMMARY_FORMAT`: stages, energies, times, per-photo landmark errors, the photos'
-  paths, absolute);
+* ``face.ply`` / ``face.obj`` (the fitted mesh, model frame, mm), ``shape_std.ply`` (the
+  same mesh with a float vertex property ``std_mm``: the shape's posterior standard
+  deviation along the normal, :mod:`mitsuface.fit.uncertainty`, and colours picturing it)
+  and ``summary.json`` (:data:`SUMMARY_FORMAT`: stages, energies, times, per-photo landmark
+  errors and skin fractions, the photos' paths, absolute; ``shape_from``: ``"image"``, or
+  ``"landmarks"`` when a photo showed too little skin; ``shape_std_mm``: median and p90);
 * the texture (models with a UV layout, :data:`TEXTURE_FILES`; all on the model's UV
   layout, row 0 at the top = v 1): ``albedo.exr`` (**linear** RGB float, R, G, B only so
   that Mitsuba's ``bitmap`` reads it), ``albedo.png`` (**sRGB** 8 bit), ``confidence.png``
@@ -92,13 +95,15 @@ def fit_summary(model: MorphableModel, pf, seconds: float) -> dict:
     """``summary.json`` of a :class:`mitsuface.fit.photos.PhotoFit`: stages, energies, time,
     per-photo landmark errors and the photos' absolute paths."""
     per_image = []
-    for ph, p, lf in zip(pf.photos, pf.result.params, pf.landmark_fits):
+    skin = tuple(getattr(pf, "skin", ())) or (None,) * len(pf.photos)
+    for ph, p, lf, sk in zip(pf.photos, pf.result.params, pf.landmark_fits, skin):
         lm = project_landmarks(model, p)
         per_image.append({
             "image": str(Path(ph.source).resolve()) if ph.source else ph.source, "grey": ph.grey,
             "landmark_error_px_mean": float(np.linalg.norm(lm - ph.landmarks, axis=1).mean()),
             "landmark_only_fit_rms_px": float(lf.rms_px),
             "landmark_check_iod": ph.landmark_check_iod,
+            "skin_fraction": None if sk is None else round(float(sk), 3),
         })
     last = pf.result.history[-1] if pf.result.history else None
     stages = [{"name": e.stage.name, "start_energy": e.start_energy, "best_energy": e.best_energy,
@@ -109,7 +114,8 @@ def fit_summary(model: MorphableModel, pf, seconds: float) -> dict:
             "stage_seconds": {k: round(v, 2) for k, v in pf.result.stage_times_s.items()},
             "frozen_traces": int(getattr(pf.result, "traces", 0)),
             "final_energy": None if last is None else last.energy,
-            "final_terms": None if last is None else last.terms, "images": per_image}
+            "final_terms": None if last is None else last.terms, "images": per_image,
+            "shape_from": getattr(pf, "shape_from", "image")}
 
 
 def resolve_photo(folder: Path, source: str | None) -> Path | None:
