@@ -208,14 +208,18 @@ def run_condition(model, scan: RealScan, c: Condition, args, eos_fit, cache: Pat
     """Fit one condition and score it (see the module docstring)."""
     from mitsuface.fit.photos import Photo, fit_photos
     from mitsuface.fit.uncertainty import shape_covariance, vertex_std_mm
-    from mitsuface.landmarks.detect import detect_landmarks, get_detector
+    from mitsuface.landmarks.detect import NoFaceError, detect_landmarks, get_detector
     from mitsuface.results.write import shape_std_mm
 
     photo, alpha, lm_true, cam, pose, il = render_condition(scan, c, cache)
     lm_in = lm_true
     row = {"condition": asdict(c), "half": c.half, "true_light_dir": [round(float(x), 5) for x in il.direction]}
     if args.landmarks == "auto":
-        lm_in = detect_landmarks(photo, get_detector("auto"))
+        try:
+            lm_in = detect_landmarks(photo, get_detector("auto"))
+        except NoFaceError as e:  # a condition the detector misses is a result, not the end of the run
+            row["no_face"] = str(e)
+            return row
         row["detector_landmark_px"] = float(np.linalg.norm(lm_in - lm_true, axis=1).mean())
     t0 = time.perf_counter()
     ends = []
@@ -332,7 +336,8 @@ def summarise(rows: list[dict]) -> dict:
         ungated = np.array([r.get("stage_now", {}).get("fine", np.nan) for r in rs])
         mean = np.array([r["mean_face"]["now"]["median"] for r in rs])
         diff = fit - start
-        s = {"conditions": len(rs), "fit_now_median": float(np.median(fit)),
+        missed = [r for r in rows if r["half"] == half and "no_face" in r]
+        s = {"conditions": len(rs), "no_face": len(missed), "fit_now_median": float(np.median(fit)),
              "landmarks_now_median": float(np.median(start)), "mean_face_now_median": float(np.median(mean)),
              "fit_minus_start_median": float(np.median(diff)), "fit_minus_start_90": bootstrap_median(diff),
              "fit_no_worse_fraction": float(np.mean(diff <= 0)), "fit_worst_excess_mm": float(diff.max()),
@@ -361,6 +366,9 @@ def markdown(rows: list[dict]) -> str:
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
         c = r["condition"]
+        if "no_face" in r:
+            lines.append(f"| {c['scan']} | {c['seed']} | {r['half']} | the detector found no face |")
+            continue
         eos = f"{r['eos']['now']['median']:.3f}" if "eos" in r else "-"
         ung = r.get("stage_now", {}).get("fine")
         lines.append(f"| {c['scan']} | {c['seed']} | {r['half']} | {c['yaw_deg']:+.0f}, {c['pitch_deg']:+.0f} | "
@@ -374,6 +382,9 @@ def markdown(rows: list[dict]) -> str:
 
 def print_row(r: dict) -> None:
     c = r["condition"]
+    if "no_face" in r:
+        print(f"{c['scan']:5s} {c['seed']:3d} {r['half']:6s}: the detector found no face ({r['no_face']})", flush=True)
+        return
     e = f" eos {r['eos']['now']['median']:.3f}" if "eos" in r else ""
     print(f"{c['scan']:5s} {c['seed']:3d} {r['half']:6s} yaw {c['yaw_deg']:+6.1f} pitch {c['pitch_deg']:+5.1f} "
           f"light {c['light_az_deg']:+5.0f},{c['light_el_deg']:+4.0f} {c['cct_k']:5.0f}K amb {c['ambient_ratio']:.2f} "
