@@ -358,6 +358,9 @@ def _fit_args(p, out_help: str) -> None:
     p.add_argument("--renderer", choices=("pbr", "phong"), default="pbr",
                    help="pbr: Mitsuba's physically based renderer (default); phong: the paper's baseline")
     p.add_argument("--schedule", default=None, help="schedule TOML file (default: the built-in stages)")
+    p.add_argument("--set", dest="schedule_set", action="append", default=None, metavar="STAGE.KEY=VALUE",
+                   help="edit the schedule (repeatable; STAGE may be '*'), e.g. --set align.shape_gate=none "
+                        "lets the image move the whole shape (for renders of the model itself)")
     p.add_argument("--resolution", type=int, default=256, help="final fitting resolution (px, default 256)")
     p.add_argument("--iterations-scale", type=float, default=1.0, help="scale every stage's iterations")
     p.add_argument("--seed", type=int, default=0, help="seed of the Monte Carlo renders (default 0)")

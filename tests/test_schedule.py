@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -94,3 +95,29 @@ def test_dropping_every_stage_is_refused():
     s = Schedule(tuple(default_schedule(64).stages[:2]))
     with pytest.raises(ValueError, match="leaves no stage"):
         s.with_overrides(drops=["light", "coarse"])
+
+
+def test_fit_set_edits_the_schedule_and_a_bad_edit_is_refused_before_any_work(tmp_path):
+    """``mitsuface fit --set``: FitOptions carries the edits into the schedule every fit and
+    batch job uses; a bad edit exits 2 with one line naming it, and writes nothing."""
+    import subprocess
+    import sys
+    from types import SimpleNamespace
+
+    from mitsuface.results.run import FitOptions, fit_schedule
+
+    opts = FitOptions.from_args(SimpleNamespace(schedule_set=["align.shape_gate=none", "*.iterations=3"]))
+    s = fit_schedule(opts)
+    assert opts.schedule_set == ("align.shape_gate=none", "*.iterations=3")
+    assert all(st.shape_gate is None and st.iterations == 3 for st in s.stages)
+    assert fit_schedule(FitOptions()) == default_schedule(256)
+
+    data = Path(__file__).resolve().parents[1] / "mitsuface" / "data"
+    out = tmp_path / "f"
+    r = subprocess.run([sys.executable, "-m", "mitsuface.cli", "fit", str(data / "astronaut.png"), "--landmarks",
+                        str(data / "astronaut.pts"), "--out", str(out), "--set", "align.shape_gat=1"],
+                       capture_output=True, text=True, cwd=tmp_path, timeout=300)
+    assert r.returncode == 2, r.stderr
+    line = r.stderr.strip().splitlines()[-1]
+    assert line.startswith("mitsuface: error: --set:") and "unknown key 'shape_gat'" in line, r.stderr
+    assert not out.exists()

@@ -79,16 +79,20 @@ def test_schedule_carries_the_gate(tmp_path):
     from mitsuface.fit.schedule import Stage, default_schedule, load_schedule
 
     s = default_schedule(128)
-    assert s.stages[-1].shape_gate == IMAGE_SHAPE_VARIANCE
-    assert all(st.shape_gate is None for st in s.stages[:-1])
+    gated = [st for st in s.stages if st.shape_gate is not None]
+    assert [st.name for st in gated] == ["align"] and gated[0].shape_gate == IMAGE_SHAPE_VARIANCE
+    # after the gate nothing moves the shape or the expression: the pose follows the gated shape
+    after = s.stages[[st.name for st in s.stages].index("align"):]
+    assert all("shape" not in st.free and "expression" not in st.free for st in after)
+    assert {"rotation", "translation"} <= set(gated[0].free)
     path = tmp_path / "s.toml"
     path.write_text(_to_toml(s.to_dict()))
     assert load_schedule(path) == s
     for bad in (0.0, -1.0, float("nan"), True):
         with pytest.raises(ValueError, match="shape_gate"):
             Stage("x", 1, 32, shape_gate=bad)
-    edited = s.with_overrides(["segments.shape_gate=none"])
-    assert edited.stages[-1].shape_gate is None
+    edited = s.with_overrides(["align.shape_gate=none"])
+    assert all(st.shape_gate is None for st in edited.stages)
 
 
 def test_a_fit_gates_its_shape_at_the_stage_start(variant, tiny_model):

@@ -13,7 +13,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from ..checks import check_schedule_limits
+from ..checks import ArgumentError, check_schedule_limits
 from ..fit.schedule import default_schedule, load_schedule
 from ..io.image import exif_orientation
 from .folder import SUMMARY_FILE, fit_summary
@@ -30,6 +30,8 @@ class FitOptions:
     schedule: str | None = None
     """A schedule TOML file; None: the default schedule ending at ``resolution``."""
     resolution: int = 256
+    schedule_set: tuple[str, ...] = ()
+    """``STAGE.KEY=VALUE`` edits of the schedule (:meth:`Schedule.with_overrides`), in order."""
     iterations_scale: float = 1.0
     seed: int = 0
     spp: int = 32
@@ -47,6 +49,8 @@ class FitOptions:
         kw = {}
         for f in dataclasses.fields(cls):
             v = getattr(args, f.name, None)
+            if isinstance(v, list):
+                v = tuple(v)
             if v is not None:
                 kw[f.name] = v
         return cls(**kw)
@@ -73,6 +77,11 @@ def json_normal(d):
 def fit_schedule(options: FitOptions):
     """The schedule the options ask for, checked against the limits."""
     schedule = load_schedule(options.schedule) if options.schedule else default_schedule(options.resolution)
+    if options.schedule_set:
+        try:
+            schedule = schedule.with_overrides(options.schedule_set)
+        except ValueError as e:
+            raise ArgumentError("--set", "STAGE.KEY=VALUE edits of the schedule", str(e)) from None
     if options.iterations_scale != 1.0:
         schedule = schedule.scaled(options.iterations_scale)
     check_schedule_limits(schedule, options.schedule or "--resolution/--iterations-scale",
