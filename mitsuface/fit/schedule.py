@@ -387,11 +387,13 @@ def default_schedule(final_resolution: int = 256) -> Schedule:
     the landmarks leave it free (``shape_gate``): on the real scan in conditions drawn from a
     seed (``scripts/bench_conditions.py``, the choosing half) the ungated shape ended worse
     than the landmark fit in 5 of 12 conditions, by up to 0.45 mm; gated, in 2 by at most
-    0.04 mm, the median 0.04 mm better.  The align stage then fits the pose, the light and
-    the colour to the gated shape (shape and expression fixed): without it the pose of the
-    ungated shape stayed (``scripts/bench_fit.py``, synthetic faces 0-5: the fitted
-    landmarks 1.2-2.5 px off, with it 1.1-1.6, ungated 0.9-1.3; the face region's PSNR
-    median 28.4 dB, with it 29.1, ungated 30.7).
+    0.04 mm, the median 0.04 mm better.  The align stage then fits the pose, the colour and
+    the light's intensities to the gated shape (shape, expression and the light's direction
+    fixed): without it the pose of the ungated shape stayed (``scripts/bench_fit.py``,
+    synthetic faces 0-5: the fitted landmarks 1.2-2.5 px off, with it 1.2-1.5, ungated
+    0.9-1.3; the face region's PSNR median 28.4 dB, with it 29.7, ungated 30.7).  With the
+    light's direction free there too its error on the choosing half rose from 13.5 to 15.5
+    degrees (median).
     The focal length stays fixed (at the photo's assumed or EXIF focal): from one image it
     trades off against the face's depth and size (measured on the real scan: free focal
     and depth left the face 10-16 % too small and 40-60 mm too close); free it in a
@@ -409,8 +411,8 @@ def default_schedule(final_resolution: int = 256) -> Schedule:
               n_shape=30, n_color=10, weights=_SHAPE_WEIGHTS),
         Stage("fine", iterations=40, resolution=r, spp=2, spp_grad=g, free=geo + ("color",) + _RHO,
               n_shape=_N_SHAPE_FINE, weights=_SHAPE_WEIGHTS),
-        Stage("align", iterations=20, resolution=r, spp=2, spp_grad=g, free=("rotation", "translation", "color") + _RHO,
-              shape_gate=IMAGE_SHAPE_VARIANCE),
+        Stage("align", iterations=20, resolution=r, spp=2, spp_grad=g, shape_gate=IMAGE_SHAPE_VARIANCE,
+              free=("rotation", "translation", "color") + tuple(v for v in _RHO if v != "light")),
         Stage("segments", iterations=30, resolution=r, spp=2, spp_grad=g, free=("color",), segmented=True,
               learning_rates={"color": 0.03}),
     ))
