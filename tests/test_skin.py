@@ -60,6 +60,12 @@ def test_skin_of_a_lit_face_and_none_in_shadow_or_under_paint(variant, default_m
     painted = lit.copy()
     painted[region > 0.5] = lit[region > 0.5] @ np.diag([0.3, 0.6, 1.4]).astype(np.float32)  # blue paint
     assert skin_fraction(painted, lm, region) < SKIN_MIN_FRACTION
+    # a grey photo (einstein.jpg, --allow-grey) has no colour to judge: lit skin stays skin, shadow does not
+    grey_lit = np.repeat(lit @ np.array([0.2126, 0.7152, 0.0722], np.float32), 3).reshape(lit.shape)
+    assert skin_fraction(grey_lit, lm, region) < SKIN_MIN_FRACTION  # grey is not skin's colour ...
+    assert abs(skin_fraction(grey_lit, lm, region, grey=True) - f_lit) < 0.1  # ... but shows its shading
+    grey_dark = np.repeat(dark @ np.array([0.2126, 0.7152, 0.0722], np.float32), 3).reshape(dark.shape)
+    assert skin_fraction(grey_dark, lm, region, grey=True) < SKIN_MIN_FRACTION
     # the mask lies inside the region and leaves out the features
     m = skin_mask(lit, lm, region)
     assert m.max() <= 1.0 and not np.any((m > 0) & (region == 0))

@@ -183,7 +183,8 @@ def fit_photos(model: MorphableModel, photos: Sequence[Photo], *, renderer: str 
         shape = np.mean([p.coefficients.shape for p in inits], axis=0)
         inits = [p.replace(coefficients=p.coefficients.replace(shape=shape)) for p in inits]
     skin = tuple(skin_fraction(ph.image, ph.landmarks, face_region_mask(ph.landmarks, ph.image.shape[1],
-                                                                           ph.image.shape[0])) for ph in photos)
+                                                                           ph.image.shape[0]), grey=ph.grey)
+                 for ph in photos)
     shape_from = "image"
     if min(skin) < SKIN_MIN_FRACTION:
         bad = ", ".join(f"{ph.name} ({f:.0%})" for ph, f in zip(photos, skin) if f < SKIN_MIN_FRACTION)

@@ -62,10 +62,11 @@ def feature_mask(landmarks: np.ndarray, width: int, height: int) -> np.ndarray:
     return np.asarray(im, np.float32) / 255.0
 
 
-def skin_mask(image: np.ndarray, landmarks: np.ndarray, region: np.ndarray) -> np.ndarray:
+def skin_mask(image: np.ndarray, landmarks: np.ndarray, region: np.ndarray, *, grey: bool = False) -> np.ndarray:
     """(H, W) float32 in [0, 1]: ``region`` (the face region, e.g.
     :func:`~mitsuface.imaging.face_region_mask`) without the features, the unlit pixels and
-    the pixels of another colour than the face's."""
+    the pixels of another colour than the face's.  A ``grey`` photo has no colour to tell
+    skin by: only the features and the unlit pixels are left out."""
     img = np.asarray(image, np.float32)
     h, w = img.shape[:2]
     keep = np.asarray(region, np.float32) * (1.0 - feature_mask(landmarks, w, h))
@@ -75,6 +76,8 @@ def skin_mask(image: np.ndarray, landmarks: np.ndarray, region: np.ndarray) -> n
     cand = (keep > 0.5) & lit
     if cand.sum() < 10:
         return np.zeros((h, w), np.float32)
+    if grey:
+        return (keep * lit).astype(np.float32)
     rg = img[..., :2] / np.maximum(img.sum(-1, keepdims=True), 1e-6)
     ref = np.median(rg[cand], axis=0)
     if not (SKIN_RED[0] <= ref[0] <= SKIN_RED[1] and ref[1] < ref[0]):
@@ -83,7 +86,7 @@ def skin_mask(image: np.ndarray, landmarks: np.ndarray, region: np.ndarray) -> n
     return (keep * (lit & near)).astype(np.float32)
 
 
-def skin_fraction(image: np.ndarray, landmarks: np.ndarray, region: np.ndarray) -> float:
+def skin_fraction(image: np.ndarray, landmarks: np.ndarray, region: np.ndarray, *, grey: bool = False) -> float:
     """The share of the face region (``region`` > 0.5) that :func:`skin_mask` keeps."""
     n = float((np.asarray(region) > 0.5).sum())
-    return float((skin_mask(image, landmarks, region) > 0.5).sum()) / n if n else 0.0
+    return float((skin_mask(image, landmarks, region, grey=grey) > 0.5).sum()) / n if n else 0.0
