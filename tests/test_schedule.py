@@ -39,7 +39,7 @@ def _to_toml(d: dict) -> str:
 
 def test_overrides_applied_and_round_trip(tmp_path):
     base = default_schedule(256)
-    s = base.with_overrides(EDITS, drops=["segments"])
+    s = base.with_overrides(EDITS, drops=["align", "segments"])
     by = {st.name: st for st in s.stages}
     assert list(by) == ["light", "coarse", "medium", "fine"]
     assert by["fine"].iterations == 7 and type(by["fine"].iterations) is int
@@ -55,7 +55,7 @@ def test_overrides_applied_and_round_trip(tmp_path):
     # the untouched fields stay, and the original schedule is unchanged
     assert by["medium"].weights.albedo_ratio_px == base.stages[2].weights.albedo_ratio_px
     assert by["light"].learning_rate("light") == 0.06
-    assert base.stages[3].iterations == 40 and len(base.stages) == 5
+    assert base.stages[3].iterations == 40 and len(base.stages) == 6
     # written as TOML by to_dict's layout and read back: the same schedule
     path = tmp_path / "edited.toml"
     path.write_text(_to_toml(s.to_dict()))
