@@ -25,11 +25,11 @@ __all__ = ["main"]
 
 
 # ----------------------------------------------------------------- helpers
-def _model(path):
+def _model(path, **kw):
     from .data import load_default_model
     from .io.formats import load_any_model
 
-    return load_default_model() if path in (None, "default") else load_any_model(path)
+    return load_default_model() if path in (None, "default") else load_any_model(path, **kw)
 
 
 def _variant(args):
@@ -574,10 +574,9 @@ def cmd_build_model(args) -> int:
 
 
 def cmd_convert_model(args) -> int:
-    from .io.formats import load_any_model
     from .io.model_file import save_model
 
-    m = load_any_model(args.input, landmarks=args.landmarks, blendshapes=args.blendshapes)
+    m = _model(args.input, landmarks=args.landmarks, blendshapes=args.blendshapes)
     print(save_model(m, args.output, basis_dtype=np.float16 if args.float16 else np.float32))
     if not m.has_ibug68:
         k = len(m.landmark_names)

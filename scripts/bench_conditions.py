@@ -42,13 +42,12 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-import numpy as np
-
 import bench_real
-from bench_real import NOW_LANDMARKS, now_error, point_to_mesh, stats
+import benchkit
+import numpy as np
+from bench_real import NOW_LANDMARKS, now_error, point_to_mesh, scan_now_error, stats
 
-ROOT = Path(__file__).resolve().parents[1]
-SHARED = ROOT.parent / "shared" / "data"
+SHARED = benchkit.SHARED_DATA
 IMAGE_SIZE = 512
 TARGET_SPP = 256
 BACKGROUND = 0.18
@@ -95,7 +94,7 @@ def cct_rgb(cct_k: float) -> np.ndarray:
     XYZ = colour.xy_to_XYZ(xy)
     rgb = colour.XYZ_to_RGB(XYZ, colour.RGB_COLOURSPACES["sRGB"], apply_cctf_encoding=False)
     rgb = np.clip(np.asarray(rgb, np.float64), 1e-4, None)
-    return rgb / float(rgb @ np.array([0.2126, 0.7152, 0.0722]))
+    return rgb / float(rgb @ benchkit.LUMINANCE)
 
 
 class RealScan:
@@ -122,6 +121,9 @@ class RealScan:
         self.face_texcoords = mesh.face_texcoords[:, [0, 2, 1]] if flip else mesh.face_texcoords
         self.texture = read_image(folder / f"{name}.jpg")
         self.crop = self.vertices[np.linalg.norm(self.vertices - self.landmarks[30], axis=1) < CROP_RADIUS_MM]
+        self.mean_face_now = stats(scan_now_error(model, self, model.vertices(model.mean_coefficients())
+                                                  .astype(np.float64)))
+        """The mean face's NoW-style error (the same in every condition of this scan)."""
 
 
 def condition_parameters(c: Condition):
@@ -172,12 +174,6 @@ def render_condition(scan: RealScan, c: Condition, cache: Path):
     return photo, alpha, project_points(pose.transform(scan.landmarks), cam), cam, pose, il
 
 
-def scan_now(model, scan: RealScan, V: np.ndarray) -> np.ndarray:
-    """NoW-style distances (mm) from the cropped scan to the model mesh with vertices ``V``."""
-    return now_error(V, model.triangles, V[model.ibug68][list(NOW_LANDMARKS)], scan.crop,
-                     scan.landmarks[list(NOW_LANDMARKS)])
-
-
 def calibration(model, scan: RealScan, V: np.ndarray, std_mm: np.ndarray) -> dict:
     """The fraction of scan points whose NoW distance lies within 1 and 2 posterior standard
     deviations (those of the reconstruction's vertex nearest to each point, after the
@@ -197,11 +193,6 @@ def calibration(model, scan: RealScan, V: np.ndarray, std_mm: np.ndarray) -> dic
     sig = std_mm[nearest] * s
     return {"within_1sigma": float(np.mean(d <= sig)), "within_2sigma": float(np.mean(d <= 2 * sig)),
             "sigma_median_mm": float(np.median(sig))}
-
-
-def angle_deg(a, b) -> float:
-    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    return math.degrees(math.acos(float(np.clip(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)), -1, 1))))
 
 
 def run_condition(model, scan: RealScan, c: Condition, args, eos_fit, cache: Path) -> dict:
@@ -233,8 +224,8 @@ def run_condition(model, scan: RealScan, c: Condition, args, eos_fit, cache: Pat
             "fit": shape_std_mm(model, pf)}
     for label, p in (("landmarks", p0), ("fit", pf.result.params[0])):
         V = model.vertices(p.coefficients).astype(np.float64)
-        row[label] = {"now": stats(scan_now(model, scan, V)),
-                      "light_deg": angle_deg(p.illumination.direction, il.direction),
+        row[label] = {"now": stats(scan_now_error(model, scan, V)),
+                      "light_deg": benchkit.angle_deg(p.illumination.direction, il.direction),
                       "landmark_px": float(np.linalg.norm(project_landmarks(model, p) - lm_true, axis=1).mean()),
                       "calibration": calibration(model, scan, V, stds[label]),
                       "shape": [round(float(x), 5) for x in np.ravel(p.coefficients.shape)],
@@ -246,10 +237,9 @@ def run_condition(model, scan: RealScan, c: Condition, args, eos_fit, cache: Pat
             rgb, cover = bench_real.render_fit(model, q, args.renderer)
             tiles.append(rgb + (1.0 - cover[..., None]) * BACKGROUND)
         bench_real.picture(cache.parent / f"{c.scan}_{c.seed:03d}.png", tiles)
-    row["stage_now"] = {e.stage.name: round(float(np.median(scan_now(model, scan, model.vertices(
+    row["stage_now"] = {e.stage.name: round(float(np.median(scan_now_error(model, scan, model.vertices(
         e.params[0].coefficients).astype(np.float64)))), 4) for e in ends}
-    row["mean_face"] = {"now": stats(scan_now(model, scan, model.vertices(model.mean_coefficients())
-                                              .astype(np.float64)))}
+    row["mean_face"] = {"now": scan.mean_face_now}
     if eos_fit is not None:
         Ve, _ = eos_fit.fit(lm_in, IMAGE_SIZE, IMAGE_SIZE)
         lm7 = np.array([Ve[eos_fit.lm_vertex[i]] for i in NOW_LANDMARKS])
@@ -295,7 +285,7 @@ def run_pairs(model, scan: RealScan, rows: list[dict], args, cache: Path) -> lis
                 photos.append(Photo(photo, lm_true, f"{c.scan}_{c.seed}"))
             pf = fit_photos(model, photos, renderer=args.renderer, schedule=args.schedule_obj, seed=args.fit_seed)
             V = model.vertices(pf.result.params[0].coefficients).astype(np.float64)
-            joint = float(np.median(scan_now(model, scan, V)))
+            joint = float(np.median(scan_now_error(model, scan, V)))
             single = [r["fit"]["now"]["median"] for r in (a, b)]
             out.append({"scan": scan.name, "half": half, "seeds": [c.seed for c in cs], "joint_now": joint,
                         "single_now": single, "beats_both": joint < min(single)})
@@ -395,8 +385,6 @@ def print_row(r: dict) -> None:
 
 
 def main(argv=None) -> int:
-    import benchkit
-
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--scans", nargs="+", default=["james", "lps"], choices=("james", "lps"))
     ap.add_argument("--n", type=int, default=24, help="conditions per scan: seeds 0..n-1")
@@ -413,7 +401,7 @@ def main(argv=None) -> int:
     ap.add_argument("--pairs", action="store_true",
                     help="also fit consecutive conditions of one scan and half as two photos of one person")
     ap.add_argument("--pictures", action="store_true", help="write <out>/<scan>_<seed>.png: photo | landmark-only | fit")
-    ap.add_argument("--out", default=str(ROOT / "out" / "bench_conditions"))
+    ap.add_argument("--out", default=str(benchkit.OUT / "bench_conditions"))
     ap.add_argument("--json", default=None)
     ap.add_argument("--summarise", metavar="JSON", default=None,
                     help="only print the summary of the rows an earlier run wrote to JSON")

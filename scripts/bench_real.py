@@ -407,8 +407,7 @@ def run_view(model, scan: Scan, view: View, args, eos_fit, out_dir: Path) -> dic
                       "expression": expression_report(model, c),
                       "scale": size,
                       "depth_mm": float(p.pose.translation_mm[2]),
-                      "light_deg": math.degrees(math.acos(float(np.clip(
-                          np.dot(p.illumination.direction, il.direction), -1.0, 1.0))))}
+                      "light_deg": benchkit.angle_deg(p.illumination.direction, il.direction)}
     textured, conf_px = textured_render(model, pf, args.renderer)
     row["fit"]["psnr_textured_db"] = psnr(textured, image, masks["fit"])  # the fit's mask, as its psnr_db
     trusted = masks["fit"] * (conf_px > 0.5)

@@ -171,6 +171,12 @@ def ssim_rgb(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.mean(((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx * mx + my * my + c1) * (sxx + syy + c2))))
 
 
+def angle_deg(a, b) -> float:
+    """The angle (degrees) between two 3-vectors (e.g. a fitted and a true light direction)."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    return math.degrees(math.acos(float(np.clip(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)), -1, 1))))
+
+
 # ------------------------------------------------------------------ the james scan
 @dataclass(frozen=True)
 class JamesScan:

@@ -6,7 +6,7 @@ import shutil
 
 import numpy as np
 import pytest
-from conftest import shared_file
+from conftest import run_cli, shared_file
 
 from mitsuface.io import InputFileError, save_model
 from mitsuface.io.bfm import BFM2009_SEGMENTS, load_bfm2009, load_bfm_h5
@@ -313,3 +313,14 @@ def test_convert_an_eos_model_with_its_landmarks_and_blendshapes(tmp_path):
     assert "of the 68 iBUG landmarks" in r.stderr  # the SFM mapping names 50: said, not silent
     r = run_cli("convert-model", blend, tmp_path / "x.npz", check=False)
     assert r.returncode == 2 and "--blendshapes" in r.stderr and not (tmp_path / "x.npz").exists()
+
+
+def test_convert_model_accepts_default_for_the_shipped_model(tmp_path):
+    """``convert-model default OUT.npz`` writes the shipped model (as ``--model default`` reads it)."""
+    from mitsuface.data import load_default_model
+    from mitsuface.io import load_model
+
+    out = tmp_path / "default_copy.npz"
+    run_cli("convert-model", "default", out)
+    m, ref = load_model(out), load_default_model()
+    assert m.id == ref.id and m.shape.n_components == ref.shape.n_components

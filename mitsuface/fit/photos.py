@@ -157,9 +157,9 @@ GEOMETRY_VARIABLES = ("shape", "expression")
 
 
 def without_geometry(schedule: Schedule) -> Schedule:
-    """The schedule with shape and expression fixed in every stage."""
-    return Schedule(tuple(dataclasses.replace(s, free=tuple(v for v in s.free if v not in GEOMETRY_VARIABLES))
-                          for s in schedule.stages))
+    """The schedule with shape and expression fixed in every stage (and so no shape gate)."""
+    return Schedule(tuple(dataclasses.replace(s, free=tuple(v for v in s.free if v not in GEOMETRY_VARIABLES),
+                                              shape_gate=None) for s in schedule.stages))
 
 
 def fit_photos(model: MorphableModel, photos: Sequence[Photo], *, renderer: str = "pbr",

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..params import LUMINANCE_WEIGHTS
+
 __all__ = ["SKIN_MIN_FRACTION", "feature_mask", "skin_mask", "skin_fraction"]
 
 SKIN_MIN_FRACTION = 0.2
@@ -34,7 +36,6 @@ SKIN_RED = (0.36, 0.8)
 """The range of skin's red chromaticity r / (r + g + b) in a photo, for any skin under lights
 of 3000-7500 K (linear RGB; grey is 1/3); with the green below the red.  A face whose own median
 lies outside it (a white, blue or green mask or paint under a neutral light) has no skin."""
-_LUM = np.array([0.2126, 0.7152, 0.0722], np.float32)
 
 
 def _polygon(draw, points: np.ndarray, grow: float) -> None:
@@ -70,7 +71,7 @@ def skin_mask(image: np.ndarray, landmarks: np.ndarray, region: np.ndarray, *, g
     img = np.asarray(image, np.float32)
     h, w = img.shape[:2]
     keep = np.asarray(region, np.float32) * (1.0 - feature_mask(landmarks, w, h))
-    lum = img @ _LUM
+    lum = img @ np.asarray(LUMINANCE_WEIGHTS, np.float32)
     bright = float(np.percentile(lum, 99)) if lum.size else 0.0
     lit = lum > max(LUMINANCE_FLOOR, LIT_FRACTION_OF_BRIGHT * bright)
     cand = (keep > 0.5) & lit

@@ -36,7 +36,7 @@ from ..model.morphable import MorphableModel
 from ..params import LUMINANCE_WEIGHTS, Camera, Material, RenderParameters
 from .albedo_source import AlbedoSource, VertexAlbedo, gather3
 from .drmodel import DrMorphableModel, rotation_dr
-from .scene_parts import bounds, principal_point_offsets, sensor
+from .scene_parts import MM, bounds, principal_point_offsets, sensor
 from .shading import PBR_INTEGRATORS, RENDERERS, Shading, shading_for
 from .variables import SCENE_KEYS, VARIABLES, from_variables, to_variables
 
@@ -47,7 +47,6 @@ GEOMETRY_KEYS = frozenset(v.name for v in VARIABLES if v.geometry)
 VARIABLE_WRITES = SCENE_KEYS | {"texture"}
 """Every variable :meth:`FaceRenderer.update` writes into the scene: the fit's (``written`` in
 :data:`~mitsuface.render.variables.VARIABLES`) and ``texture``, a texture source's texels."""
-MM = 1.0e-3  # metres per millimetre
 _SERIALS = itertools.count()
 SPECULAR_SAMPLING_RATE = 0.2
 """The principled BSDF's ``main_specular_sampling_rate`` in the face scene: fewer samples

@@ -28,15 +28,12 @@ from ..model.morphable import MorphableModel
 from ..model.uv import UVLayout
 from ..params import Camera, RenderParameters, light_direction
 from .scene_file import FACE_ID, _rotation_y, head_extras, load_face_scene, write_face_ply
-from .scene_parts import CAVITY_MATERIAL, EXTRAS_MATERIAL, bitmap, bounds, integrator, mesh, principled, sensor
+from .scene_parts import CAVITY_MATERIAL, EXTRAS_MATERIAL, MM, bitmap, bounds, integrator
 from .scene_parts import lights as light_emitters
+from .scene_parts import mesh, principled, sensor
 
 __all__ = ["Light", "textured_head", "render_textured", "render_textured_in_scene", "denoised_render",
-           "DENOISER_AOVS", "EXTRAS_MATERIAL", "CAVITY_MATERIAL"]
-
-MM = 1.0e-3
-# EXTRAS_MATERIAL (eyeballs and teeth) and CAVITY_MATERIAL (the mouth cavity): the named
-# Materials of :mod:`.scene_parts`, imported above and exported from here as before.
+           "DENOISER_AOVS"]
 
 
 @dataclass(frozen=True)

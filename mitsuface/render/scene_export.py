@@ -25,12 +25,11 @@ from ..model.geometry import vertex_normals
 from ..model.morphable import MorphableModel
 from ..model.uv import UVLayout
 from ..params import RenderParameters
-from .scene_parts import LOOK_AT, constant, directional, mesh, sensor
+from .scene_parts import LOOK_AT, MM, constant, directional, mesh, sensor
 from .shading import shading_for
 
 __all__ = ["write_fit_scene", "write_uv_ply"]
 
-MM = 1.0e-3
 
 
 def write_uv_ply(path, model: MorphableModel, V_mm: np.ndarray) -> Path:

@@ -53,6 +53,7 @@ from ..io.errors import InputFileError
 from ..io.mesh import load_mesh
 from ..model.morphable import MorphableModel
 from ..params import RenderParameters
+from .scene_parts import MM
 
 __all__ = ["render_in_scene", "load_face_scene", "write_face_ply", "add_eyeballs", "eyeball_mesh", "FACE_ID",
            "mouth_cavity_mesh", "add_mouth_cavity", "teeth_mesh", "add_teeth", "head_extras",
@@ -62,7 +63,6 @@ FACE_ID = "face"
 """Id of the hook shape."""
 SCENE_PARAMETERS = ("face", "spp", "width", "height")
 """The ``$`` parameters mitsuface passes to a scene file (``face`` is required)."""
-MM = 1.0e-3
 
 
 def write_face_ply(path, vertices_m: np.ndarray, triangles: np.ndarray, colors_linear: np.ndarray) -> Path:

@@ -1,4 +1,4 @@
-"""The parts of a Mitsuba scene, written once: camera, lights, materials, meshes, UV seams.
+"""The parts of a Mitsuba scene, written once: camera, lights, materials, meshes.
 
 Every scene mitsuface builds from its own parameters (the differentiable face of
 :mod:`.face_renderer`, the relit reconstruction of :mod:`.relight`, scans in
@@ -26,11 +26,10 @@ from collections.abc import Sequence
 import mitsuba as mi
 import numpy as np
 
-from ..model.uv import split_uv_seams
 from ..params import Camera, Illumination, Material
 
-__all__ = ["sensor", "principal_point_offsets", "crop_props", "lights", "directional", "constant", "envmap",
-           "principled", "diffuse", "bitmap", "mesh", "integrator", "split_uv_seams", "MM", "LOOK_AT",
+__all__ = ["sensor", "principal_point_offsets", "lights", "directional", "constant", "envmap",
+           "principled", "diffuse", "bitmap", "mesh", "integrator", "MM", "LOOK_AT",
            "NEAR_CLIP_M", "FAR_CLIP_M", "EXTRAS_MATERIAL", "CAVITY_MATERIAL", "SCAN_MATERIAL", "bounds",
            "BOUNDS_M"]
 
@@ -58,22 +57,13 @@ def principal_point_offsets(camera: Camera) -> tuple[float, float]:
     return (camera.width_px / 2 - cx) / camera.width_px, (camera.height_px / 2 - cy) / camera.height_px
 
 
-def crop_props(crop) -> dict:
-    """The film's crop window for ``crop`` = (x0, y0, width, height) px, or None (no crop)."""
-    if crop is None:
-        return {}
-    x0, y0, w, h = (int(c) for c in crop)
-    return {"crop_offset_x": x0, "crop_offset_y": y0, "crop_width": w, "crop_height": h}
-
-
-def sensor(camera: Camera, spp: int, *, crop=None, pixel_filter: str = "box", sample_border: bool = False,
+def sensor(camera: Camera, spp: int, *, pixel_filter: str = "box", sample_border: bool = False,
            sampler: str = "independent") -> dict:
     """The perspective sensor of ``camera`` (placed by :data:`LOOK_AT`), with an RGBA
     ``hdrfilm`` of the camera's size (alpha: coverage) and an ``independent`` sampler.
 
     Args:
         spp: samples per pixel.
-        crop: (x0, y0, width, height) px: render only this window of the image.
         pixel_filter: the film's reconstruction filter (``box`` or ``gaussian``).
         sample_border: the film samples outside the image border (projective integrators).
         sampler: Mitsuba's sampler (``independent``; ``ldsampler``, low discrepancy, for
@@ -81,7 +71,7 @@ def sensor(camera: Camera, spp: int, *, crop=None, pixel_filter: str = "box", sa
     """
     ppx, ppy = principal_point_offsets(camera)
     film = {"type": "hdrfilm", "width": camera.width_px, "height": camera.height_px, "pixel_format": "rgba",
-            "sample_border": bool(sample_border), "rfilter": {"type": pixel_filter}, **crop_props(crop)}
+            "sample_border": bool(sample_border), "rfilter": {"type": pixel_filter}}
     return {"type": "perspective", "fov_axis": "x", "fov": camera.x_fov_deg,
             "principal_point_offset_x": ppx, "principal_point_offset_y": ppy,
             "near_clip": NEAR_CLIP_M, "far_clip": FAR_CLIP_M,

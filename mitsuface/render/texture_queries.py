@@ -31,12 +31,12 @@ from ..imaging import box_blur
 from ..params import ColorTransform, Illumination
 from .albedo_source import ConstantAlbedo
 from .face_renderer import FaceRenderer, RenderSettings
+from .scene_parts import MM
 from .shading import Shading, shading_for
 
 __all__ = ["rasterise_uv", "visibility_and_shadow", "directed_shading", "ambient_shading_images",
            "ambient_occlusion"]
 
-MM = 1.0e-3
 
 
 def _mesh_scene(V_mm: np.ndarray, T: np.ndarray) -> mi.Scene:

@@ -95,7 +95,7 @@ def fit_summary(model: MorphableModel, pf, seconds: float) -> dict:
     """``summary.json`` of a :class:`mitsuface.fit.photos.PhotoFit`: stages, energies, time,
     per-photo landmark errors and the photos' absolute paths."""
     per_image = []
-    skin = tuple(getattr(pf, "skin", ())) or (None,) * len(pf.photos)
+    skin = pf.skin or (None,) * len(pf.photos)
     for ph, p, lf, sk in zip(pf.photos, pf.result.params, pf.landmark_fits, skin):
         lm = project_landmarks(model, p)
         per_image.append({
@@ -115,7 +115,7 @@ def fit_summary(model: MorphableModel, pf, seconds: float) -> dict:
             "frozen_traces": int(getattr(pf.result, "traces", 0)),
             "final_energy": None if last is None else last.energy,
             "final_terms": None if last is None else last.terms, "images": per_image,
-            "shape_from": getattr(pf, "shape_from", "image")}
+            "shape_from": pf.shape_from}
 
 
 def resolve_photo(folder: Path, source: str | None) -> Path | None:

@@ -25,7 +25,7 @@ from ..io.image import read_image, srgb_decode, write_exr, write_png
 from ..io.landmarks import read_pts, write_pts
 from ..io.mesh import save_mesh
 from ..model.morphable import MorphableModel
-from ..params import RenderParameters, project_landmarks
+from ..params import LUMINANCE_WEIGHTS, RenderParameters, project_landmarks
 from ..texture.extract import ExtractionSettings, TextureExtraction
 from ..texture.extras import ExtrasAlbedo
 from ..texture.multi import extract_from_fit, extras_from_fit, refine_from_fit
@@ -59,7 +59,7 @@ def shape_std_mm(model: MorphableModel, pf) -> np.ndarray:
     p0 = pf.result.params[0]
     cov = shape_covariance(model, pf.result.params, [lf.landmark_vertices for lf in pf.landmark_fits])
     gates = [s.shape_gate for s in pf.result.schedule.stages if s.shape_gate is not None]
-    if gates and getattr(pf, "shape_from", "image") == "image":
+    if gates:  # a photo without skin fitted no shape and ran no gate (fit.photos.without_geometry)
         cov = combined_covariance(cov, gates[-1])
     return vertex_std_mm(model, p0, cov)
 
@@ -317,7 +317,7 @@ def speckle_fraction(texture: np.ndarray, *, ratio: float = 1.2) -> float:
     changes the filled ones too)."""
     from scipy.ndimage import median_filter
 
-    lum = np.maximum(np.asarray(texture, np.float64) @ np.array([0.2126, 0.7152, 0.0722]), 1e-4)
+    lum = np.maximum(np.asarray(texture, np.float64) @ np.asarray(LUMINANCE_WEIGHTS), 1e-4)
     med = median_filter(lum, size=3, mode="nearest")
     return float((np.abs(np.log(lum / med)) > np.log(ratio)).mean())
 

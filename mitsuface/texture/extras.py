@@ -35,7 +35,7 @@ import numpy as np
 from ..imaging import widen_to_steps
 from ..model.geometry import distance_to_polyline, inside_polygon, vertex_normals
 from ..model.morphable import MorphableModel
-from ..params import Camera, RenderParameters, project_landmarks, project_points
+from ..params import RenderParameters, project_landmarks, project_points
 from .extract import LUM, ExtractionSettings, _clipped, _inverse_color_transform, _ramp, _undo_contrast, sample_bilinear
 
 __all__ = ["ExtrasAlbedo", "extract_extras", "blend_extras", "OUTLINES"]
@@ -123,8 +123,7 @@ def _corrected(model, params: RenderParameters, texture, rho, conf, Cx, y, xy, g
     x0, y0 = (int(max(0, np.floor(v) - 4)) for v in sel.min(0))
     x1, y1 = int(min(W, np.ceil(sel[:, 0].max()) + 4)), int(min(H, np.ceil(sel[:, 1].max()) + 4))
     (x0, w), (y0, h) = widen_to_steps(x0, x1 - x0, W, WINDOW_STEP_PX), widen_to_steps(y0, y1 - y0, H, WINDOW_STEP_PX)
-    cx, cy = cam.principal_point
-    window = Camera(w, h, cam.focal_px, (cx - x0, cy - y0))
+    window = cam.window(x0, y0, w, h)
     rgb, _ = render_textured(model, params, texture, camera=window, spp=spp, seed=seed + 7, extra_colors=seen_colors)
     r = sample_bilinear(rgb, xy[:, 0] - x0, xy[:, 1] - y0) / np.asarray(ct.gains, np.float64)[None]
     if grey:
